@@ -1,0 +1,1 @@
+"""jaxcgt: Coherent Grid Traversal ray tracing in JAX."""

@@ -1,0 +1,349 @@
+"""Coherent Grid Traversal (Wald, Ize, Kensler, Knoll, Parker 2006): slice-based packets.
+
+A packet of ``P x P`` rays is walked slice by slice along its major axis ``K`` in grid
+coordinates. For slice ``j`` the packet frustum's overlap box in ``(U, V)`` follows from the
+packet's extreme slopes (``u(j) = L + (j - j0) * S``: the paper's incremental box, evaluated
+in closed form so it cannot drift), clamped to the grid and to the packet's footprint.
+
+One `lax.while_loop` iteration does a packet's worth of work (the point of CGT): it fetches
+``fetch`` references from a window of up to ``window`` cell runs spanning up to ``lookahead``
+slices, rejects those outside the frustum (culling) or already tested (hashed mailbox),
+compacts the survivors, and tests up to ``test`` triangles against all rays of the packet at
+once. The cursor only advances past references it has consumed, so nothing is dropped. The
+packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
+or the cursor leaves the packet's slice range.
+
+Rays whose direction along ``K`` is zero, opposite to the packet's, or too shallow for a
+finite frustum are traced by the single-ray DDA instead (counted as fallback rays).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .dda import clip_to_grid, trace_dda
+from .grid import CELL_EPS
+from .hits import Hits, empty_hits
+from .triangle import intersect_triangles, ray_shear
+
+__all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
+
+#: rays whose |du/dk| or |dv/dk| exceeds this (in cells per slice) go to the DDA fallback
+SLOPE_MAX = 64.0
+
+STAT_NAMES = ("iterations", "slices", "cells", "refs", "culled", "mailboxed", "tested",
+              "ray_tests", "fallback_rays")
+
+
+@dataclasses.dataclass(frozen=True)
+class CGTConfig:
+    """Static configuration of the packet traversal (hashable: a jit static argument)."""
+
+    packet_size: int = 8      # P: packets are P x P rays
+    fetch: int = 64           # references fetched per iteration
+    test: int = 16            # triangles tested against the packet per iteration
+    window: int = 16          # cell runs (segments) visible to one fetch
+    lookahead: int = 4        # slices visible to one fetch
+    mailbox_size: int = 128   # hashed per-packet mailbox entries (power of two)
+    mailbox: bool = True
+    cull: bool = True
+    any_hit: bool = False
+    stats: bool = False
+    batch: int = 32           # packets per vmapped while-loop
+    dda_batch: int = 256      # rays per fallback DDA chunk
+
+
+class _Setup(NamedTuple):
+    o: jax.Array        # (R, 3) world origins
+    sh: tuple           # ray shear rows
+    tmin: jax.Array     # (R,)
+    tmax: jax.Array
+    live: jax.Array     # (R,) bool: traced by this packet
+    tin: jax.Array      # (R,) grid entry t
+    tout: jax.Array
+    kin: jax.Array      # (R,) mirrored-k coordinate at entry
+    inv_dk: jax.Array   # (R,) 1 / (dk/dt)
+    K: jax.Array        # () major axis; U, V the others
+    U: jax.Array
+    V: jax.Array
+    sgn: jax.Array      # () +1 / -1 direction along K
+    j_first: jax.Array  # () first / last slice (mirrored index)
+    j_last: jax.Array
+    box: jax.Array      # (8,) L_u, H_u, S_lo_u, S_hi_u, L_v, H_v, S_lo_v, S_hi_v
+    foot: jax.Array     # (4,) u_lo, u_hi, v_lo, v_hi footprint of all segments
+    n: jax.Array        # (3,) int32 resolution
+    stride: jax.Array   # (3,) int32 cell strides
+
+
+def _setup(grid, o, d, tmin, tmax, active):
+    n = jnp.asarray(grid.resolution, jnp.int32)
+    res = n.astype(jnp.float32)
+    stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
+                         jnp.int32)
+    og = (o - grid.lo) * grid.inv_cell
+    dg = d * grid.inv_cell
+    tin, tout, inside = clip_to_grid(og, dg, tmin, tmax, res)
+    # major axis: dominant component of the packet's mean grid-space direction
+    unit = dg / jnp.linalg.norm(dg, axis=-1, keepdims=True)
+    mean = jnp.sum(jnp.where(active[:, None], unit, 0.0), axis=0)
+    K = jnp.argmax(jnp.abs(mean))
+    sgn = jnp.where(mean[K] < 0, -1.0, 1.0)
+    U = jnp.where(K == 0, 1, 0)
+    V = jnp.where(K == 2, 1, 2)
+    dk = dg[:, K] * sgn
+    su = dg[:, U] / jnp.where(dk > 0, dk, 1.0)
+    sv = dg[:, V] / jnp.where(dk > 0, dk, 1.0)
+    ok = (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX)
+    live = active & inside & ok
+    fallback = active & inside & ~ok
+    nK = res[K]
+    kc = lambda p: jnp.where(sgn > 0, p[..., K], nK - p[..., K])
+    tin_s = jnp.where(live, tin, 0.0)
+    tout_s = jnp.where(live, tout, 0.0)
+    p_in = og + tin_s[:, None] * dg
+    p_out = og + tout_s[:, None] * dg
+    kin, kout = kc(p_in), kc(p_out)
+    big = jnp.float32(3e38)
+    lmin = lambda x: jnp.min(jnp.where(live, x, big))
+    lmax = lambda x: jnp.max(jnp.where(live, x, -big))
+    j_first = jnp.clip(jnp.floor(lmin(kin) - CELL_EPS), 0, nK - 1)
+    j_last = jnp.clip(jnp.floor(lmax(kout) + CELL_EPS), 0, nK - 1)
+    j_last = jnp.where(jnp.any(live), j_last, -1.0)
+    au = p_in[:, U] + (j_first - kin) * su        # u on the plane k = j_first
+    av = p_in[:, V] + (j_first - kin) * sv
+    box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
+                     lmin(av), lmax(av), lmin(sv), lmax(sv)])
+    foot = jnp.stack([lmin(jnp.minimum(p_in[:, U], p_out[:, U])),
+                      lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
+                      lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
+                      lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
+    setup = _Setup(o=o, sh=ray_shear(d), tmin=tmin, tmax=tmax, live=live, tin=tin_s,
+                   tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
+                   V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
+                   j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride)
+    return setup, fallback
+
+
+def _slice_boxes(s: _Setup, j):
+    """Integer overlap boxes ``(u0, u1, v0, v1)`` of slices ``j (S,)`` (inclusive)."""
+    dk = (j - s.j_first).astype(jnp.float32)
+    b, f = s.box, s.foot
+    eps = CELL_EPS
+    u0 = jnp.maximum(b[0] + dk * b[2] + jnp.minimum(b[2], 0.0), f[0]) - eps
+    u1 = jnp.minimum(b[1] + dk * b[3] + jnp.maximum(b[3], 0.0), f[1]) + eps
+    v0 = jnp.maximum(b[4] + dk * b[6] + jnp.minimum(b[6], 0.0), f[2]) - eps
+    v1 = jnp.minimum(b[5] + dk * b[7] + jnp.maximum(b[7], 0.0), f[3]) + eps
+    nu, nv = s.n[s.U], s.n[s.V]
+    fl = lambda x, m: jnp.clip(jnp.floor(x), -1, m).astype(jnp.int32)
+    u0, u1 = jnp.maximum(fl(u0, nu), 0), jnp.minimum(fl(u1, nu), nu - 1)
+    v0, v1 = jnp.maximum(fl(v0, nv), 0), jnp.minimum(fl(v1, nv), nv - 1)
+    return u0, u1, v0, v1
+
+
+class _State(NamedTuple):
+    j: jax.Array        # cursor slice (mirrored index)
+    g: jax.Array        # cursor segment within the slice
+    r: jax.Array        # cursor reference offset within the segment
+    mail: jax.Array     # (M,) mailbox of triangle ids
+    best: Hits
+    done: jax.Array     # () bool
+    stats: jax.Array    # (len(STAT_NAMES),) int32 (shape (0,) when stats are off)
+
+
+def _packet_finished(s: _Setup, best: Hits, j, any_hit):
+    """Packet done: cursor past the last slice, or every live ray hit before slice ``j``."""
+    t_enter = s.tin + ((j.astype(jnp.float32) - CELL_EPS) - s.kin) * s.inv_dk
+    ray_done = (best.t < jnp.inf) if any_hit else (best.t <= t_enter)
+    return (j > s.j_last) | jnp.all(ray_done | ~s.live)
+
+
+def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
+    S, W, C, T, M = cfg.lookahead, cfg.window, cfg.fetch, cfg.test, cfg.mailbox_size
+    contig = s.U == 0           # cells along U are adjacent in memory: one run per row
+    nK = s.n[s.K]
+
+    # -- the window: segments of slices j .. j+S-1 ------------------------------------------
+    js = st.j + jnp.arange(S, dtype=jnp.int32)
+    u0, u1, v0, v1 = _slice_boxes(s, js)
+    nu = jnp.maximum(u1 - u0 + 1, 0)
+    nv = jnp.maximum(v1 - v0 + 1, 0)
+    nseg = jnp.where((js <= s.j_last) & (nu > 0) & (nv > 0), jnp.where(contig, nv, nu * nv), 0)
+    avail = nseg - jnp.where(jnp.arange(S) == 0, st.g, 0)
+    cum = jnp.cumsum(avail)
+    w = jnp.arange(W + 1, dtype=jnp.int32)
+    sw = jnp.sum(cum[None, :] <= w[:, None], axis=1)              # slice of window pos w
+    in_win = sw < S
+    swc = jnp.minimum(sw, S - 1)
+    gw = w - (cum[swc] - avail[swc]) + jnp.where(sw == 0, st.g, 0)
+    gw = jnp.where(in_win, gw, 0)
+    # segment -> first/last cell
+    nu_w = nu[swc]
+    useg = jnp.where(contig, u0[swc], u0[swc] + gw % jnp.maximum(nu_w, 1))
+    vseg = jnp.where(contig, v0[swc] + gw, v0[swc] + gw // jnp.maximum(nu_w, 1))
+    kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
+    first = kreal * s.stride[s.K] + useg * s.stride[s.U] + vseg * s.stride[s.V]
+    ncell_w = jnp.where(contig, nu_w, 1)
+    last = first + jnp.where(contig, nu_w - 1, 0)
+    seg_ok = in_win[:W]
+    rs = jnp.where(seg_ok, grid.cell_start[jnp.where(in_win, first, 0)[:W]], 0)
+    re = jnp.where(seg_ok, grid.cell_start[jnp.where(in_win, last + 1, 0)[:W]], 0)
+    rs = rs + jnp.where(jnp.arange(W) == 0, st.r, 0)
+    seg_len = jnp.maximum(re - rs, 0)
+    pinc = jnp.cumsum(seg_len)
+    pexc = pinc - seg_len
+    total = pinc[-1]
+
+    # -- fetch C references --------------------------------------------------------------
+    c = jnp.arange(C, dtype=jnp.int32)
+    wc = jnp.minimum(jnp.sum(pinc[None, :] <= c[:, None], axis=1), W - 1)
+    fetched = c < total
+    ref = jnp.where(fetched, rs[wc] + c - pexc[wc], 0)
+    tri = jnp.where(fetched, grid.tri_ids[ref], 0)
+
+    # -- frustum culling (Dmitriev et al. 2004): reject triangles wholly outside one plane --
+    cand = fetched
+    culled = jnp.zeros((C,), bool)
+    if cfg.cull:
+        gt = (grid.tris[tri] - grid.lo) * grid.inv_cell         # (C, 3, 3) grid coords
+        kv = jnp.where(s.sgn > 0, gt[..., s.K], nK - gt[..., s.K])
+        uv, vv = gt[..., s.U], gt[..., s.V]
+        dk = kv - s.j_first.astype(jnp.float32)
+        b, f, e = s.box, s.foot, CELL_EPS
+        t_far = jnp.minimum(st.best.t, s.tout) if not cfg.any_hit else s.tout
+        k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
+        k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
+        outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
+                   vv < b[4] + dk * b[6] - e, vv > b[5] + dk * b[7] + e,
+                   uv < f[0] - e, uv > f[1] + e, vv < f[2] - e, vv > f[3] + e,
+                   kv < k_near - e, kv > k_far + e]
+        culled = fetched & jnp.any(jnp.stack([jnp.all(x, axis=-1) for x in outside]), axis=0)
+        cand = cand & ~culled
+
+    # -- mailboxing (Kirk & Arvo 1991): skip triangles this packet already tested ----------
+    mailboxed = jnp.zeros((C,), bool)
+    h = tri & (M - 1)
+    if cfg.mailbox:
+        seen = st.mail[h] == tri
+        # duplicates inside one fetch: the first occurrence of a hash slot owns it
+        owner = jnp.full((M,), C, jnp.int32).at[jnp.where(cand & ~seen, h, M)].min(
+            c, mode="drop")
+        ow = owner[h]
+        dup = (ow != c) & (ow < C) & (tri[jnp.minimum(ow, C - 1)] == tri)
+        mailboxed = cand & (seen | dup)
+        cand = cand & ~mailboxed
+
+    # -- consume a prefix of the fetch whose candidates fit the test buffer ----------------
+    ccum = jnp.cumsum(cand.astype(jnp.int32))
+    cut = jnp.minimum(jnp.sum(ccum <= T), total)
+    used = c < cut
+    take = cand & used
+    pos = jnp.where(take, ccum - 1, T)
+    buf = jnp.full((T,), -1, jnp.int32).at[pos].set(tri, mode="drop")
+    mail = st.mail
+    if cfg.mailbox:
+        mail = mail.at[jnp.where(take, h, M)].set(tri, mode="drop")
+
+    # -- packet-wide ray/triangle test -----------------------------------------------------
+    bvalid = buf >= 0
+    bid = jnp.maximum(buf, 0)
+    best = st.best
+    t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best.t)
+    sh1 = type(s.sh)(*(m[:, None] for m in s.sh))
+    t, u, v = intersect_triangles(s.o[:, None], sh1, s.tmin[:, None], t_hi[:, None],
+                                  grid.tris[bid][None])
+    t = jnp.where(bvalid[None, :] & s.live[:, None], t, jnp.inf)
+    jmin = jnp.argmin(t, axis=1)
+    tb = jnp.take_along_axis(t, jmin[:, None], axis=1)[:, 0]
+    pb = bid[jmin]
+    # ties: lower triangle id wins, whatever order the references arrived in
+    better = (tb < best.t) | ((tb == best.t) & (tb < jnp.inf) & (pb < best.prim))
+    pick = lambda a: jnp.take_along_axis(a, jmin[:, None], axis=1)[:, 0]
+    best = Hits(t=jnp.where(better, tb, best.t), prim=jnp.where(better, pb, best.prim),
+                u=jnp.where(better, pick(u), best.u), v=jnp.where(better, pick(v), best.v))
+
+    # -- advance the cursor past the consumed references -----------------------------------
+    wstar = jnp.sum(pinc <= cut)                                  # first unfinished segment
+    wsel = jnp.minimum(wstar, W)
+    off = cut - jnp.where(wstar < W, pexc[jnp.minimum(wstar, W - 1)], pinc[-1])
+    r_new = jnp.where(wstar == 0, st.r, 0) + off
+    r_new = jnp.where(wstar < W, r_new, 0)
+    j_new = jnp.where(in_win[wsel], st.j + sw[wsel], st.j + S)
+    g_new = jnp.where(in_win[wsel], gw[wsel], 0)
+    done = _packet_finished(s, best, j_new, cfg.any_hit)
+
+    stats = st.stats
+    if cfg.stats:
+        i32 = lambda x: jnp.sum(x).astype(jnp.int32)
+        ntest = i32(take)
+        stats = stats + jnp.stack([
+            jnp.int32(1), j_new - st.j, i32(jnp.where(jnp.arange(W) < wstar, ncell_w[:W], 0)),
+            cut, i32(culled & used), i32(mailboxed & used), ntest,
+            ntest * i32(s.live), jnp.int32(0)])
+    return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
+
+
+def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
+    s, fallback = _setup(grid, o, d, tmin, tmax, active)
+    R = o.shape[0]
+    nstat = len(STAT_NAMES) if cfg.stats else 0
+    best = empty_hits((R,))
+    st = _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
+                mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
+                done=_packet_finished(s, best, s.j_first, cfg.any_hit),
+                stats=jnp.zeros((nstat,), jnp.int32))
+    st = lax.while_loop(lambda st: ~st.done, lambda st: _step(grid, cfg, s, st), st)
+    return st.best, fallback, st.stats
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig()):
+    """CGT over ``origins/directions (N, 3)`` taken as consecutive packets of ``P*P`` rays.
+
+    Returns ``(Hits, stats)``; ``stats`` is ``(num_packets, len(STAT_NAMES)) int32`` when
+    ``cfg.stats`` (the fallback count is per packet), else ``None``.
+    """
+    R = cfg.packet_size ** 2
+    n = origins.shape[0]
+    per = R * cfg.batch
+    nb = max(1, -(-n // per))
+    npad = nb * per
+    pad = lambda a, v: jnp.concatenate([a, jnp.full((npad - n,) + a.shape[1:], v, a.dtype)])
+    active = jnp.arange(npad) < n
+    args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 0.0), pad(tmax, 0.0), active)
+    args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
+    packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
+    best, fallback, stats = lax.map(lambda a: packet(*a), args)
+    best = jax.tree.map(lambda a: a.reshape(-1), best)
+    fallback = fallback.reshape(-1)
+
+    # rays the frustum cannot carry: compact them and trace them with the DDA, chunk by chunk
+    o_all, d_all, t0_all, t1_all = (a.reshape((npad,) + a.shape[3:]) for a in args[:4])
+    nfb = jnp.sum(fallback)
+    B = cfg.dda_batch
+    idx = jnp.nonzero(fallback, size=-(-npad // B) * B, fill_value=0)[0]
+
+    def chunk_body(carry):
+        k, best = carry
+        sel = lax.dynamic_slice(idx, (k * B,), (B,))
+        ok = (k * B + jnp.arange(B)) < nfb
+        h, _ = trace_dda(grid, o_all[sel], d_all[sel], t0_all[sel],
+                         jnp.where(ok, t1_all[sel], -1.0), any_hit=cfg.any_hit, batch=B)
+        tgt = jnp.where(ok, sel, npad)
+        best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
+        return k + 1, best
+
+    _, best = lax.while_loop(lambda c: c[0] * B < nfb, chunk_body, (jnp.int32(0), best))
+    best = jax.tree.map(lambda a: a[:n], best)
+    if not cfg.stats:
+        return best, None
+    stats = stats.reshape(nb * cfg.batch, -1)
+    fb = jnp.sum(fallback.reshape(nb * cfg.batch, R), axis=1).astype(jnp.int32)
+    stats = stats.at[:, -1].set(fb)
+    npk = -(-n // R)
+    return best, stats[:npk]

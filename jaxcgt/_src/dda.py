@@ -1,0 +1,99 @@
+"""Single-ray 3D-DDA grid traversal (Amanatides & Woo 1987): the paper's baseline.
+
+One `lax.while_loop` iteration visits ``chunk`` references of the current cell; the loop is
+vmapped over a batch of rays. A ray stops once its closest hit lies before the exit of the
+current cell, so a triangle hit beyond the cell (found because the triangle also overlaps
+this cell) can never end the ray early.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .hits import Hits, closer, empty_hits
+from .triangle import intersect_triangles, ray_shear
+
+__all__ = ["trace_dda", "clip_to_grid"]
+
+
+def clip_to_grid(og, dg, tmin, tmax, res):
+    """Slab test of grid-space rays against the box ``[0, res]``; returns ``tin, tout, alive``."""
+    nz = dg != 0
+    inv = jnp.where(nz, 1.0 / jnp.where(nz, dg, 1.0), 0.0)
+    t0 = jnp.where(nz, (0.0 - og) * inv, -jnp.inf)
+    t1 = jnp.where(nz, (res - og) * inv, jnp.inf)
+    inside = jnp.where(nz, True, (og >= 0) & (og <= res))
+    tin = jnp.maximum(tmin, jnp.max(jnp.minimum(t0, t1), axis=-1))
+    tout = jnp.minimum(tmax, jnp.min(jnp.maximum(t0, t1), axis=-1))
+    alive = jnp.all(inside, axis=-1) & (tin <= tout)
+    return tin, tout, alive
+
+
+def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
+    n = jnp.asarray(grid.resolution, jnp.int32)
+    res = n.astype(jnp.float32)
+    nx, ny = grid.resolution[0], grid.resolution[1]
+    og = (o - grid.lo) * grid.inv_cell
+    dg = d * grid.inv_cell
+    tin, tout, alive = clip_to_grid(og, dg, tmin, tmax, res)
+    nzd = dg != 0
+    inv = jnp.where(nzd, 1.0 / jnp.where(nzd, dg, 1.0), 0.0)
+    p = og + jnp.where(jnp.isfinite(tin), tin, 0.0) * dg
+    cell = jnp.clip(jnp.floor(p), 0, n - 1).astype(jnp.int32)
+    step = jnp.where(dg > 0, 1, jnp.where(dg < 0, -1, 0)).astype(jnp.int32)
+    tnext = jnp.where(nzd, (cell + (dg > 0) - og) * inv, jnp.inf)
+    tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
+    sh = ray_shear(d)
+    lane = jnp.arange(chunk, dtype=jnp.int32)
+
+    def cond(s):
+        return ~s[4]
+
+    def body(s):
+        cell, tnext, cursor, best, done, iters = s
+        c = cell[0] + nx * (cell[1] + ny * cell[2])
+        start, end = grid.cell_start[c], grid.cell_start[c + 1]
+        idx = start + cursor + lane
+        m = idx < end
+        ids = jnp.where(m, grid.tri_ids[jnp.where(m, idx, 0)], 0)
+        t_hi = tmax if any_hit else jnp.minimum(tmax, best.t)
+        t, u, v = intersect_triangles(o, sh, tmin, t_hi, grid.tris[ids])
+        t = jnp.where(m, t, jnp.inf)
+        best = closer(best, t, ids, u, v)
+        cell_done = start + cursor + chunk >= end
+        texit = jnp.min(tnext)
+        finished = cell_done & ((best.t <= texit) | (texit >= tout))
+        if any_hit:
+            finished = finished | (best.t < jnp.inf)
+        axis = jnp.argmin(tnext)
+        onehot = jnp.arange(3) == axis
+        ncell = cell + jnp.where(onehot, step, 0)
+        ntnext = tnext + jnp.where(onehot, tdelta, 0.0)
+        out = jnp.any((ncell < 0) | (ncell >= n))
+        advance = cell_done & ~finished
+        done = finished | (cell_done & out)
+        cell = jnp.where(advance, ncell, cell)
+        tnext = jnp.where(advance, ntnext, tnext)
+        cursor = jnp.where(cell_done, 0, cursor + chunk)
+        return cell, tnext, cursor, best, done, iters + 1
+
+    init = (cell, tnext, jnp.int32(0), empty_hits(()), ~alive, jnp.int32(0))
+    _, _, _, best, _, iters = lax.while_loop(cond, body, init)
+    return best, iters
+
+
+@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))
+def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
+    """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``."""
+    n = origins.shape[0]
+    nb = -(-n // batch) * batch
+    pad = lambda a, v: jnp.concatenate(
+        [a, jnp.full((nb - n,) + a.shape[1:], v, a.dtype)]).reshape((-1, batch) + a.shape[1:])
+    args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 1.0), pad(tmax, 0.0))
+    fn = jax.vmap(lambda o, d, t0, t1: _dda_ray(grid, o, d, t0, t1, any_hit, chunk))
+    hits, iters = lax.map(lambda a: fn(*a), args)
+    return jax.tree.map(lambda a: a.reshape(-1)[:n], (hits, iters))

@@ -1,0 +1,250 @@
+"""Uniform grid, rebuilt from scratch every frame (Wald et al. 2006, Sec. 3).
+
+Each triangle is referenced by every cell its (slightly padded) bounding box overlaps; the
+references are stored as CSR cell lists: the triangles of cell ``c`` are
+``tri_ids[cell_start[c]:cell_start[c + 1]]``, cells numbered ``x + nx * (y + ny * z)``.
+
+Static: the resolution ``(nx, ny, nz)`` and the reference capacity (a power of two, the
+length of ``tri_ids``). Per frame: bounds and everything else. So frames of an animation
+reuse one compiled build as long as the references fit the capacity; when they do not, the
+host-level `build_grid` grows the bucket and rebuilds, it never drops a triangle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .mesh import Mesh, triangle_valid, validate_mesh_arrays
+from .numerics import next_pow2
+
+__all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references"]
+
+#: padding of triangle boxes and traversal boxes, in cells: keeps every conservative test
+#: conservative under float32 rounding
+CELL_EPS = 1e-3
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
+                                "tris", "tri_valid"],
+                   meta_fields=["resolution"])
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """A uniform grid over a triangle soup.
+
+    Attributes:
+      lo, hi: ``(3,)`` world-space bounds; inv_cell: ``(3,)`` cells per world unit.
+      cell_start: ``(ncells + 1,) int32`` CSR offsets; tri_ids: ``(capacity,) int32``.
+      num_refs: ``() int32`` references the build needed (``> capacity`` means overflow).
+      tris: ``(F, 3, 3)`` triangle vertices; tri_valid: ``(F,) bool`` (False: degenerate).
+      resolution: static ``(nx, ny, nz)``.
+    """
+
+    lo: jax.Array
+    hi: jax.Array
+    inv_cell: jax.Array
+    cell_start: jax.Array
+    tri_ids: jax.Array
+    num_refs: jax.Array
+    tris: jax.Array
+    tri_valid: jax.Array
+    resolution: tuple
+
+    @property
+    def capacity(self) -> int:
+        return int(self.tri_ids.shape[0])
+
+    @property
+    def num_cells(self) -> int:
+        return int(np.prod(self.resolution))
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.tris.shape[0])
+
+    @property
+    def overflowed(self):
+        """True when the build needed more references than its capacity (never silently
+        used: `jaxcgt.intersect` raises on such a grid)."""
+        return self.num_refs > self.capacity
+
+
+def grid_resolution(lo, hi, num_triangles: int, density: float = 4.0,
+                    max_axis: int = 512, max_cells: int = 1 << 24) -> tuple:
+    """Standard heuristic ``n_axis = extent_axis * cbrt(density * N / volume)``.
+
+    Flat or degenerate bounds are clamped (an axis of zero extent gets one cell), and the
+    total number of cells is capped at ``max_cells``.
+    """
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    ext = np.maximum(hi - lo, 0.0)
+    m = float(ext.max())
+    if not np.isfinite(m) or m <= 0:
+        return (1, 1, 1)
+    ext = np.maximum(ext, 1e-3 * m)
+    scale = (density * max(num_triangles, 1) / float(np.prod(ext))) ** (1.0 / 3.0)
+    n = np.clip(np.round(ext * scale), 1, max_axis).astype(np.int64)
+    while int(np.prod(n)) > max_cells:
+        n = np.maximum(1, np.floor(n * 0.9)).astype(np.int64)
+    return tuple(int(a) for a in n)
+
+
+def _bounds(tris, valid):
+    """Padded world bounds of the valid triangles (all triangles when none is valid)."""
+    any_valid = jnp.any(valid)
+    use = jnp.where(any_valid, valid, True)[:, None, None]
+    lo = jnp.min(jnp.where(use, tris, jnp.inf), axis=(0, 1))
+    hi = jnp.max(jnp.where(use, tris, -jnp.inf), axis=(0, 1))
+    ext = hi - lo
+    mag = jnp.maximum(jnp.max(jnp.abs(lo)), jnp.max(jnp.abs(hi)))
+    m = jnp.maximum(jnp.max(ext), jnp.maximum(1e-6 * mag, 1e-20))
+    ext = jnp.maximum(ext, 1e-3 * m)
+    center = 0.5 * (lo + hi)
+    half = 0.5 * ext * (1.0 + 1e-3) + 1e-6 * mag
+    return center - half, center + half
+
+
+def _cell_ranges(tris, valid, lo, inv_cell, res):
+    """Inclusive integer cell boxes ``(F, 3)`` of each triangle and its reference count."""
+    n = jnp.asarray(res, jnp.int32)
+    g = (tris - lo) * inv_cell                                   # grid coordinates
+    cmin = jnp.floor(jnp.min(g, axis=1) - CELL_EPS)
+    cmax = jnp.floor(jnp.max(g, axis=1) + CELL_EPS)
+    cmin = jnp.clip(cmin, 0, n - 1).astype(jnp.int32)
+    cmax = jnp.clip(cmax, 0, n - 1).astype(jnp.int32)
+    ext = cmax - cmin + 1
+    count = jnp.where(valid, ext[:, 0] * ext[:, 1] * ext[:, 2], 0)
+    return cmin, ext, count
+
+
+@functools.partial(jax.jit, static_argnames=("resolution",))
+def count_references(tris, resolution):
+    """Number of references a build at ``resolution`` needs (no capacity involved)."""
+    valid = triangle_valid(tris)
+    lo, hi = _bounds(tris, valid)
+    inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
+    _, _, count = _cell_ranges(tris, valid, lo, inv, resolution)
+    return jnp.sum(count)
+
+
+def _plane_overlaps(g_tri, cell_xyz):
+    """Conservative triangle-plane vs unit cell box test (one SAT axis), grid coordinates."""
+    e1 = g_tri[:, 1] - g_tri[:, 0]
+    e2 = g_tri[:, 2] - g_tri[:, 0]
+    nrm = jnp.cross(e1, e2)
+    center = cell_xyz.astype(jnp.float32) + 0.5
+    dist = jnp.sum(nrm * (center - g_tri[:, 0]), axis=-1)
+    radius = (0.5 + CELL_EPS) * jnp.sum(jnp.abs(nrm), axis=-1)
+    return jnp.abs(dist) <= radius * (1 + 1e-5) + 1e-6 * jnp.max(jnp.abs(nrm), axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("resolution", "capacity", "tighten"))
+def build_grid_static(tris, resolution, capacity, tighten=False) -> Grid:
+    """Jitted build from ``tris (F, 3, 3)`` with static resolution and capacity.
+
+    Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
+    rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
+    """
+    tris = jnp.asarray(tris, jnp.float32)
+    nx, ny, nz = resolution
+    ncells = nx * ny * nz
+    num_tris = tris.shape[0]
+    valid = triangle_valid(tris)
+    lo, hi = _bounds(tris, valid)
+    inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
+    cmin, ext, count = _cell_ranges(tris, valid, lo, inv, resolution)
+
+    # prefix sum of counts: reference slots [excl[i], excl[i] + count[i]) belong to tri i
+    incl = jnp.cumsum(count)
+    excl = incl - count
+    total = incl[-1]
+    slot = jnp.arange(capacity, dtype=jnp.int32)
+    start_at = jnp.where(count > 0, excl, capacity)
+    marker = jnp.zeros((capacity,), jnp.int32).at[start_at].max(
+        jnp.arange(num_tris, dtype=jnp.int32), mode="drop")
+    tri = lax.cummax(marker)                                     # owner triangle of slot
+    local = slot - excl[tri]
+    ex, ey = ext[tri, 0], ext[tri, 1]
+    ix = local % ex
+    iy = (local // ex) % ey
+    iz = local // (ex * ey)
+    cxyz = cmin[tri] + jnp.stack([ix, iy, iz], axis=-1)
+    cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
+    keep = slot < total
+    if tighten:
+        g_tri = (tris[tri] - lo) * inv
+        keep = keep & _plane_overlaps(g_tri, cxyz)
+    cell = jnp.where(keep, cell, ncells)                          # sentinel sorts last
+
+    # sort by cell id; a triangle appears at most once per cell, so (cell, tri) is unique
+    # and, packed into one int32, carries its own payload (a one-operand sort is ~7x faster
+    # on XLA:CPU than a keyed two-operand sort)
+    tri_bits = max(1, int(num_tris - 1).bit_length())
+    if int(ncells).bit_length() + tri_bits <= 31:
+        key = lax.sort((cell << tri_bits) | tri)
+        cell_sorted = key >> tri_bits
+        tri_sorted = key & ((1 << tri_bits) - 1)
+    else:
+        cell_sorted, tri_sorted = lax.sort((cell, tri), num_keys=2)
+    counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
+    cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
+    tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
+    return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start.astype(jnp.int32),
+                tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=tris,
+                tri_valid=valid, resolution=tuple(int(r) for r in resolution))
+
+
+def build_grid(vertices, faces=None, *, resolution=None, density: float = 4.0,
+               capacity: int | None = None, tighten: bool = False) -> Grid:
+    """Build a `Grid` over a mesh; grows the reference bucket instead of dropping triangles.
+
+    Args:
+      vertices: ``(V, 3)`` float positions, or a `Mesh` (then ``faces`` is omitted).
+      faces: ``(F, 3)`` int vertex indices.
+      resolution: ``(nx, ny, nz)``; by default `grid_resolution` with ``density`` (the
+        heuristic's lambda, cells per triangle). Pass it (and ``capacity``) to keep one
+        compiled build across animation frames.
+      capacity: reference bucket; rounded up to a power of two; grown when exceeded.
+      tighten: also drop references whose cell the triangle's plane misses.
+    """
+    if isinstance(vertices, Mesh):
+        if faces is not None:
+            raise ValueError("pass either a Mesh or (vertices, faces), not both")
+        vertices, faces = vertices.vertices, vertices.faces
+    if faces is None:
+        raise ValueError("faces is required when vertices is an array")
+    traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
+    if not traced:
+        validate_mesh_arrays(vertices, faces)
+    tris = jnp.asarray(vertices, jnp.float32)[jnp.asarray(faces, jnp.int32)]
+    if resolution is None:
+        if traced:
+            raise ValueError("resolution must be given when building inside jit")
+        t = np.asarray(tris)
+        valid = np.asarray(triangle_valid(tris))
+        pts = t[valid] if valid.any() else t
+        resolution = grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)),
+                                     int(valid.sum()), density)
+    resolution = tuple(int(r) for r in resolution)
+    if len(resolution) != 3 or min(resolution) < 1:
+        raise ValueError(f"resolution must be three positive ints, got {resolution}")
+    if capacity is None:
+        if traced:
+            raise ValueError("capacity must be given when building inside jit")
+        capacity = int(count_references(tris, resolution))
+    capacity = next_pow2(max(int(capacity), 1024))
+    grid = build_grid_static(tris, resolution, capacity, tighten)
+    if traced:
+        return grid
+    needed = int(grid.num_refs)
+    if needed > capacity:                                  # grow the bucket, rebuild
+        grid = build_grid_static(tris, resolution, next_pow2(needed), tighten)
+    return grid

@@ -1,0 +1,112 @@
+"""Triangle meshes: static topology (faces) kept apart from per-frame vertex positions.
+
+A `Mesh` is a pytree whose leaves are ``vertices (V, 3) float32`` and ``faces (F, 3) int32``.
+Validation happens at construction on concrete arrays (never inside jit), so bad input fails
+with a `ValueError` that names the problem instead of producing a wrong picture.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Mesh", "load_mesh", "validate_mesh_arrays", "triangle_valid"]
+
+
+def validate_mesh_arrays(vertices, faces) -> None:
+    """Raise ValueError when (vertices, faces) cannot describe a triangle mesh."""
+    if isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer):
+        return  # inside a trace: checked when the caller built the mesh
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[-1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[-1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
+    if not np.issubdtype(v.dtype, np.floating):
+        raise ValueError(f"vertices must be floating point, got dtype {v.dtype}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
+    if v.shape[0] == 0 or f.shape[0] == 0:
+        raise ValueError(f"empty mesh: {v.shape[0]} vertices, {f.shape[0]} faces")
+    if not np.all(np.isfinite(v)):
+        bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
+        raise ValueError(f"vertices contain NaN or inf ({bad} vertices)")
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise ValueError(
+            f"face indices out of range [0, {v.shape[0]}): min {f.min()}, max {f.max()}")
+
+
+def triangle_valid(tris):
+    """``(F,) bool``: True for triangles with non-zero area.
+
+    A triangle whose squared cross product is tiny relative to its squared edge lengths is
+    numerically degenerate (collinear or repeated vertices): it is kept in the mesh but never
+    referenced by the grid and never hit.
+    """
+    e1 = tris[..., 1, :] - tris[..., 0, :]
+    e2 = tris[..., 2, :] - tris[..., 0, :]
+    n = jnp.cross(e1, e2)
+    n2 = jnp.sum(n * n, axis=-1)
+    scale = jnp.sum(e1 * e1, axis=-1) * jnp.sum(e2 * e2, axis=-1)
+    return n2 > 1e-12 * scale
+
+
+def _is_concrete(x) -> bool:
+    if isinstance(x, jax.core.Tracer):
+        return False
+    return isinstance(x, (np.ndarray, jax.Array, list, tuple))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Mesh:
+    """A triangle mesh. ``vertices (V, 3) float32`` per frame, ``faces (F, 3) int32`` static."""
+
+    vertices: jax.Array
+    faces: jax.Array
+
+    def __post_init__(self):
+        v, f = self.vertices, self.faces
+        if not (_is_concrete(v) and _is_concrete(f)):
+            return  # unflattened inside a transformation: leaves are tracers or placeholders
+        validate_mesh_arrays(v, f)
+        object.__setattr__(self, "vertices", jnp.asarray(v, jnp.float32))
+        object.__setattr__(self, "faces", jnp.asarray(f, jnp.int32))
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def triangles(self):
+        """``(F, 3, 3)`` vertex positions per triangle."""
+        return self.vertices[self.faces]
+
+    def with_vertices(self, vertices) -> "Mesh":
+        """Same topology, new positions (an animation frame)."""
+        return Mesh(vertices=vertices, faces=self.faces)
+
+
+def load_mesh(path: str | os.PathLike) -> Mesh:
+    """Load OBJ/PLY/STL/GLB (optionally ``.gz``) with trimesh; scenes are flattened, quads
+    triangulated. Returns a validated `Mesh`."""
+    import trimesh
+
+    path = os.fspath(path)
+    if path.endswith(".gz"):
+        ftype = os.path.splitext(path[:-3])[1].lstrip(".")
+        with gzip.open(path, "rb") as fh:
+            tm = trimesh.load(fh, file_type=ftype, force="mesh", process=False)
+    else:
+        tm = trimesh.load(path, force="mesh", process=False)
+    if not isinstance(tm, trimesh.Trimesh):
+        raise ValueError(f"{path}: no triangle geometry found")
+    v = np.asarray(tm.vertices, np.float32)
+    f = np.asarray(tm.faces, np.int32)
+    return Mesh(vertices=v, faces=f)

@@ -1,0 +1,27 @@
+"""Safe arithmetic shared by every stage, so no stage invents its own epsilon."""
+
+import jax.numpy as jnp
+
+EPS = 1e-12
+
+
+def safe_div(a, b, eps=EPS):
+    """``a / b`` with ``b`` pushed away from zero (sign kept); finite gradients."""
+    b_safe = jnp.where(jnp.abs(b) < eps, jnp.where(b < 0, -eps, eps), b)
+    return a / b_safe
+
+
+def safe_norm(x, axis=-1, keepdims=False, eps=EPS):
+    """Euclidean norm whose gradient is finite at zero."""
+    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    return jnp.sqrt(jnp.maximum(sq, eps * eps))
+
+
+def safe_normalize(x, axis=-1, eps=EPS):
+    """``x / |x|``; the zero vector maps to zero with a finite gradient."""
+    return x / safe_norm(x, axis=axis, keepdims=True, eps=eps)
+
+
+def next_pow2(n: int) -> int:
+    n = max(int(n), 1)
+    return 1 << (n - 1).bit_length()

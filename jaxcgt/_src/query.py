@@ -1,0 +1,120 @@
+"""The query API: `intersect` (closest hit) and `occluded` (any hit) over a `Grid`.
+
+Validation happens here, at the boundary and on concrete arrays only; the traversals below
+are pure jitted functions. Under an outer `jax.jit` the checks that need values are skipped
+(shapes are still checked) and a grid overflow cannot raise: build with `build_grid` outside
+jit, or check ``grid.overflowed`` yourself.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .brute import trace_brute
+from .cgt import STAT_NAMES, CGTConfig, trace_cgt
+from .dda import trace_dda
+from .grid import Grid
+from .hits import Hits
+
+__all__ = ["intersect", "occluded", "METHODS", "PACKET_SIZES"]
+
+METHODS = ("cgt", "dda", "brute")
+PACKET_SIZES = (4, 8, 16)
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
+    if not isinstance(grid, Grid):
+        raise TypeError(f"grid must be a jaxcgt.Grid (see build_grid), got {type(grid)}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if packet_size not in PACKET_SIZES:
+        raise ValueError(f"packet_size must be one of {PACKET_SIZES}, got {packet_size!r}")
+    o = jnp.asarray(origins)
+    d = jnp.asarray(directions)
+    for name, a in (("origins", o), ("directions", d)):
+        if a.ndim != 2 or a.shape[-1] != 3:
+            raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+        if not jnp.issubdtype(a.dtype, jnp.floating):
+            raise ValueError(f"{name} must be floating point, got dtype {a.dtype}")
+    if o.shape != d.shape:
+        raise ValueError(f"origins {o.shape} and directions {d.shape} differ in shape")
+    n = o.shape[0]
+    o = o.astype(jnp.float32)
+    d = d.astype(jnp.float32)
+    t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))
+    t1 = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), (n,))
+    if all(_concrete(x) for x in (o, d, t0, t1)):
+        on, dn, t0n, t1n = (np.asarray(x) for x in (o, d, t0, t1))
+        if not np.all(np.isfinite(on)):
+            raise ValueError("origins contain NaN or inf")
+        if not np.all(np.isfinite(dn)):
+            raise ValueError("directions contain NaN or inf")
+        if np.any(np.all(dn == 0, axis=1)):
+            raise ValueError(f"directions contain {int(np.sum(np.all(dn == 0, axis=1)))} "
+                             "zero-length vectors")
+        if np.any(np.isnan(t0n)) or np.any(np.isnan(t1n)):
+            raise ValueError("tmin/tmax contain NaN")
+        if np.any(t0n > t1n):
+            raise ValueError(f"tmin > tmax for {int(np.sum(t0n > t1n))} rays")
+    if _concrete(grid.num_refs) and bool(grid.overflowed):
+        raise ValueError(f"grid overflowed its reference capacity ({int(grid.num_refs)} > "
+                         f"{grid.capacity}); rebuild it with jaxcgt.build_grid")
+    return o, d, t0, t1
+
+
+def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull):
+    if method == "brute":
+        return trace_brute(grid.tris, grid.tri_valid, o, d, t0, t1, any_hit=any_hit), None
+    if method == "dda":
+        hits, iters = trace_dda(grid, o, d, t0, t1, any_hit=any_hit)
+        return hits, ({"iterations": iters} if stats else None)
+    cfg = CGTConfig(packet_size=packet_size, any_hit=any_hit, stats=stats, mailbox=mailbox,
+                    cull=cull)
+    hits, st = trace_cgt(grid, o, d, t0, t1, cfg)
+    if stats:
+        st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
+    return hits, st
+
+
+def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
+              tmax=float("inf"), packet_size: int = 8, stats: bool = False,
+              mailbox: bool = True, cull: bool = True):
+    """Closest hits of rays against the grid's triangles.
+
+    Args:
+      grid: from `jaxcgt.build_grid`.
+      origins, directions: ``(N, 3)`` float rays (directions need not be unit length; ``t``
+        is in units of the given direction).
+      method: ``"cgt"`` (coherent grid traversal, packets of ``packet_size**2`` consecutive
+        rays), ``"dda"`` (single-ray 3D-DDA) or ``"brute"`` (every ray vs every triangle).
+      tmin, tmax: scalars or ``(N,)``: only hits with ``tmin <= t <= tmax`` count.
+      packet_size: 4, 8 or 16 (CGT only).
+      stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
+        DDA: loop iterations per ray).
+      mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits).
+    Returns:
+      `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)``;
+      ``(Hits, dict)`` when ``stats``.
+    """
+    o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
+    hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull)
+    return (hits, st) if stats else hits
+
+
+def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
+             tmax=float("inf"), packet_size: int = 8, mailbox: bool = True,
+             cull: bool = True):
+    """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
+
+    Same traversal as `intersect`, with any-hit termination (for shadow rays: origin on the
+    surface, direction ``light - origin``, ``tmax`` just below 1).
+    """
+    o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
+    hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull)
+    return hits.prim >= 0
