@@ -27,10 +27,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .dda import clip_to_grid, trace_dda
+from .dda import clip_to_grid, dda_tp
 from .grid import CELL_EPS
-from .hits import Hits, empty_hits
-from .triangle import intersect_triangles, ray_shear
+from .hits import closest, merge
+from .record import finish_hits
+from .triangle import intersect_canonical, ray_frame, split_tris, split_xyz
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
 
@@ -60,8 +61,9 @@ class CGTConfig:
 
 
 class _Setup(NamedTuple):
-    o: jax.Array        # (R, 3) world origins
-    sh: tuple           # ray shear rows
+    o_p: tuple          # 3 x (R, 1) origins in the packet's shear frame (kz = K)
+    sh: tuple           # 3 x (R, 1) shear constants
+    perm: jax.Array     # (3,) the packet's shear permutation
     tmin: jax.Array     # (R,)
     tmax: jax.Array
     live: jax.Array     # (R,) bool: traced by this packet
@@ -123,7 +125,10 @@ def _setup(grid, o, d, tmin, tmax, active):
                       lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
                       lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
                       lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
-    setup = _Setup(o=o, sh=ray_shear(d), tmin=tmin, tmax=tmax, live=live, tin=tin_s,
+    fr = ray_frame(d, kz=K)
+    o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
+    setup = _Setup(o_p=split_xyz(o_p[:, None, :]), sh=split_xyz(fr.s[:, None, :]),
+                   perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
                    tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride)
@@ -151,15 +156,15 @@ class _State(NamedTuple):
     g: jax.Array        # cursor segment within the slice
     r: jax.Array        # cursor reference offset within the segment
     mail: jax.Array     # (M,) mailbox of triangle ids
-    best: Hits
+    best: tuple         # (t (R,), prim (R,))
     done: jax.Array     # () bool
     stats: jax.Array    # (len(STAT_NAMES),) int32 (shape (0,) when stats are off)
 
 
-def _packet_finished(s: _Setup, best: Hits, j, any_hit):
+def _packet_finished(s: _Setup, best, j, any_hit):
     """Packet done: cursor past the last slice, or every live ray hit before slice ``j``."""
     t_enter = s.tin + ((j.astype(jnp.float32) - CELL_EPS) - s.kin) * s.inv_dk
-    ray_done = (best.t < jnp.inf) if any_hit else (best.t <= t_enter)
+    ray_done = (best[0] < jnp.inf) if any_hit else (best[0] <= t_enter)
     return (j > s.j_last) | jnp.all(ray_done | ~s.live)
 
 
@@ -215,7 +220,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
         uv, vv = gt[..., s.U], gt[..., s.V]
         dk = kv - s.j_first.astype(jnp.float32)
         b, f, e = s.box, s.foot, CELL_EPS
-        t_far = jnp.minimum(st.best.t, s.tout) if not cfg.any_hit else s.tout
+        t_far = jnp.minimum(st.best[0], s.tout) if not cfg.any_hit else s.tout
         k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
         k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
         outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
@@ -253,19 +258,11 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     bvalid = buf >= 0
     bid = jnp.maximum(buf, 0)
     best = st.best
-    t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best.t)
-    sh1 = type(s.sh)(*(m[:, None] for m in s.sh))
-    t, u, v = intersect_triangles(s.o[:, None], sh1, s.tmin[:, None], t_hi[:, None],
-                                  grid.tris[bid][None])
+    t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
+    tri_p = split_tris(grid.tris[bid][..., s.perm][None])      # [vertex][coord] (1, T)
+    t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[:, None], t_hi[:, None], tri_p)
     t = jnp.where(bvalid[None, :] & s.live[:, None], t, jnp.inf)
-    jmin = jnp.argmin(t, axis=1)
-    tb = jnp.take_along_axis(t, jmin[:, None], axis=1)[:, 0]
-    pb = bid[jmin]
-    # ties: lower triangle id wins, whatever order the references arrived in
-    better = (tb < best.t) | ((tb == best.t) & (tb < jnp.inf) & (pb < best.prim))
-    pick = lambda a: jnp.take_along_axis(a, jmin[:, None], axis=1)[:, 0]
-    best = Hits(t=jnp.where(better, tb, best.t), prim=jnp.where(better, pb, best.prim),
-                u=jnp.where(better, pick(u), best.u), v=jnp.where(better, pick(v), best.v))
+    best = merge(*best, *closest(t, bid[None, :]))
 
     # -- advance the cursor past the consumed references -----------------------------------
     wstar = jnp.sum(pinc <= cut)                                  # first unfinished segment
@@ -292,7 +289,7 @@ def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     s, fallback = _setup(grid, o, d, tmin, tmax, active)
     R = o.shape[0]
     nstat = len(STAT_NAMES) if cfg.stats else 0
-    best = empty_hits((R,))
+    best = (jnp.full((R,), jnp.inf), jnp.full((R,), -1, jnp.int32))
     st = _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
                 mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
                 done=_packet_finished(s, best, s.j_first, cfg.any_hit),
@@ -332,14 +329,14 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
         k, best = carry
         sel = lax.dynamic_slice(idx, (k * B,), (B,))
         ok = (k * B + jnp.arange(B)) < nfb
-        h, _ = trace_dda(grid, o_all[sel], d_all[sel], t0_all[sel],
-                         jnp.where(ok, t1_all[sel], -1.0), any_hit=cfg.any_hit, batch=B)
+        h, _ = dda_tp(grid, o_all[sel], d_all[sel], t0_all[sel],
+                      jnp.where(ok, t1_all[sel], -1.0), any_hit=cfg.any_hit, batch=B)
         tgt = jnp.where(ok, sel, npad)
         best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
         return k + 1, best
 
     _, best = lax.while_loop(lambda c: c[0] * B < nfb, chunk_body, (jnp.int32(0), best))
-    best = jax.tree.map(lambda a: a[:n], best)
+    best = finish_hits(grid, origins, directions, best[0][:n], best[1][:n])
     if not cfg.stats:
         return best, None
     stats = stats.reshape(nb * cfg.batch, -1)

@@ -14,10 +14,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .hits import Hits, closer, empty_hits
-from .triangle import intersect_triangles, ray_shear
+from .hits import closest, merge
+from .record import finish_hits, frame_tris
+from .triangle import intersect_canonical, ray_frame, split_xyz
 
-__all__ = ["trace_dda", "clip_to_grid"]
+__all__ = ["trace_dda", "dda_tp", "clip_to_grid"]
 
 
 def clip_to_grid(og, dg, tmin, tmax, res):
@@ -47,7 +48,9 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     step = jnp.where(dg > 0, 1, jnp.where(dg < 0, -1, 0)).astype(jnp.int32)
     tnext = jnp.where(nzd, (cell + (dg > 0) - og) * inv, jnp.inf)
     tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
-    sh = ray_shear(d)
+    fr = ray_frame(d)
+    o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
+    sh = split_xyz(fr.s)
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
     def cond(s):
@@ -60,15 +63,15 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
         idx = start + cursor + lane
         m = idx < end
         ids = jnp.where(m, grid.tri_ids[jnp.where(m, idx, 0)], 0)
-        t_hi = tmax if any_hit else jnp.minimum(tmax, best.t)
-        t, u, v = intersect_triangles(o, sh, tmin, t_hi, grid.tris[ids])
+        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
+        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, frame_tris(grid.tris[ids], fr.perm))
         t = jnp.where(m, t, jnp.inf)
-        best = closer(best, t, ids, u, v)
+        best = merge(*best, *closest(t, ids))
         cell_done = start + cursor + chunk >= end
         texit = jnp.min(tnext)
-        finished = cell_done & ((best.t <= texit) | (texit >= tout))
+        finished = cell_done & ((best[0] <= texit) | (texit >= tout))
         if any_hit:
-            finished = finished | (best.t < jnp.inf)
+            finished = finished | (best[0] < jnp.inf)
         axis = jnp.argmin(tnext)
         onehot = jnp.arange(3) == axis
         ncell = cell + jnp.where(onehot, step, 0)
@@ -81,19 +84,26 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
         cursor = jnp.where(cell_done, 0, cursor + chunk)
         return cell, tnext, cursor, best, done, iters + 1
 
-    init = (cell, tnext, jnp.int32(0), empty_hits(()), ~alive, jnp.int32(0))
+    init = (cell, tnext, jnp.int32(0), (jnp.float32(jnp.inf), jnp.int32(-1)), ~alive,
+            jnp.int32(0))
     _, _, _, best, _, iters = lax.while_loop(cond, body, init)
     return best, iters
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))
-def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
-    """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``."""
+def dda_tp(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
+    """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray."""
     n = origins.shape[0]
     nb = -(-n // batch) * batch
     pad = lambda a, v: jnp.concatenate(
         [a, jnp.full((nb - n,) + a.shape[1:], v, a.dtype)]).reshape((-1, batch) + a.shape[1:])
     args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 1.0), pad(tmax, 0.0))
     fn = jax.vmap(lambda o, d, t0, t1: _dda_ray(grid, o, d, t0, t1, any_hit, chunk))
-    hits, iters = lax.map(lambda a: fn(*a), args)
-    return jax.tree.map(lambda a: a.reshape(-1)[:n], (hits, iters))
+    best, iters = lax.map(lambda a: fn(*a), args)
+    return jax.tree.map(lambda a: a.reshape(-1)[:n], (best, iters))
+
+
+@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))
+def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
+    """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``."""
+    (t, prim), iters = dda_tp(grid, origins, directions, tmin, tmax, any_hit, chunk, batch)
+    return finish_hits(grid, origins, directions, t, prim), iters

@@ -23,6 +23,7 @@ from jax import lax
 
 from .mesh import Mesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
+from .triangle import canonical_triangles
 
 __all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references"]
 
@@ -33,7 +34,7 @@ CELL_EPS = 1e-3
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
-                                "tris", "tri_valid"],
+                                "tris", "tri_order", "tri_valid"],
                    meta_fields=["resolution"])
 @dataclasses.dataclass(frozen=True)
 class Grid:
@@ -43,7 +44,9 @@ class Grid:
       lo, hi: ``(3,)`` world-space bounds; inv_cell: ``(3,)`` cells per world unit.
       cell_start: ``(ncells + 1,) int32`` CSR offsets; tri_ids: ``(capacity,) int32``.
       num_refs: ``() int32`` references the build needed (``> capacity`` means overflow).
-      tris: ``(F, 3, 3)`` triangle vertices; tri_valid: ``(F,) bool`` (False: degenerate).
+      tris: ``(F, 3, 3)`` triangle vertices in canonical (lexicographic) order, see
+        `triangle.canonical_triangles`; tri_order: ``(F, 3) int32`` original slot of each.
+      tri_valid: ``(F,) bool`` (False: degenerate, never referenced, never hit).
       resolution: static ``(nx, ny, nz)``.
     """
 
@@ -54,6 +57,7 @@ class Grid:
     tri_ids: jax.Array
     num_refs: jax.Array
     tris: jax.Array
+    tri_order: jax.Array
     tri_valid: jax.Array
     resolution: tuple
 
@@ -197,9 +201,10 @@ def build_grid_static(tris, resolution, capacity, tighten=False) -> Grid:
     counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
     cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
+    canon, order = canonical_triangles(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start.astype(jnp.int32),
-                tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=tris,
-                tri_valid=valid, resolution=tuple(int(r) for r in resolution))
+                tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=canon,
+                tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
 
 
 def build_grid(vertices, faces=None, *, resolution=None, density: float = 4.0,

@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Hits", "empty_hits", "closer"]
+__all__ = ["Hits", "empty_hits", "closest", "merge", "BIG_ID"]
 
 
 @jax.tree_util.register_dataclass
@@ -37,14 +37,19 @@ def empty_hits(shape) -> Hits:
                 u=jnp.zeros(shape, jnp.float32), v=jnp.zeros(shape, jnp.float32))
 
 
-def closer(best: Hits, t, prim, u, v, axis=-1) -> Hits:
-    """Merge candidate hits ``t (..., K)`` into ``best (...)``: smallest ``t`` wins, and on
-    an exact tie the candidate that comes first (earlier ``axis`` position) wins."""
-    j = jnp.argmin(t, axis=axis)
-    take = lambda a: jnp.take_along_axis(a, j[..., None], axis=axis)[..., 0]
-    tc = take(t)
-    better = tc < best.t
-    return Hits(t=jnp.where(better, tc, best.t),
-                prim=jnp.where(better, take(prim), best.prim),
-                u=jnp.where(better, take(u), best.u),
-                v=jnp.where(better, take(v), best.v))
+BIG_ID = 1 << 30
+
+
+def closest(t, ids, axis=-1):
+    """Reduce candidate hits ``t`` with triangle ``ids`` (broadcast) along ``axis``: smallest
+    ``t``, and on an exact tie the lowest triangle id (a deterministic rule that every
+    method shares). Two plain reductions vectorise far better on XLA:CPU than an argmin."""
+    tb = jnp.min(t, axis=axis)
+    pb = jnp.min(jnp.where(t == jnp.expand_dims(tb, axis), ids, BIG_ID), axis=axis)
+    return tb, jnp.where(tb < jnp.inf, pb, -1)
+
+
+def merge(t_best, p_best, t, p):
+    """Keep the closer of two (t, prim) candidates; the lower id wins exact ties."""
+    better = (t < t_best) | ((t == t_best) & (t < jnp.inf) & (p < p_best))
+    return jnp.where(better, t, t_best), jnp.where(better, p, p_best)

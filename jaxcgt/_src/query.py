@@ -70,7 +70,7 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
 
 def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull):
     if method == "brute":
-        return trace_brute(grid.tris, grid.tri_valid, o, d, t0, t1, any_hit=any_hit), None
+        return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None
     if method == "dda":
         hits, iters = trace_dda(grid, o, d, t0, t1, any_hit=any_hit)
         return hits, ({"iterations": iters} if stats else None)

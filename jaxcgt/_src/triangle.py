@@ -1,13 +1,15 @@
 """Watertight ray/triangle intersection (Woop, Benthin, Wald, JCGT 2013).
 
-Each ray is turned into a shear transform that maps it onto the +z axis through the origin;
-triangles are tested with 2D edge functions in that frame. Rays and triangles broadcast:
-``origin (..., 3)`` against ``tris (..., 3, 3)``.
+A ray is mapped by a shear onto the ``+z`` axis through its origin, and triangles are tested
+with 2D edge functions in that frame. The shear axis ``kz`` is any axis with ``d[kz] != 0``
+(the largest component for single rays, the packet's major axis for CGT packets).
 
-Gap-freeness on shared edges does not rely on the paper's double-precision fallback: each edge
-function is evaluated with its two end points in a canonical (lexicographic) order and negated
-when swapped, so two triangles sharing an edge compute exactly opposite values, whatever
-FMA contraction XLA applies. A ray through an edge therefore hits at least one of its triangles.
+Watertightness does not rely on the paper's double-precision fallback. Triangles are stored
+with their vertices in lexicographic order of world position (`canonical_triangles`), and the
+edge functions are always evaluated as ``e(Vi, Vj)`` with ``i < j``: two triangles sharing an
+edge compute it from the same two points in the same order, so their signs are exact opposites
+whatever FMA contraction XLA applies, and a ray through a shared edge hits at least one of
+its triangles. The vertex order is ray-independent, so the test needs no per-pair selects.
 """
 
 from __future__ import annotations
@@ -16,77 +18,127 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["RayShear", "ray_shear", "intersect_triangles"]
+__all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
+           "canonical_triangles", "original_barycentrics", "intersect_triangles",
+           "split_xyz", "split_tris"]
 
 
-class RayShear(NamedTuple):
-    """Per-ray rows of the shear/permutation matrix: ``x = mx . A``, ``y = my . A``,
-    ``z = mz . A`` for ``A = vertex - origin``. Each ``(..., 3)``."""
+class RayFrame(NamedTuple):
+    """Per-ray shear: ``perm (..., 3)`` = ``(kx, ky, kz)`` and ``s (..., 3)`` =
+    ``(d_kx / d_kz, d_ky / d_kz, 1 / d_kz)``."""
 
-    mx: jnp.ndarray
-    my: jnp.ndarray
-    mz: jnp.ndarray
+    perm: jnp.ndarray
+    s: jnp.ndarray
 
 
-def ray_shear(directions) -> RayShear:
-    """Shear constants of Woop et al. Sec. 3 for ``directions (..., 3)`` (non-zero)."""
+def ray_frame(directions, kz=None) -> RayFrame:
     d = jnp.asarray(directions, jnp.float32)
-    kz = jnp.argmax(jnp.abs(d), axis=-1)
-    kx = (kz + 1) % 3
-    ky = (kx + 1) % 3
-    dz = jnp.take_along_axis(d, kz[..., None], axis=-1)[..., 0]
-    # swap kx, ky when d_kz < 0 to keep the winding (triangle orientation) consistent
-    swap = dz < 0
-    kx, ky = jnp.where(swap, ky, kx), jnp.where(swap, kx, ky)
-    dx = jnp.take_along_axis(d, kx[..., None], axis=-1)[..., 0]
-    dy = jnp.take_along_axis(d, ky[..., None], axis=-1)[..., 0]
-    sx, sy, sz = dx / dz, dy / dz, 1.0 / dz
-    eye = jnp.eye(3, dtype=jnp.float32)
-    ex, ey, ez = eye[kx], eye[ky], eye[kz]
-    return RayShear(ex - sx[..., None] * ez, ey - sy[..., None] * ez, sz[..., None] * ez)
+    if kz is None:
+        kz = jnp.argmax(jnp.abs(d), axis=-1)
+    kz = jnp.broadcast_to(kz, d.shape[:-1])
+    perm = jnp.stack([(kz + 1) % 3, (kz + 2) % 3, kz], axis=-1)
+    dp = jnp.take_along_axis(d, perm, axis=-1)
+    dz = dp[..., 2]
+    return RayFrame(perm, jnp.stack([dp[..., 0] / dz, dp[..., 1] / dz, 1.0 / dz], axis=-1))
 
 
-def _dot3(a, m):
-    return a[..., 0] * m[..., 0] + a[..., 1] * m[..., 1] + a[..., 2] * m[..., 2]
+def permute_xyz(x, perm):
+    """``x[..., perm]`` for ``x (..., 3)`` and ``perm (..., 3)`` (broadcast, by selects)."""
+    x0, x1, x2 = x[..., 0:1], x[..., 1:2], x[..., 2:3]
+    return jnp.where(perm == 0, x0, jnp.where(perm == 1, x1, x2))
 
 
-def _edge(px, py, qx, qy):
-    """Antisymmetric 2D edge function ``P x Q``, evaluated in canonical vertex order."""
-    swap = (qx < px) | ((qx == px) & (qy < py))
-    ax, ay = jnp.where(swap, qx, px), jnp.where(swap, qy, py)
-    bx, by = jnp.where(swap, px, qx), jnp.where(swap, py, qy)
-    e = ax * by - ay * bx
-    return jnp.where(swap, -e, e)
-
-
-def intersect_triangles(origin, shear: RayShear, tmin, tmax, tris):
-    """Intersect rays with triangles.
+def intersect_canonical(o_p, s, tmin, tmax, tri_p):
+    """Core test in ray-frame coordinates, structure of arrays.
 
     Args:
-      origin: ``(..., 3)`` ray origins; shear: from `ray_shear`, same batch shape;
-      tmin, tmax: ``(...)`` valid ray interval (inclusive);
-      tris: ``(..., 3, 3)`` triangle vertex positions (broadcast against the rays).
+      o_p: 3 arrays (the origin's ``kx, ky, kz`` coordinates); s: 3 arrays (the shear).
+      tmin, tmax: inclusive ray interval.
+      tri_p: 3 x 3 nested arrays ``tri_p[vertex][coord]`` of canonical triangles
+        (`canonical_triangles`), coordinates permuted like the origin.
+      Everything broadcasts (e.g. rays ``(R, 1)`` against triangles ``(1, T)``); keeping the
+      big dimension innermost and coordinates apart lets XLA:CPU vectorise (about 2x faster
+      than ``(..., 3)`` layouts).
     Returns:
-      ``t, u, v`` of shape ``broadcast(...)``: ``t = inf`` on a miss; ``u, v`` are the
-      barycentric weights of vertices 1 and 2.
+      ``t, b1, b2``: ``t = inf`` on a miss; ``b1, b2`` weights of canonical vertices 1, 2.
     """
-    a = tris - origin[..., None, :]                    # (..., 3 vertices, 3)
-    x = _dot3(a, shear.mx[..., None, :])               # (..., 3)
-    y = _dot3(a, shear.my[..., None, :])
-    z = _dot3(a, shear.mz[..., None, :])
-    ax, bx, cx = x[..., 0], x[..., 1], x[..., 2]
-    ay, by, cy = y[..., 0], y[..., 1], y[..., 2]
-    # scaled barycentrics U, V, W (Woop et al. Sec. 3, edge functions)
-    u_ = _edge(cx, cy, bx, by)
-    v_ = _edge(ax, ay, cx, cy)
-    w_ = _edge(bx, by, ax, ay)
-    neg = (u_ < 0) | (v_ < 0) | (w_ < 0)
-    pos = (u_ > 0) | (v_ > 0) | (w_ > 0)
-    det = u_ + v_ + w_
+    x, y, z = [], [], []
+    for i in range(3):
+        ax, ay, az = tri_p[i][0] - o_p[0], tri_p[i][1] - o_p[1], tri_p[i][2] - o_p[2]
+        x.append(ax - s[0] * az)
+        y.append(ay - s[1] * az)
+        z.append(s[2] * az)
+    e01 = x[0] * y[1] - y[0] * x[1]
+    e02 = x[0] * y[2] - y[0] * x[2]
+    e12 = x[1] * y[2] - y[1] * x[2]
+    w0, w1, w2 = e12, -e02, e01            # cyclic: e(1,2), e(2,0), e(0,1)
+    neg = (w0 < 0) | (w1 < 0) | (w2 < 0)
+    pos = (w0 > 0) | (w1 > 0) | (w2 > 0)
+    det = w0 + w1 + w2
     ok = ~(neg & pos) & (det != 0)
-    tt = u_ * z[..., 0] + v_ * z[..., 1] + w_ * z[..., 2]
     inv = 1.0 / jnp.where(ok, det, 1.0)
-    t = tt * inv
+    t = (w0 * z[0] + w1 * z[1] + w2 * z[2]) * inv
     hit = ok & (t >= tmin) & (t <= tmax)
-    t = jnp.where(hit, t, jnp.inf)
-    return t, jnp.where(hit, v_ * inv, 0.0), jnp.where(hit, w_ * inv, 0.0)
+    return jnp.where(hit, t, jnp.inf), w1 * inv, w2 * inv
+
+
+def split_xyz(x):
+    """``(..., 3)`` -> list of 3 arrays."""
+    return [x[..., i] for i in range(3)]
+
+
+def split_tris(tri_p):
+    """``(..., 3, 3)`` -> nested ``[vertex][coord]`` arrays."""
+    return [[tri_p[..., i, c] for c in range(3)] for i in range(3)]
+
+
+def _lex_less(a, b):
+    return (a[..., 0] < b[..., 0]) | ((a[..., 0] == b[..., 0]) & (
+        (a[..., 1] < b[..., 1]) | ((a[..., 1] == b[..., 1]) & (a[..., 2] < b[..., 2]))))
+
+
+def canonical_triangles(tris):
+    """Sort each triangle's vertices lexicographically by position.
+
+    Returns ``(tris_sorted (F, 3, 3), order (F, 3) int32)`` where ``order[f, i]`` is the
+    original vertex slot of sorted vertex ``i`` (ties broken by slot).
+    """
+    v = [tris[:, i] for i in range(3)]
+    idx = jnp.arange(3)
+    rank = []
+    for i in range(3):
+        r = 0
+        for j in range(3):
+            if j != i:
+                lt = _lex_less(v[j], v[i])
+                eq = ~lt & ~_lex_less(v[i], v[j])
+                r = r + (lt | (eq & (j < i))).astype(jnp.int32)
+        rank.append(r)
+    rank = jnp.stack(rank, axis=-1)                         # (F, 3): sorted slot of vertex i
+    order = jnp.argmax(rank[:, None, :] == idx[None, :, None], axis=-1).astype(jnp.int32)
+    return jnp.take_along_axis(tris, order[..., None], axis=1), order
+
+
+def original_barycentrics(order, b1, b2):
+    """Map weights of canonical vertices back to ``(u, v)`` of original vertices 1 and 2."""
+    w = jnp.stack([1.0 - b1 - b2, b1, b2], axis=-1)
+    u = jnp.sum(jnp.where(order == 1, w, 0.0), axis=-1)
+    v = jnp.sum(jnp.where(order == 2, w, 0.0), axis=-1)
+    return u, v
+
+
+def intersect_triangles(origins, directions, tris, tmin=0.0, tmax=jnp.inf):
+    """Convenience test of rays ``(..., 3)`` against arbitrary triangles ``(..., 3, 3)``
+    (broadcast). Returns ``t, u, v`` with ``u, v`` for original vertices 1 and 2."""
+    tris = jnp.asarray(tris, jnp.float32)
+    shape = jnp.broadcast_shapes(tris.shape, jnp.shape(origins)[:-1] + (3, 3))
+    canon, order = canonical_triangles(jnp.broadcast_to(tris, shape).reshape(-1, 3, 3))
+    canon = canon.reshape(shape)
+    order = order.reshape(shape[:-1])
+    fr = ray_frame(directions)
+    o_p = jnp.take_along_axis(jnp.asarray(origins, jnp.float32), fr.perm, axis=-1)
+    tri_p = permute_xyz(canon, fr.perm[..., None, :])
+    t, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), tmin, tmax,
+                                    split_tris(tri_p))
+    u, v = original_barycentrics(order, b1, b2)
+    return t, u, v
