@@ -1,0 +1,84 @@
+"""Pinhole camera and primary rays in packet (screen tile) order.
+
+CGT packets are consecutive groups of ``P * P`` rays; the camera emits rays tile by tile
+so that each packet is a ``P x P`` screen tile (the coherent case the paper is built on).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .numerics import safe_normalize
+
+__all__ = ["Camera", "tile_order", "untile"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """Look-from/look-at camera. Array leaves (differentiable): ``eye (3,)``,
+    ``target (3,)``, ``up (3,)``, ``fov`` (vertical, degrees). ``aspect`` (width/height)
+    defaults to the image's."""
+
+    eye: jax.Array
+    target: jax.Array
+    up: jax.Array = dataclasses.field(default_factory=lambda: jnp.array([0.0, 1.0, 0.0]))
+    fov: jax.Array = dataclasses.field(default_factory=lambda: jnp.float32(45.0))
+    aspect: float | None = dataclasses.field(default=None, metadata=dict(static=True))
+
+    def __post_init__(self):
+        for name in ("eye", "target", "up", "fov"):
+            v = getattr(self, name)
+            if isinstance(v, (list, tuple, float, int)):
+                object.__setattr__(self, name, jnp.asarray(v, jnp.float32))
+
+    def basis(self):
+        """Orthonormal ``(right, up, forward)`` of the view."""
+        fwd = safe_normalize(self.target - self.eye)
+        right = safe_normalize(jnp.cross(fwd, self.up))
+        up = jnp.cross(right, fwd)
+        return right, up, fwd
+
+    def rays(self, width: int, height: int, packet_size: int = 8):
+        """Primary rays through pixel centres, in tile order.
+
+        Returns ``origins, directions`` of shape ``(Hp * Wp, 3)`` where ``Hp, Wp`` round the
+        image up to multiples of ``packet_size`` (rays past the border are real rays, cropped
+        by `untile`). Directions are unit length, so ``t`` is the distance.
+        """
+        if width < 1 or height < 1:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        P = packet_size
+        hp, wp = -(-height // P) * P, -(-width // P) * P
+        yy, xx = tile_order(hp, wp, P)
+        aspect = self.aspect if self.aspect is not None else width / height
+        tan_half = jnp.tan(jnp.deg2rad(self.fov) * 0.5)
+        sx = ((xx + 0.5) / width * 2.0 - 1.0) * tan_half * aspect
+        sy = (1.0 - (yy + 0.5) / height * 2.0) * tan_half
+        right, up, fwd = self.basis()
+        d = safe_normalize(fwd[None] + sx[:, None] * right[None] + sy[:, None] * up[None])
+        o = jnp.broadcast_to(self.eye, d.shape)
+        return o.astype(jnp.float32), d.astype(jnp.float32)
+
+
+def tile_order(hp: int, wp: int, P: int):
+    """Pixel ``(y, x)`` of each ray index when rays go tile by tile, row-major inside."""
+    i = jnp.arange(hp * wp)
+    tile, inner = i // (P * P), i % (P * P)
+    ntx = wp // P
+    y = (tile // ntx) * P + inner // P
+    x = (tile % ntx) * P + inner % P
+    return y.astype(jnp.float32), x.astype(jnp.float32)
+
+
+def untile(values, width: int, height: int, packet_size: int = 8):
+    """Inverse of the tile order: ``(Hp * Wp, ...)`` per-ray values -> ``(H, W, ...)``."""
+    P = packet_size
+    hp, wp = -(-height // P) * P, -(-width // P) * P
+    rest = values.shape[1:]
+    v = values.reshape((hp // P, wp // P, P, P) + rest)
+    v = jnp.moveaxis(v, 2, 1).reshape((hp, wp) + rest)
+    return v[:height, :width]
