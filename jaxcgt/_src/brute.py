@@ -14,7 +14,7 @@ from jax import lax
 
 from .hits import closest, merge
 from .record import finish_hits, frame_tris
-from .triangle import intersect_canonical, ray_frame, split_xyz
+from .triangle import intersect_canonical, ray_dir, ray_frame, split_xyz, tri_normals
 
 __all__ = ["trace_brute"]
 
@@ -42,12 +42,14 @@ def trace_brute(grid, origins, directions, tmin, tmax, any_hit=False, ray_chunk=
         fr = ray_frame(d)
         o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1)[:, None, :])
         s = split_xyz(fr.s[:, None, :])
+        d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[:, None, :]))
 
         def tri_block(best, blk):
             tt, vv, ii = blk
             t_hi = t1 if any_hit else jnp.minimum(t1, best[0])
-            t, _, _ = intersect_canonical(o_p, s, t0[:, None], t_hi[:, None],
-                                          frame_tris(tt[None], fr.perm[:, None, :]))
+            tri_p = frame_tris(tt[None], fr.perm[:, None, :])
+            t, _, _ = intersect_canonical(o_p, s, t0[:, None], t_hi[:, None], tri_p, d_p,
+                                          tri_normals(tri_p))
             t = jnp.where(vv[None], t, jnp.inf)
             return merge(*best, *closest(t, ii[None])), None
 

@@ -31,7 +31,8 @@ from .dda import clip_to_grid, dda_tp
 from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
-from .triangle import intersect_canonical, ray_frame, split_tris, split_xyz
+from .triangle import (intersect_canonical, ray_dir, ray_frame, split_tris, split_xyz,
+                       tri_normals)
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
 
@@ -63,6 +64,7 @@ class CGTConfig:
 class _Setup(NamedTuple):
     o_p: tuple          # 3 x (R, 1) origins in the packet's shear frame (kz = K)
     sh: tuple           # 3 x (R, 1) shear constants
+    d_p: tuple          # 4 x (R, 1) permuted direction and its length
     perm: jax.Array     # (3,) the packet's shear permutation
     tmin: jax.Array     # (R,)
     tmax: jax.Array
@@ -127,7 +129,8 @@ def _setup(grid, o, d, tmin, tmax, active):
                       lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
     fr = ray_frame(d, kz=K)
     o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
-    setup = _Setup(o_p=split_xyz(o_p[:, None, :]), sh=split_xyz(fr.s[:, None, :]),
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[:, None, :]))
+    setup = _Setup(o_p=split_xyz(o_p[:, None, :]), sh=split_xyz(fr.s[:, None, :]), d_p=d_p,
                    perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
                    tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
@@ -260,7 +263,8 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     best = st.best
     t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
     tri_p = split_tris(grid.tris[bid][..., s.perm][None])      # [vertex][coord] (1, T)
-    t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[:, None], t_hi[:, None], tri_p)
+    t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[:, None], t_hi[:, None], tri_p, s.d_p,
+                                  tri_normals(tri_p))
     t = jnp.where(bvalid[None, :] & s.live[:, None], t, jnp.inf)
     best = merge(*best, *closest(t, bid[None, :]))
 
@@ -307,6 +311,8 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     """
     R = cfg.packet_size ** 2
     n = origins.shape[0]
+    batch = max(1, min(cfg.batch, -(-n // R)))
+    cfg = dataclasses.replace(cfg, batch=batch)
     per = R * cfg.batch
     nb = max(1, -(-n // per))
     npad = nb * per

@@ -16,7 +16,7 @@ from jax import lax
 
 from .hits import closest, merge
 from .record import finish_hits, frame_tris
-from .triangle import intersect_canonical, ray_frame, split_xyz
+from .triangle import intersect_canonical, ray_dir, ray_frame, split_xyz, tri_normals
 
 __all__ = ["trace_dda", "dda_tp", "clip_to_grid"]
 
@@ -51,6 +51,7 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     fr = ray_frame(d)
     o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
     sh = split_xyz(fr.s)
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
     def cond(s):
@@ -64,7 +65,8 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
         m = idx < end
         ids = jnp.where(m, grid.tri_ids[jnp.where(m, idx, 0)], 0)
         t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
-        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, frame_tris(grid.tris[ids], fr.perm))
+        tri_p = frame_tris(grid.tris[ids], fr.perm)
+        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, tri_normals(tri_p))
         t = jnp.where(m, t, jnp.inf)
         best = merge(*best, *closest(t, ids))
         cell_done = start + cursor + chunk >= end

@@ -150,17 +150,27 @@ def _plane_overlaps(g_tri, cell_xyz):
     return jnp.abs(dist) <= radius * (1 + 1e-5) + 1e-6 * jnp.max(jnp.abs(nrm), axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("resolution", "capacity", "tighten"))
-def build_grid_static(tris, resolution, capacity, tighten=False) -> Grid:
+@functools.partial(jax.jit, static_argnames=("resolution", "capacity", "tighten", "sort"))
+def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") -> Grid:
     """Jitted build from ``tris (F, 3, 3)`` with static resolution and capacity.
 
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
+    ``sort``: ``"auto"`` packs ``(cell, tri)`` into one int32 key when it fits and falls back
+    to a keyed two-operand sort (``"keyed"``) otherwise.
     """
     tris = jnp.asarray(tris, jnp.float32)
     nx, ny, nz = resolution
     ncells = nx * ny * nz
     num_tris = tris.shape[0]
+    if ncells >= (1 << 31) - 1:
+        raise ValueError(f"resolution {resolution} has too many cells for int32 offsets")
+    tri_bits = max(1, int(num_tris - 1).bit_length())
+    packed_fits = int(ncells).bit_length() + tri_bits <= 31
+    if sort not in ("auto", "packed", "keyed"):
+        raise ValueError(f"sort must be 'auto', 'packed' or 'keyed', got {sort!r}")
+    if sort == "packed" and not packed_fits:
+        raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
     valid = triangle_valid(tris)
     lo, hi = _bounds(tris, valid)
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
@@ -191,8 +201,7 @@ def build_grid_static(tris, resolution, capacity, tighten=False) -> Grid:
     # sort by cell id; a triangle appears at most once per cell, so (cell, tri) is unique
     # and, packed into one int32, carries its own payload (a one-operand sort is ~7x faster
     # on XLA:CPU than a keyed two-operand sort)
-    tri_bits = max(1, int(num_tris - 1).bit_length())
-    if int(ncells).bit_length() + tri_bits <= 31:
+    if packed_fits and sort != "keyed":
         key = lax.sort((cell << tri_bits) | tri)
         cell_sorted = key >> tri_bits
         tri_sorted = key & ((1 << tri_bits) - 1)

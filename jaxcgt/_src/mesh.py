@@ -93,18 +93,45 @@ class Mesh:
         return Mesh(vertices=vertices, faces=self.faces)
 
 
+def _read_obj_lenient(text: str):
+    """Minimal OBJ reader for files trimesh rejects (e.g. the Utah Hand's ``fo`` face
+    records): ``v`` and ``f``/``fo`` lines, negative indices, polygons fan-triangulated."""
+    verts, faces = [], []
+    for line in text.splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            verts.append([float(x) for x in parts[1:4]])
+        elif parts[0] in ("f", "fo"):
+            idx = []
+            for p in parts[1:]:
+                i = int(p.split("/")[0])
+                idx.append(i - 1 if i > 0 else len(verts) + i)
+            faces += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    return np.asarray(verts, np.float32), np.asarray(faces, np.int32).reshape(-1, 3)
+
+
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Load OBJ/PLY/STL/GLB (optionally ``.gz``) with trimesh; scenes are flattened, quads
     triangulated. Returns a validated `Mesh`."""
     import trimesh
 
     path = os.fspath(path)
-    if path.endswith(".gz"):
-        ftype = os.path.splitext(path[:-3])[1].lstrip(".")
-        with gzip.open(path, "rb") as fh:
+    if not os.path.exists(path):
+        raise FileNotFoundError(path)
+    gz = path.endswith(".gz")
+    ftype = os.path.splitext(path[:-3] if gz else path)[1].lstrip(".").lower()
+    opener = gzip.open if gz else open
+    try:
+        with opener(path, "rb") as fh:
             tm = trimesh.load(fh, file_type=ftype, force="mesh", process=False)
-    else:
-        tm = trimesh.load(path, force="mesh", process=False)
+    except (ValueError, IndexError) as err:
+        if ftype != "obj":
+            raise ValueError(f"{path}: cannot read mesh ({err})") from err
+        with opener(path, "rt") as fh:
+            v, f = _read_obj_lenient(fh.read())
+        return Mesh(vertices=v, faces=f)
     if not isinstance(tm, trimesh.Trimesh):
         raise ValueError(f"{path}: no triangle geometry found")
     v = np.asarray(tm.vertices, np.float32)

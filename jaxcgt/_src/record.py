@@ -9,8 +9,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .hits import Hits
-from .triangle import (intersect_canonical, original_barycentrics, permute_xyz, ray_frame,
-                       split_tris, split_xyz)
+from .triangle import (intersect_canonical, original_barycentrics, permute_xyz, ray_dir,
+                       ray_frame, split_tris, split_xyz, tri_normals)
 
 __all__ = ["finish_hits", "frame_tris"]
 
@@ -26,8 +26,12 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     hit = prim >= 0
     p = jnp.maximum(prim, 0)
     o_p = jnp.take_along_axis(origins, fr.perm, axis=-1)
+    tri_p = frame_tris(grid.tris[p], fr.perm)
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(directions, fr.perm, axis=-1)))
+    # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
+    d_p[3] = jnp.zeros_like(d_p[3])
     _, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
-                                    frame_tris(grid.tris[p], fr.perm))
+                                    tri_p, d_p, tri_normals(tri_p))
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),
                 u=jnp.where(hit, u, 0.0), v=jnp.where(hit, v, 0.0))

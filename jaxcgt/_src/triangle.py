@@ -20,7 +20,12 @@ import jax.numpy as jnp
 
 __all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
-           "split_xyz", "split_tris"]
+           "split_xyz", "split_tris", "tri_normals", "ray_dir", "EDGE_ON"]
+
+
+#: |cos| between a ray and a triangle's plane normal below which the triangle is seen
+#: edge-on and not hit: there the edge functions are pure rounding noise and t is garbage
+EDGE_ON = 3e-7
 
 
 class RayFrame(NamedTuple):
@@ -48,7 +53,7 @@ def permute_xyz(x, perm):
     return jnp.where(perm == 0, x0, jnp.where(perm == 1, x1, x2))
 
 
-def intersect_canonical(o_p, s, tmin, tmax, tri_p):
+def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
     """Core test in ray-frame coordinates, structure of arrays.
 
     Args:
@@ -56,6 +61,8 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p):
       tmin, tmax: inclusive ray interval.
       tri_p: 3 x 3 nested arrays ``tri_p[vertex][coord]`` of canonical triangles
         (`canonical_triangles`), coordinates permuted like the origin.
+      d_p: ``(dx, dy, dz, |d|)`` of the ray, permuted; n_p: ``(nx, ny, nz, |n|)`` triangle
+        normals in the same frame (`ray_dir`, `tri_normals`), for the edge-on test.
       Everything broadcasts (e.g. rays ``(R, 1)`` against triangles ``(1, T)``); keeping the
       big dimension innermost and coordinates apart lets XLA:CPU vectorise (about 2x faster
       than ``(..., 3)`` layouts).
@@ -75,11 +82,31 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p):
     neg = (w0 < 0) | (w1 < 0) | (w2 < 0)
     pos = (w0 > 0) | (w1 > 0) | (w2 > 0)
     det = w0 + w1 + w2
-    ok = ~(neg & pos) & (det != 0)
+    # a ray (nearly) in the triangle's plane sees it edge-on: its edge functions are then
+    # rounding noise, so the (well-conditioned) world-space n.d decides
+    ndot = n_p[0] * d_p[0] + n_p[1] * d_p[1] + n_p[2] * d_p[2]
+    ok = ~(neg & pos) & (det != 0) & (jnp.abs(ndot) > EDGE_ON * (n_p[3] * d_p[3]))
     inv = 1.0 / jnp.where(ok, det, 1.0)
     t = (w0 * z[0] + w1 * z[1] + w2 * z[2]) * inv
     hit = ok & (t >= tmin) & (t <= tmax)
     return jnp.where(hit, t, jnp.inf), w1 * inv, w2 * inv
+
+
+def tri_normals(tri_p):
+    """Unnormalised normals of ``[vertex][coord]`` triangles: ``(nx, ny, nz, |n|)``.
+    The shear permutations are rotations, so normals of permuted triangles are permuted
+    normals."""
+    e1 = [tri_p[1][c] - tri_p[0][c] for c in range(3)]
+    e2 = [tri_p[2][c] - tri_p[0][c] for c in range(3)]
+    n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
+         e1[0] * e2[1] - e1[1] * e2[0]]
+    return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
+
+
+def ray_dir(d_p):
+    """``(dx, dy, dz, |d|)`` from 3 arrays of a permuted direction."""
+    d = list(d_p)
+    return d + [jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])]
 
 
 def split_xyz(x):
@@ -138,7 +165,9 @@ def intersect_triangles(origins, directions, tris, tmin=0.0, tmax=jnp.inf):
     fr = ray_frame(directions)
     o_p = jnp.take_along_axis(jnp.asarray(origins, jnp.float32), fr.perm, axis=-1)
     tri_p = permute_xyz(canon, fr.perm[..., None, :])
-    t, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), tmin, tmax,
-                                    split_tris(tri_p))
+    tri_s = split_tris(tri_p)
+    d_p = jnp.take_along_axis(jnp.asarray(directions, jnp.float32), fr.perm, axis=-1)
+    t, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), tmin, tmax, tri_s,
+                                    ray_dir(split_xyz(d_p)), tri_normals(tri_s))
     u, v = original_barycentrics(order, b1, b2)
     return t, u, v

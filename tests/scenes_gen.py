@@ -1,0 +1,88 @@
+"""Random scenes and ray batches for property tests, including the nasty cases: rays from
+inside the grid, axis-parallel rays (zero direction components), grazing rays in a
+triangle's plane, rays aimed exactly at vertices, incoherent packets with mixed signs, and
+shadow rays towards a point light."""
+
+from __future__ import annotations
+
+import numpy as np
+
+SCENE_KINDS = ("soup", "degenerate", "coplanar", "coincident", "slivers")
+RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow")
+
+
+def make_scene(seed: int, kind: str, n_tris: int = 64):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-1, 1, size=(n_tris, 1, 3))
+    tris = c + rng.normal(size=(n_tris, 3, 3)) * rng.uniform(0.05, 0.5)
+    if kind == "degenerate":
+        k = n_tris // 4
+        tris[:k, 2] = tris[:k, 1]                           # repeated vertex
+        tris[k:2 * k, 2] = 2 * tris[k:2 * k, 1] - tris[k:2 * k, 0]   # collinear
+    elif kind == "coplanar":
+        tris[..., 2] = 0.25                                  # all in one plane z = 0.25
+    elif kind == "coincident":
+        tris[n_tris // 2:] = tris[:n_tris // 2]              # exact duplicates: exact ties
+    elif kind == "slivers":
+        k = n_tris // 3
+        a = rng.uniform(-1, 1, (k, 3))
+        b = -a
+        tris[:k] = np.stack([a, b, b + rng.normal(size=(k, 3)) * 0.01], 1)   # long and thin
+    tris = tris.astype(np.float32)
+    return tris.reshape(-1, 3), np.arange(3 * n_tris, dtype=np.int32).reshape(-1, 3)
+
+
+def make_rays(seed: int, kind: str, verts, faces, n: int = 256):
+    """``origins, directions, tmin, tmax`` float32 arrays for ``n`` rays."""
+    rng = np.random.default_rng(seed + 1000)
+    tris = verts[faces].astype(np.float64)
+    lo, hi = verts.min(0), verts.max(0)
+    c, r = (lo + hi) / 2, np.linalg.norm(hi - lo)
+    tmin = np.zeros(n)
+    tmax = np.full(n, np.inf)
+    if kind == "outside":
+        eye = c + rng.normal(size=3) / 1.0 * r
+        o = np.broadcast_to(eye, (n, 3)) + rng.normal(size=(n, 3)) * 1e-3 * r
+        d = rng.uniform(lo, hi, (n, 3)) - o
+    elif kind == "inside":
+        o = rng.uniform(lo, hi, (n, 3))
+        d = rng.normal(size=(n, 3))
+    elif kind == "axis":
+        o = rng.uniform(lo - 0.2 * r, hi + 0.2 * r, (n, 3))
+        d = np.zeros((n, 3))
+        ax = rng.integers(0, 3, n)
+        d[np.arange(n), ax] = rng.choice([-1.0, 1.0], n)
+        two = rng.random(n) < 0.4                       # two zero components or one
+        ax2 = (ax + 1) % 3
+        d[two, ax2[two]] = rng.normal(size=two.sum())
+        o[:, ax] = np.where(rng.random(n) < 0.5, c[ax] - d[np.arange(n), ax] * r, o[:, ax])
+    elif kind == "grazing":
+        i = rng.integers(0, len(tris), n)
+        t = tris[i]
+        p = t[:, 0] + rng.random((n, 1)) * (t[:, 1] - t[:, 0]) + rng.random((n, 1)) * (t[:, 2] - t[:, 0])
+        e = t[:, 1] - t[:, 0]
+        o = p - e * 2.0
+        d = e
+    elif kind == "vertex":
+        eye = c + np.array([0.7, 0.5, 1.1]) * r
+        o = np.broadcast_to(eye, (n, 3)).copy()
+        d = verts[rng.integers(0, len(verts), n)] - o
+    elif kind == "mixed":
+        o = rng.uniform(lo - r, hi + r, (n, 3))
+        d = rng.normal(size=(n, 3))
+        d[rng.random((n, 3)) < 0.15] = 0.0
+        d[np.all(d == 0, axis=1), 0] = 1.0
+    elif kind == "shadow":
+        i = rng.integers(0, len(tris), n)
+        w = rng.dirichlet([1, 1, 1], n)
+        o = np.einsum("nk,nkc->nc", w, tris[i])
+        light = c + np.array([0.3, 1.5, 0.2]) * r
+        d = light - o
+        tmin = np.full(n, 1e-4)
+        tmax = np.full(n, 1.0 - 1e-4)
+    else:
+        raise ValueError(kind)
+    d = np.asarray(d, np.float64)
+    d[np.all(d == 0, axis=1), 2] = 1.0
+    return (np.asarray(o, np.float32), d.astype(np.float32), tmin.astype(np.float32),
+            tmax.astype(np.float32))

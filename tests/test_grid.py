@@ -1,0 +1,154 @@
+"""Uniform grid build: CSR invariants, bucket growth, heuristic, no recompiles."""
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+import jaxcgt
+from jaxcgt._src.grid import CELL_EPS, build_grid_static, count_references
+from conftest import shared_scene
+
+
+def _cell_lists(grid):
+    cs = np.asarray(grid.cell_start)
+    ids = np.asarray(grid.tri_ids)
+    return [set(ids[cs[c]:cs[c + 1]].tolist()) for c in range(len(cs) - 1)]
+
+
+def _expected_cells(grid, tris):
+    """Cells of each triangle's box, computed in float64 from the grid's own bounds."""
+    lo, inv = np.asarray(grid.lo, np.float64), np.asarray(grid.inv_cell, np.float64)
+    n = np.asarray(grid.resolution)
+    g = (np.asarray(tris, np.float64) - lo) * inv
+    cmin = np.clip(np.floor(g.min(1)), 0, n - 1).astype(int)
+    cmax = np.clip(np.floor(g.max(1)), 0, n - 1).astype(int)
+    return cmin, cmax
+
+
+def random_soup(rng, n, spread=1.0, size=0.3):
+    c = rng.uniform(-spread, spread, size=(n, 1, 3))
+    return (c + rng.normal(size=(n, 3, 3)) * size).astype(np.float32)
+
+
+def test_every_triangle_in_every_cell_its_box_overlaps():
+    rng = np.random.default_rng(0)
+    tris = random_soup(rng, 300)
+    v, f = tris.reshape(-1, 3), np.arange(900, dtype=np.int32).reshape(-1, 3)
+    grid = jaxcgt.build_grid(v, f, resolution=(7, 5, 6))
+    lists = _cell_lists(grid)
+    nx, ny, _ = grid.resolution
+    cmin, cmax = _expected_cells(grid, tris)
+    for i in range(len(tris)):
+        for z in range(cmin[i, 2], cmax[i, 2] + 1):
+            for y in range(cmin[i, 1], cmax[i, 1] + 1):
+                for x in range(cmin[i, 0], cmax[i, 0] + 1):
+                    assert i in lists[x + nx * (y + ny * z)], (i, x, y, z)
+    # and nothing else: every reference lies in the (padded) box of its triangle
+    cs = np.asarray(grid.cell_start)
+    assert cs[-1] == int(grid.num_refs) <= grid.capacity
+    assert np.all(np.diff(cs) >= 0)
+    total = sum(len(l) for l in lists)
+    assert total == cs[-1]
+
+
+def test_bounds_enclose_all_triangles_and_cells_are_sorted():
+    rng = np.random.default_rng(1)
+    tris = random_soup(rng, 100)
+    grid = jaxcgt.build_grid(tris.reshape(-1, 3), np.arange(300).reshape(-1, 3))
+    assert np.all(np.asarray(grid.lo) < tris.reshape(-1, 3).min(0))
+    assert np.all(np.asarray(grid.hi) > tris.reshape(-1, 3).max(0))
+    cs = np.asarray(grid.cell_start)
+    ids = np.asarray(grid.tri_ids)
+    for c in range(len(cs) - 1):
+        seg = ids[cs[c]:cs[c + 1]]
+        assert np.all(np.diff(seg) > 0), "cell lists hold each triangle once, ascending"
+
+
+def test_overflow_grows_the_bucket_and_gives_the_same_grid():
+    rng = np.random.default_rng(2)
+    tris = random_soup(rng, 400, size=0.6)
+    v, f = tris.reshape(-1, 3), np.arange(1200).reshape(-1, 3)
+    needed = int(count_references(jnp.asarray(tris), (12, 12, 12)))
+    assert needed > 1024
+    small = jaxcgt.build_grid(v, f, resolution=(12, 12, 12), capacity=1024)
+    direct = jaxcgt.build_grid(v, f, resolution=(12, 12, 12))
+    assert small.capacity >= needed and not bool(small.overflowed)
+    np.testing.assert_array_equal(small.cell_start, direct.cell_start)
+    n = int(direct.num_refs)
+    np.testing.assert_array_equal(np.asarray(small.tri_ids)[:n], np.asarray(direct.tri_ids)[:n])
+    # the static build reports overflow instead of dropping silently
+    raw = build_grid_static(jnp.asarray(tris), (12, 12, 12), 1024)
+    assert bool(raw.overflowed) and int(raw.num_refs) == needed
+    with pytest.raises(ValueError, match="overflow"):
+        jaxcgt.intersect(raw, np.zeros((4, 3)), np.ones((4, 3)))
+
+
+def test_packed_and_keyed_sort_agree():
+    rng = np.random.default_rng(3)
+    tris = jnp.asarray(random_soup(rng, 200))
+    a = build_grid_static(tris, (9, 9, 9), 8192, sort="packed")
+    b = build_grid_static(tris, (9, 9, 9), 8192, sort="keyed")
+    np.testing.assert_array_equal(a.cell_start, b.cell_start)
+    np.testing.assert_array_equal(a.tri_ids, b.tri_ids)
+    with pytest.raises(ValueError, match="packed"):
+        build_grid_static(tris, (1024, 1024, 512), 8192, sort="packed")
+
+
+def test_resolution_heuristic():
+    assert jaxcgt.grid_resolution([0, 0, 0], [1, 1, 1], 8000, density=1.0) == (20, 20, 20)
+    n = jaxcgt.grid_resolution([0, 0, 0], [4, 1, 1], 1000, density=4.0)
+    assert n[0] > 3 * n[1] and n[1] == n[2]
+    flat = jaxcgt.grid_resolution([0, 0, 0], [1, 1, 0], 10_000)    # zero extent along z
+    assert flat[2] == 1 and flat[0] > 10
+    assert jaxcgt.grid_resolution([0, 0, 0], [0, 0, 0], 10) == (1, 1, 1)
+    big = jaxcgt.grid_resolution([0, 0, 0], [1, 1, 1], 10 ** 9)
+    assert np.prod(big) <= 1 << 24
+
+
+def test_flat_scene_builds_and_is_traced():
+    rng = np.random.default_rng(4)
+    v = np.concatenate([rng.uniform(-1, 1, (300, 2)), np.zeros((300, 1))], 1).astype(np.float32)
+    f = rng.integers(0, 300, (100, 3)).astype(np.int32)
+    grid = jaxcgt.build_grid(v, f)
+    assert grid.resolution[2] == 1
+    o = np.tile([[0.1, 0.2, 3.0]], (64, 1)).astype(np.float32)
+    d = np.concatenate([rng.uniform(-0.3, 0.3, (64, 2)), -np.ones((64, 1))], 1).astype(np.float32)
+    a = jaxcgt.intersect(grid, o, d, method="brute")
+    for m in ("dda", "cgt"):
+        b = jaxcgt.intersect(grid, o, d, method=m)
+        np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
+
+
+def test_rebuild_with_new_vertices_compiles_nothing():
+    rng = np.random.default_rng(5)
+    tris = random_soup(rng, 256)
+    v, f = tris.reshape(-1, 3), np.arange(768).reshape(-1, 3)
+    g1 = jaxcgt.build_grid(v, f)
+    before = build_grid_static._cache_size()
+    for k in range(3):
+        v2 = v + rng.normal(size=v.shape).astype(np.float32) * 0.01 + k
+        g2 = jaxcgt.build_grid(v2, f, resolution=g1.resolution, capacity=g1.capacity)
+        jax.block_until_ready(g2)
+    assert build_grid_static._cache_size() == before
+
+
+def test_real_mesh_degenerate_triangles_are_flagged_not_referenced():
+    mesh = jaxcgt.load_mesh(shared_scene("utah_ben", "ben_00_quantized.ply"))
+    grid = jaxcgt.build_grid(mesh)
+    valid = np.asarray(grid.tri_valid)
+    assert 0 < np.sum(~valid) < 0.01 * len(valid)
+    used = np.unique(np.asarray(grid.tri_ids)[:int(np.asarray(grid.cell_start)[-1])])
+    assert not np.any(~valid[used])
+
+
+def test_tighten_drops_references_but_keeps_hits():
+    mesh = jaxcgt.load_mesh(shared_scene("utah_teapot", "teapot.obj"))
+    loose = jaxcgt.build_grid(mesh)
+    tight = jaxcgt.build_grid(mesh, tighten=True)
+    assert int(tight.cell_start[-1]) < int(loose.cell_start[-1])
+    from conftest import camera_rays
+    o, d = camera_rays(loose.lo, loose.hi, 64)
+    a = jaxcgt.intersect(loose, o, d, method="dda")
+    b = jaxcgt.intersect(tight, o, d, method="dda")
+    np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
