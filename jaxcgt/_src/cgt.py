@@ -31,8 +31,8 @@ from .dda import clip_to_grid, dda_tp
 from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
-from .triangle import (intersect_canonical, ray_dir, ray_frame, split_tris, split_xyz,
-                       tri_normals)
+from .triangle import (intersect_canonical, permute_xyz, ray_dir, ray_frame, split_tris,
+                       split_xyz, tri_normals)
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
 
@@ -52,19 +52,20 @@ class CGTConfig:
     test: int = 16            # triangles tested against the packet per iteration
     window: int = 16          # cell runs (segments) visible to one fetch
     lookahead: int = 4        # slices visible to one fetch
-    mailbox_size: int = 128   # hashed per-packet mailbox entries (power of two)
+    mailbox_size: int = 64    # per-packet mailbox: ids of the last tested triangles
     mailbox: bool = True
     cull: bool = True
     any_hit: bool = False
     stats: bool = False
-    batch: int = 32           # packets per vmapped while-loop
+    batch: int = 32           # packet slots (persistent) or packets per vmapped while-loop
     dda_batch: int = 256      # rays per fallback DDA chunk
+    persistent: bool = True   # refill a finished packet's slot with the next packet
 
 
 class _Setup(NamedTuple):
-    o_p: tuple          # 3 x (R, 1) origins in the packet's shear frame (kz = K)
-    sh: tuple           # 3 x (R, 1) shear constants
-    d_p: tuple          # 4 x (R, 1) permuted direction and its length
+    o_p: tuple          # 3 x (1, R) origins in the packet's shear frame (kz = K)
+    sh: tuple           # 3 x (1, R) shear constants
+    d_p: tuple          # 4 x (1, R) permuted direction and its length
     perm: jax.Array     # (3,) the packet's shear permutation
     tmin: jax.Array     # (R,)
     tmax: jax.Array
@@ -129,8 +130,9 @@ def _setup(grid, o, d, tmin, tmax, active):
                       lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
     fr = ray_frame(d, kz=K)
     o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
-    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[:, None, :]))
-    setup = _Setup(o_p=split_xyz(o_p[:, None, :]), sh=split_xyz(fr.s[:, None, :]), d_p=d_p,
+    # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[None]))
+    setup = _Setup(o_p=split_xyz(o_p[None]), sh=split_xyz(fr.s[None]), d_p=d_p,
                    perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
                    tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
@@ -234,16 +236,14 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
         cand = cand & ~culled
 
     # -- mailboxing (Kirk & Arvo 1991): skip triangles this packet already tested ----------
+    # The mailbox holds the ids of the last M tested triangles (a shift register, newest
+    # first); membership and in-fetch duplicates are found by comparison, which XLA:CPU
+    # vectorises, instead of hashed scatters, which it runs element by element.
     mailboxed = jnp.zeros((C,), bool)
-    h = tri & (M - 1)
     if cfg.mailbox:
-        seen = st.mail[h] == tri
-        # duplicates inside one fetch: the first occurrence of a hash slot owns it
-        owner = jnp.full((M,), C, jnp.int32).at[jnp.where(cand & ~seen, h, M)].min(
-            c, mode="drop")
-        ow = owner[h]
-        dup = (ow != c) & (ow < C) & (tri[jnp.minimum(ow, C - 1)] == tri)
-        mailboxed = cand & (seen | dup)
+        seen = jnp.any(tri[:, None] == st.mail[None, :], axis=1)
+        earlier = (tri[:, None] == tri[None, :]) & (c[None, :] < c[:, None]) & cand[None, :]
+        mailboxed = cand & (seen | jnp.any(earlier, axis=1))
         cand = cand & ~mailboxed
 
     # -- consume a prefix of the fetch whose candidates fit the test buffer ----------------
@@ -251,22 +251,25 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     cut = jnp.minimum(jnp.sum(ccum <= T), total)
     used = c < cut
     take = cand & used
-    pos = jnp.where(take, ccum - 1, T)
-    buf = jnp.full((T,), -1, jnp.int32).at[pos].set(tri, mode="drop")
+    # compaction by comparison: the k-th test slot takes the (k+1)-th candidate
+    k = jnp.arange(T, dtype=jnp.int32)
+    src = jnp.sum(ccum[None, :] < (k[:, None] + 1), axis=1)              # (T,)
+    nsel = jnp.minimum(ccum[-1], T)
+    buf = jnp.where((k < nsel) & (src < cut), tri[jnp.minimum(src, C - 1)], -1)
     mail = st.mail
     if cfg.mailbox:
-        mail = mail.at[jnp.where(take, h, M)].set(tri, mode="drop")
+        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
 
     # -- packet-wide ray/triangle test -----------------------------------------------------
     bvalid = buf >= 0
     bid = jnp.maximum(buf, 0)
     best = st.best
     t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
-    tri_p = split_tris(grid.tris[bid][..., s.perm][None])      # [vertex][coord] (1, T)
-    t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[:, None], t_hi[:, None], tri_p, s.d_p,
-                                  tri_normals(tri_p))
-    t = jnp.where(bvalid[None, :] & s.live[:, None], t, jnp.inf)
-    best = merge(*best, *closest(t, bid[None, :]))
+    tri_p = split_tris(permute_xyz(grid.tris[bid], s.perm)[:, None])   # [vertex][coord] (T, 1)
+    t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[None], t_hi[None], tri_p, s.d_p,
+                                  tri_normals(tri_p))                     # (T, R)
+    t = jnp.where(bvalid[:, None] & s.live[None], t, jnp.inf)
+    best = merge(*best, *closest(t, bid[:, None], axis=0))
 
     # -- advance the cursor past the consumed references -----------------------------------
     wstar = jnp.sum(pinc <= cut)                                  # first unfinished segment
@@ -289,17 +292,72 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
 
 
-def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
-    s, fallback = _setup(grid, o, d, tmin, tmax, active)
-    R = o.shape[0]
+def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
     nstat = len(STAT_NAMES) if cfg.stats else 0
     best = (jnp.full((R,), jnp.inf), jnp.full((R,), -1, jnp.int32))
-    st = _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
-                mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
-                done=_packet_finished(s, best, s.j_first, cfg.any_hit),
-                stats=jnp.zeros((nstat,), jnp.int32))
+    return _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
+                  mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
+                  done=_packet_finished(s, best, s.j_first, cfg.any_hit),
+                  stats=jnp.zeros((nstat,), jnp.int32))
+
+
+def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
+    s, fallback = _setup(grid, o, d, tmin, tmax, active)
+    st = _init_state(cfg, s, o.shape[0])
     st = lax.while_loop(lambda st: ~st.done, lambda st: _step(grid, cfg, s, st), st)
     return st.best, fallback, st.stats
+
+
+def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
+    """All packets ``(Np, R, ...)`` through ``cfg.batch`` slots of one while-loop: when a
+    slot's packet finishes, its results are written out and the next packet is loaded,
+    so the vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet)."""
+    Np, R = o.shape[0], o.shape[1]
+    S = min(cfg.batch, Np)
+    nstat = len(STAT_NAMES) if cfg.stats else 0
+    setup = jax.vmap(lambda *a: _setup(grid, *a))
+    init = jax.vmap(lambda s: _init_state(cfg, s, R))
+    step = jax.vmap(lambda s, st: _step(grid, cfg, s, st))
+
+    def load(pid):
+        q = jnp.clip(pid, 0, Np - 1)
+        s, fb = setup(o[q], d[q], tmin[q], tmax[q], active[q] & (pid >= 0)[:, None])
+        return s, fb, init(s)
+
+    pid0 = jnp.arange(S, dtype=jnp.int32)
+    s0, fb0, st0 = load(pid0)
+    out_t = jnp.full((Np, R), jnp.inf)
+    out_p = jnp.full((Np, R), -1, jnp.int32)
+    out_fb = jnp.zeros((Np, R), bool).at[pid0].set(fb0)
+    out_st = jnp.zeros((Np, nstat), jnp.int32)
+
+    def cond(c):
+        return jnp.any(c[0] >= 0)
+
+    def body(c):
+        pid, nxt, s, st, out_t, out_p, out_fb, out_st = c
+        st = step(s, st)
+        fin = st.done & (pid >= 0)
+        tgt = jnp.where(fin, pid, Np)
+        out_t = out_t.at[tgt].set(st.best[0], mode="drop")
+        out_p = out_p.at[tgt].set(st.best[1], mode="drop")
+        out_st = out_st.at[tgt].set(st.stats, mode="drop")
+        # refill the finished slots with the next packets, in slot order
+        rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
+        new = jnp.where(fin, nxt + rank, pid)
+        new = jnp.where(fin & (new >= Np), -1, new)
+        nxt = nxt + jnp.sum(fin)
+        ns, nfb, nst = load(new)
+        out_fb = out_fb.at[jnp.where(fin & (new >= 0), new, Np)].set(nfb, mode="drop")
+        pick = lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        s = jax.tree.map(pick, ns, s)
+        st = jax.tree.map(pick, nst, st)
+        return new, nxt, s, st, out_t, out_p, out_fb, out_st
+
+    c = (jnp.where(st0.done & False, -1, pid0), jnp.int32(S), s0, st0, out_t, out_p, out_fb,
+         out_st)
+    _, _, _, _, out_t, out_p, out_fb, out_st = lax.while_loop(cond, body, c)
+    return (out_t, out_p), out_fb, out_st
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -319,9 +377,14 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     pad = lambda a, v: jnp.concatenate([a, jnp.full((npad - n,) + a.shape[1:], v, a.dtype)])
     active = jnp.arange(npad) < n
     args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 0.0), pad(tmax, 0.0), active)
-    args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
-    packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
-    best, fallback, stats = lax.map(lambda a: packet(*a), args)
+    if cfg.persistent:
+        pk = tuple(a.reshape((nb * cfg.batch, R) + a.shape[1:]) for a in args)
+        best, fallback, stats = _trace_persistent(grid, cfg, *pk)
+        args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
+    else:
+        args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
+        packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
+        best, fallback, stats = lax.map(lambda a: packet(*a), args)
     best = jax.tree.map(lambda a: a.reshape(-1), best)
     fallback = fallback.reshape(-1)
 

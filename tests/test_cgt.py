@@ -1,0 +1,105 @@
+"""Coherent grid traversal specifics: packets, statistics, switches, fallback, compiles."""
+
+import numpy as np
+import jax
+import pytest
+
+import jaxcgt
+from jaxcgt._src.cgt import trace_cgt
+from conftest import assert_hits_match, camera_rays, shared_scene
+
+
+@pytest.fixture(scope="module")
+def teapot():
+    mesh = jaxcgt.load_mesh(shared_scene("utah_teapot", "teapot.obj"))
+    grid = jaxcgt.build_grid(mesh)
+    o, d = camera_rays(grid.lo, grid.hi, 64, P=8)
+    return mesh, grid, o, d
+
+
+def test_ray_count_not_a_multiple_of_the_packet(teapot):
+    mesh, grid, o, d = teapot
+    full = jaxcgt.intersect(grid, o, d, method="dda")
+    for n in (1, 63, 1000, len(o) - 5):
+        h = jaxcgt.intersect(grid, o[:n], d[:n], method="cgt", packet_size=8)
+        assert h.t.shape == (n,) and h.prim.shape == (n,)
+        np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(full.prim)[:n])
+
+
+def test_mailbox_and_culling_change_statistics_not_hits(teapot):
+    mesh, grid, o, d = teapot
+    runs = {}
+    for mb in (True, False):
+        for cull in (True, False):
+            h, st = jaxcgt.intersect(grid, o, d, method="cgt", stats=True, mailbox=mb, cull=cull)
+            runs[mb, cull] = (h, {k: int(np.sum(v)) for k, v in st.items()})
+    base = runs[True, True][0]
+    for key, (h, st) in runs.items():
+        np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(base.prim), err_msg=str(key))
+        np.testing.assert_array_equal(np.asarray(h.t), np.asarray(base.t), err_msg=str(key))
+    s = {k: v[1] for k, v in runs.items()}
+    assert s[False, False]["tested"] > s[True, False]["tested"] > 0      # mailbox saves tests
+    assert s[False, False]["tested"] > s[False, True]["tested"] > 0      # culling saves tests
+    assert s[True, True]["mailboxed"] > 0 and s[True, True]["culled"] > 0
+    assert s[False, True]["mailboxed"] == 0 and s[True, False]["culled"] == 0
+    # every fetched reference is culled, mailboxed or tested
+    for st in s.values():
+        assert st["refs"] == st["culled"] + st["mailboxed"] + st["tested"]
+
+
+def test_statistics_are_consistent(teapot):
+    mesh, grid, o, d = teapot
+    h, st = jaxcgt.intersect(grid, o, d, method="cgt", stats=True, packet_size=8)
+    assert set(st) == set(jaxcgt.STAT_NAMES)
+    npk = len(o) // 64
+    for v in st.values():
+        assert v.shape == (npk,) and np.all(np.asarray(v) >= 0)
+    it = np.asarray(st["iterations"])
+    assert it.max() > 0
+    assert np.all(np.asarray(st["ray_tests"]) <= 64 * np.asarray(st["tested"]))
+    assert int(np.sum(st["fallback_rays"])) == 0          # coherent primary rays never fall back
+
+
+def test_incoherent_packets_fall_back_and_stay_exact():
+    v, f = jaxcgt.icosphere(2)
+    grid = jaxcgt.build_grid(v, f)
+    rng = np.random.default_rng(0)
+    o = rng.uniform(-0.5, 0.5, (512, 3)).astype(np.float32)
+    d = rng.normal(size=(512, 3)).astype(np.float32)
+    d[::3, 0] = 0.0                                        # zero components
+    h, st = jaxcgt.intersect(grid, o, d, method="cgt", stats=True)
+    assert int(np.sum(st["fallback_rays"])) > 0
+    assert np.all(np.asarray(h.hit))                       # inside a closed sphere
+    assert_hits_match(h, v[f], o, d)
+
+
+def test_camera_inside_the_grid():
+    mesh = jaxcgt.builtin_scene("marbles")
+    grid = jaxcgt.build_grid(mesh)
+    cam = jaxcgt.Camera(eye=[0.0, 0.0, 0.9], target=[0.0, 0.0, -1.0], fov=70.0)
+    o, d = cam.rays(48, 48)
+    a = jaxcgt.intersect(grid, o, d, method="cgt")
+    assert np.all(np.asarray(a.hit))                       # inside the box everything hits
+    assert_hits_match(a, np.asarray(mesh.triangles), o, d)
+
+
+def test_second_frame_compiles_nothing(teapot):
+    mesh, grid, o, d = teapot
+    jaxcgt.intersect(grid, o, d, method="cgt")
+    before = trace_cgt._cache_size()
+    rng = np.random.default_rng(1)
+    for k in range(2):
+        v = np.asarray(mesh.vertices) * (1 + 0.01 * k) + rng.normal(size=(3,)).astype(np.float32)
+        g2 = jaxcgt.build_grid(v, mesh.faces, resolution=grid.resolution, capacity=grid.capacity)
+        jax.block_until_ready(jaxcgt.intersect(g2, o, d, method="cgt"))
+    assert trace_cgt._cache_size() == before
+
+
+def test_cgt_under_jit_and_vmap(teapot):
+    mesh, grid, o, d = teapot
+    f = jax.jit(lambda g, o, d: jaxcgt.intersect(g, o, d, method="cgt").t)
+    t = f(grid, o, d)
+    np.testing.assert_array_equal(np.asarray(t), np.asarray(jaxcgt.intersect(grid, o, d).t))
+    shift = np.stack([o, o + np.float32(0.01)])
+    tv = jax.vmap(lambda oo: jaxcgt.intersect(grid, oo, d, method="cgt").t)(shift)
+    np.testing.assert_array_equal(np.asarray(tv[0]), np.asarray(t))

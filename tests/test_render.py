@@ -1,0 +1,76 @@
+"""Camera, tile order, first render, image output and the command line."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import jax.numpy as jnp
+from PIL import Image
+
+import jaxcgt
+
+
+def test_tile_order_roundtrip():
+    for w, h, P in [(16, 8, 4), (13, 7, 8), (33, 17, 16)]:
+        cam = jaxcgt.Camera(eye=[0, 0, 3.0], target=[0, 0, 0.0])
+        o, d = cam.rays(w, h, P)
+        hp, wp = -(-h // P) * P, -(-w // P) * P
+        assert o.shape == (hp * wp, 3)
+        idx = jnp.arange(hp * wp, dtype=jnp.float32)
+        img = np.asarray(jaxcgt.untile(idx, w, h, P))
+        assert img.shape == (h, w)
+        # the first packet is the top-left P x P tile, row-major inside
+        assert img[0, 0] == 0 and (P >= w or img[0, 1] == 1) and img[min(1, h - 1), 0] in (P, 0)
+        assert len(np.unique(img)) == w * h
+
+
+def test_primary_rays_are_unit_and_centred():
+    cam = jaxcgt.Camera(eye=[1.0, 2, 3], target=[1.0, 2, 0], fov=60.0)
+    o, d = cam.rays(64, 64, 8)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(d), axis=1), 1.0, rtol=1e-5)
+    img = np.asarray(jaxcgt.untile(d, 64, 64, 8))
+    c = 0.5 * (img[31, 31] + img[32, 32])
+    np.testing.assert_allclose(c / np.linalg.norm(c), [0, 0, -1], atol=1e-2)
+    # vertical field of view: the top row's centre ray makes fov/2 with the axis
+    top = 0.5 * (img[0, 31] + img[0, 32])
+    ang = np.degrees(np.arccos(-top[2] / np.linalg.norm(top)))
+    assert abs(ang - 30 * (63 / 64)) < 1.0
+
+
+def test_render_sphere_shape_and_content(tmp_path):
+    v, f = jaxcgt.icosphere(3)
+    mesh = jaxcgt.Mesh(vertices=v, faces=f)
+    cam = jaxcgt.Camera(eye=[0, 0, 4.0], target=[0, 0, 0.0], fov=40.0)
+    img = np.asarray(jaxcgt.render(mesh, cam, 40, 30))
+    assert img.shape == (30, 40, 3) and img.dtype == np.float32
+    assert np.all(np.isfinite(img))
+    centre, corner = img[15, 20], img[0, 0]
+    assert centre.mean() > 0.7 > corner.mean()              # head-on sphere is bright
+    path = tmp_path / "s.png"
+    jaxcgt.save_image(path, img)
+    with Image.open(path) as im:
+        assert im.size == (40, 30)
+
+
+def test_methods_render_identically():
+    mesh = jaxcgt.builtin_scene("marbles")
+    cam = jaxcgt.default_camera(mesh)
+    imgs = [np.asarray(jaxcgt.render(mesh, cam, 32, 32, method=m)) for m in ("cgt", "dda")]
+    np.testing.assert_allclose(imgs[0], imgs[1], atol=1e-5)
+
+
+def test_cli_renders_builtin_scene(tmp_path):
+    out = tmp_path / "m.png"
+    r = subprocess.run([sys.executable, "-m", "jaxcgt.cli", "render", "marbles", "-o", str(out),
+                        "--width", "48", "--height", "32"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    with Image.open(out) as im:
+        assert im.size == (48, 32)
+    assert "marbles" in r.stdout
+
+
+def test_cli_rejects_unknown_scene(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "jaxcgt.cli", "render", "nope", "-o",
+                        str(tmp_path / "x.png")], capture_output=True, text=True)
+    assert r.returncode != 0 and "neither a built-in scene" in r.stderr
