@@ -52,6 +52,13 @@ def main(argv=None):
     r.add_argument("--height", type=int, default=512)
     r.add_argument("--method", default="cgt", choices=["cgt", "dda", "brute"])
     r.add_argument("--packet", type=int, default=8, choices=[4, 8, 16])
+    sub.add_parser("bench", help="run the benchmark suite (see python -m jaxcgt.bench -h)",
+                   add_help=False)
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "bench":
+        from .bench import main as bench_main
+        return bench_main(argv[1:])
     args = p.parse_args(argv)
     if args.cmd == "render":
         _render(args)

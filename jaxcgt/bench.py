@@ -1,0 +1,287 @@
+"""Benchmark suite: ``python -m jaxcgt.bench`` (or ``jaxcgt bench``).
+
+Reproduces the paper's per-scene figures (build time, raycast fps, CGT vs single-ray DDA,
+packet sizes, triangle tests with and without mailboxing and culling) on the shared and
+built-in scenes, printing markdown tables and writing every figure as JSON. Compile time is
+reported apart from run time (median of several runs after a warm-up), and every method's
+hits are validated against brute force on a sample of rays: a mismatch fails the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._src.cgt import STAT_NAMES, CGTConfig, trace_cgt
+from ._src.dda import trace_dda
+from ._src.grid import build_grid, build_grid_static
+from ._src.mesh import load_mesh
+from ._src.query import intersect
+from ._src.scenes import builtin_scene, default_camera
+
+SHARED = os.environ.get("JAXCGT_SHARED", os.path.join(os.getcwd(), "..", "shared", "scenes"))
+
+#: scene name -> (paper scene, file under shared/scenes or None for built-in)
+SCENES = {
+    "marbles": ("Marbles (8.8K)", None),
+    "hand": ("Hand (16K)", ("utah_hand", "hand_00.obj")),
+    "toasters": ("Toys (11K)", ("utah_toasters", "Toasters004.obj")),
+    "ben": ("Poser (78K)", ("utah_ben", "ben_00_quantized.ply")),
+    "teapot": (None, ("utah_teapot", "teapot.obj")),
+    "bunny": (None, ("stanford_bunny", "stanford-bunny.obj")),
+}
+BUILD_SCALING = ["toasters", "hand", "bunny", "horse", "buddha"]
+EXTRA_MESHES = {"horse": ("cyberware_horse", "horse.ply"),
+                "buddha": ("stanford_happy_buddha", "happy_buddha_quantized.ply")}
+
+#: Wald et al. 2006, 1024x1024 on a dual 3.2 GHz Xeon: raycast fps / full fps
+PAPER_FPS = {"Hand (16K)": (34.5, 15.3), "Poser (78K)": (15.8, 7.8), "Toys (11K)": (29.3, 10.2),
+             "Marbles (8.8K)": (57.1, 26.2), "Fairy (174K)": (3.4, 1.2)}
+PAPER_NOTES = ("paper: CGT 6.5x-20.9x (usually 10x) faster than single-ray 3D-DDA; mailboxing "
+               "cuts tests up to 2x, frustum culling 4x-9x; best packets 4x4 or 8x8; "
+               "2.2M-triangle build in 110 ms")
+
+
+def _machine():
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "numpy": np.__version__, "platform": platform.platform(),
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def _time(fn, runs):
+    """(first-call seconds, median of ``runs`` later calls)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return first, statistics.median(ts)
+
+
+def _load(name):
+    if name in SCENES and SCENES[name][1] is None:
+        return builtin_scene(name)
+    rel = SCENES[name][1] if name in SCENES else EXTRA_MESHES[name]
+    path = os.path.join(SHARED, *rel)
+    if not os.path.exists(path):
+        return None
+    return load_mesh(path)
+
+
+def _validate(grid, o, d, hits, label, sample=256, seed=0):
+    """Compare ``hits`` with brute force on a sample of rays; returns mismatch count (ties at
+    the same t, to float32 rounding, are not mismatches)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(o), min(sample, len(o)), replace=False)
+    ref = intersect(grid, o[idx], d[idx], method="brute")
+    pa, pb = np.asarray(hits.prim)[idx], np.asarray(ref.prim)
+    ta, tb = np.asarray(hits.t)[idx], np.asarray(ref.t)
+    scale = float(np.max(np.abs(np.asarray(grid.hi) - np.asarray(grid.lo))))
+    with np.errstate(invalid="ignore"):
+        tie = np.isfinite(ta) & np.isfinite(tb) & (np.abs(ta - tb) <= 1e-4 * scale)
+    bad = (pa != pb) & ~tie
+    if bad.any():
+        print(f"VALIDATION FAILED: {label}: {int(bad.sum())} of {len(idx)} sampled rays differ "
+              "from brute force", file=sys.stderr)
+    return int(bad.sum())
+
+
+def bench_scene(name, width, height, packets, methods, runs):
+    mesh = _load(name)
+    if mesh is None:
+        return None
+    paper = SCENES.get(name, (None,))[0]
+    out = {"scene": name, "paper_scene": paper, "triangles": mesh.num_triangles,
+           "width": width, "height": height}
+    grid = build_grid(mesh)
+    tris = mesh.triangles
+    first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
+    out.update(resolution=list(grid.resolution), refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
+               capacity=grid.capacity, build_compile_s=first - med, build_ms=1e3 * med)
+    cam = default_camera(mesh)
+    mismatches = 0
+    nrays = width * height
+    if "dda" in methods:
+        o, d = cam.rays(width, height, 8)
+        t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+        first, med = _time(lambda: trace_dda(grid, o, d, t0, t1)[0].t, runs)
+        hits, iters = trace_dda(grid, o, d, t0, t1)
+        mismatches += _validate(grid, o, d, hits, f"{name}/dda")
+        out["dda"] = {"compile_s": first - med, "ms": 1e3 * med, "mrays_s": nrays / med / 1e6,
+                      "fps": 1 / med, "iterations_per_ray": float(np.mean(np.asarray(iters)))}
+    if "cgt" in methods:
+        out["cgt"] = {}
+        for P in packets:
+            o, d = cam.rays(width, height, P)
+            t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+            cfg = CGTConfig(packet_size=P)
+            first, med = _time(lambda: trace_cgt(grid, o, d, t0, t1, cfg)[0].t, runs)
+            hits, _ = trace_cgt(grid, o, d, t0, t1, cfg)
+            mismatches += _validate(grid, o, d, hits, f"{name}/cgt{P}")
+            r = {"compile_s": first - med, "ms": 1e3 * med, "mrays_s": nrays / med / 1e6,
+                 "fps": 1 / med}
+            if "dda" in out:
+                r["speedup_vs_dda"] = out["dda"]["ms"] / r["ms"]
+            out["cgt"][str(P)] = r
+        # triangle tests per ray, with and without mailboxing and culling (P = 8)
+        P = 8 if 8 in packets else packets[0]
+        o, d = cam.rays(width, height, P)
+        t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+        tests = {}
+        for mb in (True, False):
+            for cull in (True, False):
+                cfg = CGTConfig(packet_size=P, stats=True, mailbox=mb, cull=cull)
+                _, st = trace_cgt(grid, o, d, t0, t1, cfg)
+                st = np.asarray(st).sum(axis=0)
+                s = dict(zip(STAT_NAMES, st.tolist()))
+                tests[f"mailbox={mb},cull={cull}"] = {
+                    "ray_tests_per_ray": s["ray_tests"] / nrays,
+                    "triangles_per_packet": s["tested"] / (len(o) // P ** 2),
+                    "iterations_per_packet": s["iterations"] / (len(o) // P ** 2),
+                    "cells_per_packet": s["cells"] / (len(o) // P ** 2),
+                    "fallback_rays": s["fallback_rays"]}
+        out["tests_per_ray"] = tests
+    out["mismatches"] = mismatches
+    return out
+
+
+def bench_build_scaling(names, runs):
+    rows = []
+    for name in names:
+        mesh = _load(name)
+        if mesh is None:
+            continue
+        grid = build_grid(mesh)
+        tris = mesh.triangles
+        first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
+        rows.append({"scene": name, "triangles": mesh.num_triangles,
+                     "resolution": list(grid.resolution), "refs": int(grid.num_refs),
+                     "compile_s": first - med, "build_ms": 1e3 * med})
+    if len(rows) >= 2:
+        x = np.array([r["triangles"] for r in rows]) / 1e6
+        y = np.array([r["build_ms"] for r in rows])
+        slope = float(np.polyfit(x, y, 1)[0])
+    else:
+        slope = None
+    return {"rows": rows, "ms_per_million_triangles": slope}
+
+
+def markdown(result):
+    m = result["machine"]
+    lines = [f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}", ""]
+    lines.append("| scene | paper | tris | grid | refs/tri | build ms | DDA Mrays/s | "
+                 + " | ".join(f"CGT{P} Mrays/s (fps)" for P in result["packets"])
+                 + " | CGT/DDA | paper raycast fps |")
+    lines.append("|" + "---|" * (9 + len(result["packets"])))
+    for s in result["scenes"]:
+        dda = s.get("dda", {})
+        cg = s.get("cgt", {})
+        best = max((v["mrays_s"] for v in cg.values()), default=None)
+        sp = (best / dda["mrays_s"]) if best and dda else None
+        paper = PAPER_FPS.get(s["paper_scene"] or "", (None,))[0]
+        lines.append(
+            f"| {s['scene']} | {s['paper_scene'] or '-'} | {s['triangles']} | "
+            f"{'x'.join(map(str, s['resolution']))} | {s['refs_per_tri']:.2f} | "
+            f"{s['build_ms']:.1f} | {dda.get('mrays_s', float('nan')):.2f} | "
+            + " | ".join(f"{cg[str(P)]['mrays_s']:.2f} ({cg[str(P)]['fps']:.2f})"
+                         if str(P) in cg else "-" for P in result["packets"])
+            + f" | {sp:.1f}x | {paper if paper else '-'} |" if sp else " | - | - |")
+    lines += ["", "Triangle tests per ray (CGT, P = 8), by mailboxing / frustum culling:", "",
+              "| scene | both | mailbox only | culling only | neither | mailbox saves | culling saves |",
+              "|---|---|---|---|---|---|---|"]
+    for s in result["scenes"]:
+        t = s.get("tests_per_ray")
+        if not t:
+            continue
+        g = lambda mb, c: t[f"mailbox={mb},cull={c}"]["ray_tests_per_ray"]
+        lines.append(f"| {s['scene']} | {g(True, True):.1f} | {g(True, False):.1f} | "
+                     f"{g(False, True):.1f} | {g(False, False):.1f} | "
+                     f"{g(False, True) / max(g(True, True), 1e-9):.2f}x | "
+                     f"{g(True, False) / max(g(True, True), 1e-9):.2f}x |")
+    lines += ["", "Compile time (s, first call minus a warm call):", "",
+              "| scene | build | DDA | " + " | ".join(f"CGT{P}" for P in result["packets"]) + " |",
+              "|" + "---|" * (3 + len(result["packets"]))]
+    for s in result["scenes"]:
+        cg = s.get("cgt", {})
+        lines.append(f"| {s['scene']} | {s['build_compile_s']:.1f} | "
+                     f"{s.get('dda', {}).get('compile_s', float('nan')):.1f} | "
+                     + " | ".join(f"{cg[str(P)]['compile_s']:.1f}" if str(P) in cg else "-"
+                                  for P in result["packets"]) + " |")
+    bs = result.get("build_scaling")
+    if bs and bs["rows"]:
+        lines += ["", "Grid build scaling:", "", "| mesh | triangles | grid | refs | build ms |",
+                  "|---|---|---|---|---|"]
+        for r in bs["rows"]:
+            lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
+                         f"| {r['refs']} | {r['build_ms']:.1f} |")
+        if bs["ms_per_million_triangles"] is not None:
+            lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
+    lines += ["", PAPER_NOTES]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="jaxcgt bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes, for CI (a smoke test)")
+    p.add_argument("--json", help="write every figure to this JSON file")
+    p.add_argument("--scenes", help="comma-separated: " + ",".join(SCENES))
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--packet", help="comma-separated packet sizes (4,8,16)")
+    p.add_argument("--methods", default="cgt,dda")
+    p.add_argument("--runs", type=int)
+    p.add_argument("--build-scaling", action="store_true", help="also time builds up to 1M tris")
+    a = p.parse_args(argv)
+    scenes = (a.scenes.split(",") if a.scenes else
+              (["marbles", "hand"] if a.quick else ["marbles", "hand", "toasters", "ben"]))
+    w = a.width or (96 if a.quick else 1024)
+    h = a.height or (96 if a.quick else 1024)
+    packets = [int(x) for x in a.packet.split(",")] if a.packet else ([8] if a.quick else [4, 8, 16])
+    runs = a.runs or (2 if a.quick else 5)
+    methods = a.methods.split(",")
+    result = {"machine": _machine(), "packets": packets, "scenes": []}
+    for name in scenes:
+        r = bench_scene(name, w, h, packets, methods, runs)
+        if r is None:
+            print(f"skipped {name}: shared scene not found under {SHARED}", file=sys.stderr)
+            continue
+        result["scenes"].append(r)
+        print(f"done {name}", file=sys.stderr, flush=True)
+    if a.build_scaling:
+        result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs)
+    print(markdown(result))
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    bad = sum(s["mismatches"] for s in result["scenes"])
+    if bad:
+        print(f"{bad} validation mismatches", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
