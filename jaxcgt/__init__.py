@@ -5,7 +5,11 @@ Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebu
 (watertight ray/triangle test), `query` (the `intersect` / `occluded` API), `render`.
 """
 
-from ._src.camera import Camera, untile
+from ._src.devices import configure_host_devices as _configure_host_devices
+
+_configure_host_devices()      # one XLA CPU device per core (see jaxcgt/_src/devices.py)
+
+from ._src.camera import Camera, untile  # noqa: E402
 from ._src.cgt import STAT_NAMES, CGTConfig
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits

@@ -22,8 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._src.cgt import STAT_NAMES, CGTConfig, trace_cgt
-from ._src.dda import trace_dda
 from ._src.grid import build_grid, build_grid_static
 from ._src.mesh import load_mesh
 from ._src.query import intersect
@@ -126,20 +124,18 @@ def bench_scene(name, width, height, packets, methods, runs):
     nrays = width * height
     if "dda" in methods:
         o, d = cam.rays(width, height, 8)
-        t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
-        first, med = _time(lambda: trace_dda(grid, o, d, t0, t1)[0].t, runs)
-        hits, iters = trace_dda(grid, o, d, t0, t1)
+        first, med = _time(lambda: intersect(grid, o, d, method="dda").t, runs)
+        hits, st = intersect(grid, o, d, method="dda", stats=True)
         mismatches += _validate(grid, o, d, hits, f"{name}/dda")
         out["dda"] = {"compile_s": first - med, "ms": 1e3 * med, "mrays_s": nrays / med / 1e6,
-                      "fps": 1 / med, "iterations_per_ray": float(np.mean(np.asarray(iters)))}
+                      "fps": 1 / med,
+                      "iterations_per_ray": float(np.mean(np.asarray(st["iterations"])))}
     if "cgt" in methods:
         out["cgt"] = {}
         for P in packets:
             o, d = cam.rays(width, height, P)
-            t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
-            cfg = CGTConfig(packet_size=P)
-            first, med = _time(lambda: trace_cgt(grid, o, d, t0, t1, cfg)[0].t, runs)
-            hits, _ = trace_cgt(grid, o, d, t0, t1, cfg)
+            first, med = _time(lambda: intersect(grid, o, d, method="cgt", packet_size=P).t, runs)
+            hits = intersect(grid, o, d, method="cgt", packet_size=P)
             mismatches += _validate(grid, o, d, hits, f"{name}/cgt{P}")
             r = {"compile_s": first - med, "ms": 1e3 * med, "mrays_s": nrays / med / 1e6,
                  "fps": 1 / med}
@@ -149,14 +145,12 @@ def bench_scene(name, width, height, packets, methods, runs):
         # triangle tests per ray, with and without mailboxing and culling (P = 8)
         P = 8 if 8 in packets else packets[0]
         o, d = cam.rays(width, height, P)
-        t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
         tests = {}
         for mb in (True, False):
             for cull in (True, False):
-                cfg = CGTConfig(packet_size=P, stats=True, mailbox=mb, cull=cull)
-                _, st = trace_cgt(grid, o, d, t0, t1, cfg)
-                st = np.asarray(st).sum(axis=0)
-                s = dict(zip(STAT_NAMES, st.tolist()))
+                _, st = intersect(grid, o, d, method="cgt", packet_size=P, stats=True,
+                                  mailbox=mb, cull=cull)
+                s = {k: int(np.sum(np.asarray(v))) for k, v in st.items()}
                 tests[f"mailbox={mb},cull={cull}"] = {
                     "ray_tests_per_ray": s["ray_tests"] / nrays,
                     "triangles_per_packet": s["tested"] / (len(o) // P ** 2),
@@ -166,6 +160,25 @@ def bench_scene(name, width, height, packets, methods, runs):
         out["tests_per_ray"] = tests
     out["mismatches"] = mismatches
     return out
+
+
+def bench_devices(name, width, height, runs):
+    """CGT (P = 8, 16) and DDA on 1 device vs all local devices (packets sharded)."""
+    mesh = _load(name)
+    if mesh is None:
+        return None
+    grid = build_grid(mesh)
+    cam = default_camera(mesh)
+    rows = []
+    ndev = len(jax.local_devices())
+    for method, P in (("dda", 8), ("cgt", 8), ("cgt", 16)):
+        o, d = cam.rays(width, height, P)
+        for dev in sorted({1, ndev}):
+            _, med = _time(lambda: intersect(grid, o, d, method=method, packet_size=P,
+                                             devices=dev).t, runs)
+            rows.append({"method": method, "packet": P, "devices": dev, "ms": 1e3 * med,
+                         "mrays_s": len(o) / med / 1e6})
+    return {"scene": name, "width": width, "height": height, "rows": rows}
 
 
 def bench_build_scaling(names, runs):
@@ -191,7 +204,8 @@ def bench_build_scaling(names, runs):
 
 def markdown(result):
     m = result["machine"]
-    lines = [f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}", ""]
+    lines = [f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+             f"{result['local_devices']} XLA devices", ""]
     lines.append("| scene | paper | tris | grid | refs/tri | build ms | DDA Mrays/s | "
                  + " | ".join(f"CGT{P} Mrays/s (fps)" for P in result["packets"])
                  + " | CGT/DDA | paper raycast fps |")
@@ -230,6 +244,14 @@ def markdown(result):
                      f"{s.get('dda', {}).get('compile_s', float('nan')):.1f} | "
                      + " | ".join(f"{cg[str(P)]['compile_s']:.1f}" if str(P) in cg else "-"
                                   for P in result["packets"]) + " |")
+    dv = result.get("devices")
+    if dv:
+        lines += ["", f"Devices ({dv['scene']}, {dv['width']}x{dv['height']}; packets sharded "
+                  "over XLA host devices):", "", "| method | packet | devices | ms | Mrays/s |",
+                  "|---|---|---|---|---|"]
+        for r in dv["rows"]:
+            lines.append(f"| {r['method']} | {r['packet']} | {r['devices']} | {r['ms']:.0f} | "
+                         f"{r['mrays_s']:.2f} |")
     bs = result.get("build_scaling")
     if bs and bs["rows"]:
         lines += ["", "Grid build scaling:", "", "| mesh | triangles | grid | refs | build ms |",
@@ -262,7 +284,8 @@ def main(argv=None):
     packets = [int(x) for x in a.packet.split(",")] if a.packet else ([8] if a.quick else [4, 8, 16])
     runs = a.runs or (2 if a.quick else 5)
     methods = a.methods.split(",")
-    result = {"machine": _machine(), "packets": packets, "scenes": []}
+    result = {"machine": _machine(), "devices": None, "packets": packets, "scenes": [],
+              "local_devices": len(jax.local_devices())}
     for name in scenes:
         r = bench_scene(name, w, h, packets, methods, runs)
         if r is None:
@@ -270,6 +293,8 @@ def main(argv=None):
             continue
         result["scenes"].append(r)
         print(f"done {name}", file=sys.stderr, flush=True)
+    if not a.quick and "hand" in scenes:
+        result["devices"] = bench_devices("hand", w, h, runs)
     if a.build_scaling:
         result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs)
     print(markdown(result))

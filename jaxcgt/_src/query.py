@@ -15,6 +15,7 @@ import numpy as np
 from .brute import trace_brute
 from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
+from .devices import shard_rays
 from .grid import Grid
 from .hits import Hits
 
@@ -68,23 +69,33 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
     return o, d, t0, t1
 
 
-def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull):
+def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
+           devices=None):
+    rays = (o, d, t0, t1)
     if method == "brute":
         return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None
     if method == "dda":
-        hits, iters = trace_dda(grid, o, d, t0, t1, any_hit=any_hit)
+        hits, iters = shard_rays(_dda_fn, grid, rays, 1, devices, any_hit=any_hit)
         return hits, ({"iterations": iters} if stats else None)
     cfg = CGTConfig(packet_size=packet_size, any_hit=any_hit, stats=stats, mailbox=mailbox,
                     cull=cull)
-    hits, st = trace_cgt(grid, o, d, t0, t1, cfg)
+    hits, st = shard_rays(_cgt_fn, grid, rays, packet_size ** 2, devices, cfg=cfg)
     if stats:
         st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
     return hits, st
 
 
+def _dda_fn(grid, o, d, t0, t1, any_hit):
+    return trace_dda(grid, o, d, t0, t1, any_hit=any_hit)
+
+
+def _cgt_fn(grid, o, d, t0, t1, cfg):
+    return trace_cgt(grid, o, d, t0, t1, cfg)
+
+
 def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
               tmax=float("inf"), packet_size: int = 8, stats: bool = False,
-              mailbox: bool = True, cull: bool = True):
+              mailbox: bool = True, cull: bool = True, devices: int | None = None):
     """Closest hits of rays against the grid's triangles.
 
     Args:
@@ -98,23 +109,27 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
       stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
         DDA: loop iterations per ray).
       mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits).
+      devices: how many local devices to shard whole packets over (default: all; 1: none).
+        The hits do not depend on it.
     Returns:
       `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)``;
       ``(Hits, dict)`` when ``stats``.
     """
     o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
-    hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull)
+    hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull,
+                      devices)
     return (hits, st) if stats else hits
 
 
 def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
              tmax=float("inf"), packet_size: int = 8, mailbox: bool = True,
-             cull: bool = True):
+             cull: bool = True, devices: int | None = None):
     """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
 
     Same traversal as `intersect`, with any-hit termination (for shadow rays: origin on the
     surface, direction ``light - origin``, ``tmax`` just below 1).
     """
     o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
-    hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull)
+    hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
+                     devices)
     return hits.prim >= 0
