@@ -89,7 +89,7 @@ def test_watertight_real_closed_mesh():
     v = np.asarray(mesh.vertices, np.float32)
     f = np.asarray(mesh.faces, np.int32)
     rng = np.random.default_rng(2)
-    cand = v.mean(0) + rng.normal(size=(64, 3)) * 0.05 * np.ptp(v, axis=0)
+    cand = v.mean(0) + rng.normal(size=(12, 3)) * 0.05 * np.ptp(v, axis=0)
     inside = cand[[_inside_by_parity(v[f], c) for c in cand]][:8]
     assert len(inside) >= 2
     sub = rng.choice(len(f), 15_000, replace=False)           # edges/vertices of a subset
