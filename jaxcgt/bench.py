@@ -107,17 +107,18 @@ def _validate(grid, o, d, hits, label, sample=256, seed=0):
     return int(bad.sum())
 
 
-def bench_scene(name, width, height, packets, methods, runs):
+def bench_scene(name, width, height, packets, methods, runs, tighten=False):
     mesh = _load(name)
     if mesh is None:
         return None
     paper = SCENES.get(name, (None,))[0]
     out = {"scene": name, "paper_scene": paper, "triangles": mesh.num_triangles,
            "width": width, "height": height}
-    grid = build_grid(mesh)
+    grid = build_grid(mesh, tighten=tighten)
     tris = mesh.triangles
-    first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
-    out.update(resolution=list(grid.resolution), refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
+    first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity, tighten),
+                       runs)
+    out.update(tighten=tighten, stored_refs=int(grid.cell_start[-1]),resolution=list(grid.resolution), refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
                capacity=grid.capacity, build_compile_s=first - med, build_ms=1e3 * med)
     cam = default_camera(mesh)
     mismatches = 0
@@ -276,6 +277,8 @@ def main(argv=None):
     p.add_argument("--methods", default="cgt,dda")
     p.add_argument("--runs", type=int)
     p.add_argument("--build-scaling", action="store_true", help="also time builds up to 1M tris")
+    p.add_argument("--tighten", action="store_true",
+                   help="build grids with the triangle-plane/cell overlap test")
     a = p.parse_args(argv)
     scenes = (a.scenes.split(",") if a.scenes else
               (["marbles", "hand"] if a.quick else ["marbles", "hand", "toasters", "ben"]))
@@ -287,7 +290,7 @@ def main(argv=None):
     result = {"machine": _machine(), "devices": None, "packets": packets, "scenes": [],
               "local_devices": len(jax.local_devices())}
     for name in scenes:
-        r = bench_scene(name, w, h, packets, methods, runs)
+        r = bench_scene(name, w, h, packets, methods, runs, a.tighten)
         if r is None:
             print(f"skipped {name}: shared scene not found under {SHARED}", file=sys.stderr)
             continue
