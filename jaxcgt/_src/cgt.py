@@ -7,11 +7,12 @@ in closed form so it cannot drift), clamped to the grid and to the packet's foot
 
 One `lax.while_loop` iteration does a packet's worth of work (the point of CGT): it fetches
 ``fetch`` references from a window of up to ``window`` cell runs spanning up to ``lookahead``
-slices, rejects those outside the frustum (culling) or already tested (hashed mailbox),
-compacts the survivors, and tests up to ``test`` triangles against all rays of the packet at
-once. The cursor only advances past references it has consumed, so nothing is dropped. The
-packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
-or the cursor leaves the packet's slice range.
+slices, rejects those outside the frustum (culling) or already tested (a mailbox of the
+packet's recently tested ids), compacts the survivors, and tests up to ``test`` triangles
+against all rays of the packet at once. The cursor only advances past references it has
+consumed, so nothing is dropped. At each slice start the frustum shrinks to the rays still
+searching. The packet stops when every live ray's closest hit lies before the entry of the
+cursor's slice, or the cursor leaves the packet's slice range.
 
 Rays whose direction along ``K`` is zero, opposite to the packet's, or too shallow for a
 finite frustum are traced by the single-ray DDA instead (counted as fallback rays).
@@ -25,6 +26,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .dda import clip_to_grid, dda_tp
@@ -141,7 +143,7 @@ def _setup(grid, o, d, tmin, tmax, active):
     return setup, fallback
 
 
-_LO = jnp.array([True, False, True, False, True, False, True, False])
+_LO = np.array([True, False, True, False, True, False, True, False])  # min or max per entry
 
 
 def _frustum(s: _Setup, rays):
@@ -295,8 +297,9 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     nsel = jnp.minimum(ccum[-1], T)
     buf = jnp.where((k < nsel) & (src < cut), tri[jnp.minimum(src, C - 1)], -1)
     mail = st.mail
-    if cfg.mailbox:
-        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
+    if cfg.mailbox:   # push the nsel ids just tested (valid slots come first in buf)
+        i = jnp.arange(M, dtype=jnp.int32)
+        mail = jnp.where(i < nsel, buf[jnp.minimum(i, T - 1)], mail[jnp.clip(i - nsel, 0, M - 1)])
 
     # -- packet-wide ray/triangle test -----------------------------------------------------
     bvalid = buf >= 0
@@ -395,8 +398,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         st = jax.tree.map(pick, nst, st)
         return new, nxt, s, st, out_t, out_p, out_fb, out_st
 
-    c = (jnp.where(st0.done & False, -1, pid0), jnp.int32(S), s0, st0, out_t, out_p, out_fb,
-         out_st)
+    c = (pid0, jnp.int32(S), s0, st0, out_t, out_p, out_fb, out_st)
     _, _, _, _, out_t, out_p, out_fb, out_st = lax.while_loop(cond, body, c)
     return (out_t, out_p), out_fb, out_st
 
