@@ -114,10 +114,12 @@ def bench_scene(name, width, height, packets, methods, runs, tighten=False):
     paper = SCENES.get(name, (None,))[0]
     out = {"scene": name, "paper_scene": paper, "triangles": mesh.num_triangles,
            "width": width, "height": height}
-    grid = build_grid(mesh, tighten=tighten)
+    t0 = time.perf_counter()
+    grid = jax.block_until_ready(build_grid(mesh, tighten=tighten))   # compiles the build
+    first = time.perf_counter() - t0
     tris = mesh.triangles
-    first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity, tighten),
-                       runs)
+    _, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity, tighten),
+                   runs)
     out.update(tighten=tighten, stored_refs=int(grid.cell_start[-1]),resolution=list(grid.resolution), refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
                capacity=grid.capacity, build_compile_s=first - med, build_ms=1e3 * med)
     cam = default_camera(mesh)
@@ -188,9 +190,11 @@ def bench_build_scaling(names, runs):
         mesh = _load(name)
         if mesh is None:
             continue
-        grid = build_grid(mesh)
+        t0 = time.perf_counter()
+        grid = jax.block_until_ready(build_grid(mesh))
+        first = time.perf_counter() - t0
         tris = mesh.triangles
-        first, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
+        _, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
         rows.append({"scene": name, "triangles": mesh.num_triangles,
                      "resolution": list(grid.resolution), "refs": int(grid.num_refs),
                      "compile_s": first - med, "build_ms": 1e3 * med})

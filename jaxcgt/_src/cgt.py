@@ -9,10 +9,9 @@ One `lax.while_loop` iteration does a packet's worth of work (the point of CGT):
 ``fetch`` references from a window of up to ``window`` cell runs spanning up to ``lookahead``
 slices, rejects those outside the frustum (culling) or already tested (a mailbox of the
 packet's recently tested ids), compacts the survivors, and tests up to ``test`` triangles
-against all rays of the packet at once. The cursor only advances past references it has
-consumed, so nothing is dropped. At each slice start the frustum shrinks to the rays still
-searching. The packet stops when every live ray's closest hit lies before the entry of the
-cursor's slice, or the cursor leaves the packet's slice range.
+against all rays of the packet at once. The cursor only advances past references it has consumed, so nothing is dropped. The
+packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
+or the cursor leaves the packet's slice range.
 
 Rays whose direction along ``K`` is zero, opposite to the packet's, or too shallow for a
 finite frustum are traced by the single-ray DDA instead (counted as fallback rays).
@@ -26,7 +25,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from .dda import clip_to_grid, dda_tp
@@ -82,9 +80,8 @@ class _Setup(NamedTuple):
     sgn: jax.Array      # () +1 / -1 direction along K
     j_first: jax.Array  # () first / last slice (mirrored index)
     j_last: jax.Array
-    ray_box: jax.Array  # (R, 8) per ray: a_u, a_u, s_u, s_u, a_v, a_v, s_v, s_v
-    ray_foot: jax.Array  # (R, 4) per ray: min/max u, min/max v of its segment in the grid
-    kout: jax.Array     # (R,) mirrored-k coordinate at exit
+    box: jax.Array      # (8,) L_u, H_u, S_lo_u, S_hi_u, L_v, H_v, S_lo_v, S_hi_v
+    foot: jax.Array     # (4,) u_lo, u_hi, v_lo, v_hi footprint of all segments
     n: jax.Array        # (3,) int32 resolution
     stride: jax.Array   # (3,) int32 cell strides
 
@@ -125,11 +122,12 @@ def _setup(grid, o, d, tmin, tmax, active):
     j_last = jnp.where(jnp.any(live), j_last, -1.0)
     au = p_in[:, U] + (j_first - kin) * su        # u on the plane k = j_first
     av = p_in[:, V] + (j_first - kin) * sv
-    ray_box = jnp.stack([au, au, su, su, av, av, sv, sv], axis=-1)
-    ray_foot = jnp.stack([jnp.minimum(p_in[:, U], p_out[:, U]),
-                          jnp.maximum(p_in[:, U], p_out[:, U]),
-                          jnp.minimum(p_in[:, V], p_out[:, V]),
-                          jnp.maximum(p_in[:, V], p_out[:, V])], axis=-1)
+    box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
+                     lmin(av), lmax(av), lmin(sv), lmax(sv)])
+    foot = jnp.stack([lmin(jnp.minimum(p_in[:, U], p_out[:, U])),
+                      lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
+                      lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
+                      lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
     fr = ray_frame(d, kz=K)
     o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
     # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU
@@ -138,39 +136,14 @@ def _setup(grid, o, d, tmin, tmax, active):
                    perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
                    tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
-                   j_last=j_last.astype(jnp.int32), ray_box=ray_box, ray_foot=ray_foot,
-                   kout=kout, n=n, stride=stride)
+                   j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride)
     return setup, fallback
 
 
-_LO = np.array([True, False, True, False, True, False, True, False])  # min or max per entry
-
-
-def _frustum(s: _Setup, rays):
-    """Packet frustum of the rays in mask ``rays (R,)``: ``box (8,)`` = L_u, H_u, S_lo_u,
-    S_hi_u, L_v, H_v, S_lo_v, S_hi_v (u on the plane ``k = j_first`` and its slopes),
-    ``foot (4,)`` = the bounds in (u, v) of the rays' segments inside the grid."""
-    big = jnp.float32(3e38)
-    m = rays[:, None]
-    lo8 = jnp.min(jnp.where(m, s.ray_box, big), axis=0)
-    hi8 = jnp.max(jnp.where(m, s.ray_box, -big), axis=0)
-    lo4 = jnp.min(jnp.where(m, s.ray_foot, big), axis=0)
-    hi4 = jnp.max(jnp.where(m, s.ray_foot, -big), axis=0)
-    box = jnp.where(_LO, lo8, hi8)
-    foot = jnp.where(_LO[:4], lo4, hi4)
-    return box, foot
-
-
-def _rays_done(s: _Setup, best, j, any_hit):
-    """``(R,) bool``: ray needs nothing from slice ``j`` on (its hit lies before it)."""
-    t_enter = s.tin + ((j.astype(jnp.float32) - CELL_EPS) - s.kin) * s.inv_dk
-    return (best[0] < jnp.inf) if any_hit else (best[0] <= t_enter)
-
-
-def _slice_boxes(s: _Setup, box, foot, j):
+def _slice_boxes(s: _Setup, j):
     """Integer overlap boxes ``(u0, u1, v0, v1)`` of slices ``j (S,)`` (inclusive)."""
     dk = (j - s.j_first).astype(jnp.float32)
-    b, f = box, foot
+    b, f = s.box, s.foot
     eps = CELL_EPS
     u0 = jnp.maximum(b[0] + dk * b[2] + jnp.minimum(b[2], 0.0), f[0]) - eps
     u1 = jnp.minimum(b[1] + dk * b[3] + jnp.maximum(b[3], 0.0), f[1]) + eps
@@ -189,16 +162,15 @@ class _State(NamedTuple):
     r: jax.Array        # cursor reference offset within the segment
     mail: jax.Array     # (M,) mailbox of triangle ids
     best: tuple         # (t (R,), prim (R,))
-    box: jax.Array      # (8,) frustum of the rays still searching (see `_frustum`)
-    foot: jax.Array     # (4,)
-    j_end: jax.Array    # () last slice any of them needs
     done: jax.Array     # () bool
     stats: jax.Array    # (len(STAT_NAMES),) int32 (shape (0,) when stats are off)
 
 
-def _packet_finished(s: _Setup, best, j, j_end, any_hit):
+def _packet_finished(s: _Setup, best, j, any_hit):
     """Packet done: cursor past the last slice, or every live ray hit before slice ``j``."""
-    return (j > j_end) | jnp.all(_rays_done(s, best, j, any_hit) | ~s.live)
+    t_enter = s.tin + ((j.astype(jnp.float32) - CELL_EPS) - s.kin) * s.inv_dk
+    ray_done = (best[0] < jnp.inf) if any_hit else (best[0] <= t_enter)
+    return (j > s.j_last) | jnp.all(ray_done | ~s.live)
 
 
 def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
@@ -206,24 +178,12 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     contig = s.U == 0           # cells along U are adjacent in memory: one run per row
     nK = s.n[s.K]
 
-    # -- shrink the frustum to the rays still searching ------------------------------------
-    # Only at the start of a slice (g = r = 0): the cursor's segment numbering inside a
-    # slice must not change under it. Rays done at slice j stay done at every later slice.
-    fresh = (st.g == 0) & (st.r == 0)
-    searching = s.live & ~_rays_done(s, st.best, st.j, cfg.any_hit)
-    nbox, nfoot = _frustum(s, searching)
-    box = jnp.where(fresh, nbox, st.box)
-    foot = jnp.where(fresh, nfoot, st.foot)
-    kend = jnp.clip(jnp.floor(jnp.max(jnp.where(searching, s.kout, -3e38)) + CELL_EPS),
-                    -1, s.n[s.K] - 1).astype(jnp.int32)
-    j_end = jnp.where(fresh, jnp.minimum(st.j_end, kend), st.j_end)
-
     # -- the window: segments of slices j .. j+S-1 ------------------------------------------
     js = st.j + jnp.arange(S, dtype=jnp.int32)
-    u0, u1, v0, v1 = _slice_boxes(s, box, foot, js)
+    u0, u1, v0, v1 = _slice_boxes(s, js)
     nu = jnp.maximum(u1 - u0 + 1, 0)
     nv = jnp.maximum(v1 - v0 + 1, 0)
-    nseg = jnp.where((js <= j_end) & (nu > 0) & (nv > 0), jnp.where(contig, nv, nu * nv), 0)
+    nseg = jnp.where((js <= s.j_last) & (nu > 0) & (nv > 0), jnp.where(contig, nv, nu * nv), 0)
     avail = nseg - jnp.where(jnp.arange(S) == 0, st.g, 0)
     cum = jnp.cumsum(avail)
     w = jnp.arange(W + 1, dtype=jnp.int32)
@@ -264,7 +224,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
         kv = jnp.where(s.sgn > 0, gt[..., s.K], nK - gt[..., s.K])
         uv, vv = gt[..., s.U], gt[..., s.V]
         dk = kv - s.j_first.astype(jnp.float32)
-        b, f, e = box, foot, CELL_EPS
+        b, f, e = s.box, s.foot, CELL_EPS
         t_far = jnp.minimum(st.best[0], s.tout) if not cfg.any_hit else s.tout
         k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
         k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
@@ -297,9 +257,8 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     nsel = jnp.minimum(ccum[-1], T)
     buf = jnp.where((k < nsel) & (src < cut), tri[jnp.minimum(src, C - 1)], -1)
     mail = st.mail
-    if cfg.mailbox:   # push the nsel ids just tested (valid slots come first in buf)
-        i = jnp.arange(M, dtype=jnp.int32)
-        mail = jnp.where(i < nsel, buf[jnp.minimum(i, T - 1)], mail[jnp.clip(i - nsel, 0, M - 1)])
+    if cfg.mailbox:
+        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
 
     # -- packet-wide ray/triangle test -----------------------------------------------------
     bvalid = buf >= 0
@@ -320,7 +279,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     r_new = jnp.where(wstar < W, r_new, 0)
     j_new = jnp.where(in_win[wsel], st.j + sw[wsel], st.j + S)
     g_new = jnp.where(in_win[wsel], gw[wsel], 0)
-    done = _packet_finished(s, best, j_new, j_end, cfg.any_hit)
+    done = _packet_finished(s, best, j_new, cfg.any_hit)
 
     stats = st.stats
     if cfg.stats:
@@ -330,18 +289,15 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
             jnp.int32(1), j_new - st.j, i32(jnp.where(jnp.arange(W) < wstar, ncell_w[:W], 0)),
             cut, i32(culled & used), i32(mailboxed & used), ntest,
             ntest * i32(s.live), jnp.int32(0)])
-    return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, box=box, foot=foot,
-                  j_end=j_end, done=done, stats=stats)
+    return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
 
 
 def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
     nstat = len(STAT_NAMES) if cfg.stats else 0
     best = (jnp.full((R,), jnp.inf), jnp.full((R,), -1, jnp.int32))
-    box, foot = _frustum(s, s.live)
     return _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
-                  mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best, box=box,
-                  foot=foot, j_end=s.j_last,
-                  done=_packet_finished(s, best, s.j_first, s.j_last, cfg.any_hit),
+                  mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
+                  done=_packet_finished(s, best, s.j_first, cfg.any_hit),
                   stats=jnp.zeros((nstat,), jnp.int32))
 
 
