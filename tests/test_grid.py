@@ -106,6 +106,18 @@ def test_resolution_heuristic():
     assert np.prod(big) <= 1 << 24
 
 
+def test_cells_per_triangle_controls_resolution():
+    rng = np.random.default_rng(6)
+    tris = random_soup(rng, 500)
+    v, f = tris.reshape(-1, 3), np.arange(1500).reshape(-1, 3)
+    coarse = jaxcgt.build_grid(v, f, cells_per_triangle=1.0)
+    fine = jaxcgt.build_grid(v, f, cells_per_triangle=8.0)
+    ratio = np.prod(fine.resolution) / np.prod(coarse.resolution)
+    assert 5 < ratio < 12
+    with pytest.raises(ValueError, match="cells_per_triangle"):
+        jaxcgt.build_grid(v, f, cells_per_triangle=0.0)
+
+
 def test_flat_scene_builds_and_is_traced():
     rng = np.random.default_rng(4)
     v = np.concatenate([rng.uniform(-1, 1, (300, 2)), np.zeros((300, 1))], 1).astype(np.float32)

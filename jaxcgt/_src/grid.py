@@ -216,19 +216,24 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") ->
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
 
 
-def build_grid(vertices, faces=None, *, resolution=None, density: float = 4.0,
-               capacity: int | None = None, tighten: bool = False) -> Grid:
+def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: float = 4.0,
+               capacity: int | None = None, tighten: bool = False,
+               density: float | None = None) -> Grid:
     """Build a `Grid` over a mesh; grows the reference bucket instead of dropping triangles.
 
     Args:
       vertices: ``(V, 3)`` float positions, or a `Mesh` (then ``faces`` is omitted).
       faces: ``(F, 3)`` int vertex indices.
-      resolution: ``(nx, ny, nz)``; by default `grid_resolution` with ``density`` (the
-        heuristic's lambda, cells per triangle). Pass it (and ``capacity``) to keep one
-        compiled build across animation frames.
+      resolution: ``(nx, ny, nz)``; by default `grid_resolution` with
+        ``cells_per_triangle`` (the heuristic's lambda, about 3 to 5; ``density`` is an
+        alias). Pass it (and ``capacity``) to keep one compiled build across frames.
       capacity: reference bucket; rounded up to a power of two; grown when exceeded.
       tighten: also drop references whose cell the triangle's plane misses.
     """
+    if density is not None:
+        cells_per_triangle = density
+    if not cells_per_triangle > 0:
+        raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
     if isinstance(vertices, Mesh):
         if faces is not None:
             raise ValueError("pass either a Mesh or (vertices, faces), not both")
@@ -246,7 +251,7 @@ def build_grid(vertices, faces=None, *, resolution=None, density: float = 4.0,
         valid = np.asarray(triangle_valid(tris))
         pts = t[valid] if valid.any() else t
         resolution = grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)),
-                                     int(valid.sum()), density)
+                                     int(valid.sum()), cells_per_triangle)
     resolution = tuple(int(r) for r in resolution)
     if len(resolution) != 3 or min(resolution) < 1:
         raise ValueError(f"resolution must be three positive ints, got {resolution}")
