@@ -10,7 +10,7 @@ from hypothesis import settings
 
 import jax
 
-from reference import pair_test, reference_intersect
+from reference import reference_intersect
 
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
@@ -72,9 +72,6 @@ def assert_hits_match(hits, tris, o, d, tmin=0.0, tmax=np.inf, ref=None, scale=N
     dn = np.linalg.norm(d, axis=1)
     tol = 2e-5 * scale / dn + 1e-5 * np.abs(np.where(np.isfinite(rt), rt, 0))
     assert np.all((prim >= 0) == np.isfinite(t)), f"{label}: t finite iff prim >= 0"
-    # our own hit, re-evaluated in float64
-    ours_t, ours_b = pair_test(tris[np.maximum(prim, 0)], o, d)
-    ref_b = pair_test(tris[np.maximum(rp, 0)], o, d)[1]
     same = prim == rp
     both = same & (prim >= 0)
     with np.errstate(invalid="ignore"):

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 
 import jaxcgt
-from jaxcgt._src.grid import CELL_EPS, build_grid_static, count_references
+from jaxcgt._src.grid import build_grid_static, count_references
 from conftest import shared_scene
 
 

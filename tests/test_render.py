@@ -1,6 +1,5 @@
 """Camera, tile order, first render, image output and the command line."""
 
-import os
 import subprocess
 import sys
 

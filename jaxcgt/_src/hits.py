@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Hits", "empty_hits", "closest", "merge", "BIG_ID"]
+__all__ = ["Hits", "closest", "merge", "BIG_ID"]
 
 
 @jax.tree_util.register_dataclass
@@ -30,11 +30,6 @@ class Hits:
     def hit(self):
         """``(N,) bool`` True where the ray hit something."""
         return self.prim >= 0
-
-
-def empty_hits(shape) -> Hits:
-    return Hits(t=jnp.full(shape, jnp.inf, jnp.float32), prim=jnp.full(shape, -1, jnp.int32),
-                u=jnp.zeros(shape, jnp.float32), v=jnp.zeros(shape, jnp.float32))
 
 
 BIG_ID = 1 << 30

@@ -17,7 +17,6 @@ from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
 from .devices import shard_rays
 from .grid import Grid
-from .hits import Hits
 
 __all__ = ["intersect", "occluded", "METHODS", "PACKET_SIZES"]
 

@@ -9,7 +9,6 @@ import numpy as np
 
 from .camera import Camera, untile
 from .grid import Grid, build_grid
-from .mesh import Mesh
 from .numerics import safe_normalize
 from .query import intersect
 
