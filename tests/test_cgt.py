@@ -26,6 +26,17 @@ def test_ray_count_not_a_multiple_of_the_packet(teapot):
         np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(full.prim)[:n])
 
 
+def test_plain_vmapped_driver_equals_persistent_slots(teapot):
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    mesh, grid, o, d = teapot
+    t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+    a, _ = trace_cgt(grid, o, d, t0, t1, CGTConfig(persistent=True))
+    b, _ = trace_cgt(grid, o, d, t0, t1, CGTConfig(persistent=False, batch=8))
+    np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
+
+
 def test_mailbox_and_culling_change_statistics_not_hits(teapot):
     mesh, grid, o, d = teapot
     runs = {}

@@ -20,7 +20,9 @@ def test_tile_order_roundtrip():
         img = np.asarray(jaxcgt.untile(idx, w, h, P))
         assert img.shape == (h, w)
         # the first packet is the top-left P x P tile, row-major inside
-        assert img[0, 0] == 0 and (P >= w or img[0, 1] == 1) and img[min(1, h - 1), 0] in (P, 0)
+        assert img[0, 0] == 0 and img[0, 1] == 1 and img[1, 0] == P
+        if w > P:
+            assert img[0, P] == P * P                    # the second tile starts a packet
         assert len(np.unique(img)) == w * h
 
 

@@ -49,7 +49,8 @@ def test_all_degenerate_mesh_builds_and_misses():
     v = np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2]], np.float32)
     grid = jaxcgt.build_grid(v, np.array([[0, 1, 2]], np.int32))
     h = jaxcgt.intersect(grid, np.zeros((4, 3), np.float32) - 1, np.ones((4, 3), np.float32))
-    assert not np.any(np.asarray(h.hit)) and np.all(np.isnan(np.asarray(h.t)) == False)
+    assert not np.any(np.asarray(h.hit))
+    assert np.all(np.isinf(np.asarray(h.t))) and np.all(np.asarray(h.prim) == -1)
 
 
 @pytest.mark.parametrize("o, d, kw, match", [
