@@ -2,26 +2,50 @@
 
 Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebuild),
 `camera` (primary rays in packet order), `cgt` / `dda` / `brute` (traversals), `triangle`
-(watertight ray/triangle test), `query` (the `intersect` / `occluded` API), `render`.
+(watertight ray/triangle test), `query` (the `intersect` / `occluded` API), `scene`
+(static structure vs per-frame data), `shading`, `render` (full frames), `animation`
+(keyframes, rigid motion, procedural scenes), `animate` (frames to GIF/MP4).
 """
 
 from ._src.devices import configure_host_devices as _configure_host_devices
 
 _configure_host_devices()      # one XLA CPU device per core (see jaxcgt/_src/devices.py)
 
-from ._src.camera import Camera, untile  # noqa: E402
+from ._src.animate import AnimationRenderer, FrameTiming, animate  # noqa: E402
+from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_objects,
+                             interpolate_keyframes, load_animation, orbit_camera, view_camera)
+from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, CGTConfig
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
 from ._src.query import METHODS, PACKET_SIZES, intersect, occluded
-from ._src.render import render, save_image
-from ._src.scenes import BUILTIN_SCENES, builtin_scene, default_camera, icosphere
+from ._src.render import MODES, headlight, render, render_frame, save_image
+from ._src.scene import (Frame, Lights, Material, Materials, Scene, load_scene, make_scene,
+                         point_lights)
+from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
+                          builtin_animation, builtin_scene, checker_texture, default_camera,
+                          icosphere, shared_animation)
+from ._src.shading import Surface, shade, shadow_rays, surface, texture_lookup
 from ._src.triangle import intersect_triangles
 
 __version__ = "0.1.0"
 
-__all__ = ["Camera", "untile", "STAT_NAMES", "CGTConfig", "Grid", "build_grid",
-           "build_grid_static", "grid_resolution", "Hits", "Mesh", "load_mesh", "METHODS",
-           "PACKET_SIZES", "intersect", "occluded", "render", "save_image", "BUILTIN_SCENES",
-           "builtin_scene", "default_camera", "icosphere", "intersect_triangles"]
+__all__ = [
+    # meshes, grids, queries
+    "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
+    "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
+    "CGTConfig", "STAT_NAMES",
+    # scenes, frames, shading, rendering
+    "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
+    "make_scene", "load_scene", "Surface", "surface", "shade", "shadow_rays",
+    "texture_lookup", "render", "render_frame", "MODES", "headlight", "save_image",
+    # animation
+    "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
+    "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
+    "AnimationRenderer", "FrameTiming", "animate",
+    # built-in scenes
+    "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",
+    "builtin_animation", "shared_animation", "checker_texture", "default_camera",
+    "icosphere",
+]

@@ -1,18 +1,34 @@
-"""A first render: primary rays, eye-light shading, image assembly and PNG output."""
+"""Full frames: grid rebuild, primary rays, shading, textures, shadows, image output.
+
+A frame is the paper's "raytrace + shade + texture + shadows" (Sec. 5). The stages are
+separate jitted functions so that an animation can time each of them (`render_frame` with
+``timings``) while one call of `render` runs them back to back. Only the discrete searches
+(grid build and traversals) are kept out of differentiation (`lax.stop_gradient` on their
+inputs); everything they feed is recomputed differentiably in `shading`.
+"""
 
 from __future__ import annotations
 
+import functools
 import os
+import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera, untile
 from .grid import Grid, build_grid
+from .mesh import Mesh
 from .numerics import safe_normalize
-from .query import intersect
+from .query import METHODS, PACKET_SIZES, _trace
+from .scene import Frame, Material, Scene, make_scene, point_lights
+from .shading import shade, shade_eye_light_scene, shadow_rays, surface
 
-__all__ = ["render", "save_image", "shade_eye_light"]
+__all__ = ["render", "render_frame", "save_image", "shade_eye_light", "MODES",
+           "headlight"]
+
+MODES = ("raycast", "full")
 
 
 def shade_eye_light(grid: Grid, directions, hits, color=(0.8, 0.8, 0.8),
@@ -26,14 +42,181 @@ def shade_eye_light(grid: Grid, directions, hits, color=(0.8, 0.8, 0.8),
     return jnp.where(hits.hit[:, None], rgb, jnp.asarray(background, jnp.float32))
 
 
-def render(mesh_or_grid, camera: Camera, width: int, height: int, *, method: str = "cgt",
-           packet_size: int = 8):
-    """Render an ``(H, W, 3) float32`` image (linear radiance) of a `Mesh` or a `Grid`."""
-    grid = mesh_or_grid if isinstance(mesh_or_grid, Grid) else build_grid(mesh_or_grid)
-    o, d = camera.rays(width, height, packet_size)
+def headlight(camera: Camera, extent: float, strength: float = 1.0):
+    """One white point light above and right of the eye, bright enough for a scene of size
+    ``extent`` seen from that camera (intensity scaled by the squared distance)."""
+    right, up, fwd = camera.basis()
+    dist = jnp.linalg.norm(camera.target - camera.eye)
+    pos = camera.eye + 0.3 * dist * (right + up)
+    return point_lights(pos, strength * 1.2 * (dist * dist + (0.5 * extent) ** 2))
+
+
+def _check_camera(camera):
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a jaxcgt.Camera, got {type(camera)}")
+    leaves = [camera.eye, camera.target, camera.up, camera.fov]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    eye, tgt, up, fov = (np.asarray(x, np.float64) for x in leaves)
+    for name, a in (("eye", eye), ("target", tgt), ("up", up), ("fov", fov)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"camera.{name} contains NaN or inf")
+    if np.linalg.norm(tgt - eye) == 0:
+        raise ValueError("camera.eye and camera.target coincide")
+    if np.linalg.norm(np.cross(tgt - eye, up)) <= 1e-12 * np.linalg.norm(tgt - eye):
+        raise ValueError("camera.up is parallel to the view direction")
+    if not 0 < float(fov) < 180:
+        raise ValueError(f"camera.fov must be in (0, 180) degrees, got {float(fov)}")
+
+
+def _check_lights(lights):
+    if any(isinstance(x, jax.core.Tracer) for x in (lights.position, lights.intensity)):
+        return
+    if not (np.all(np.isfinite(np.asarray(lights.position)))
+            and np.all(np.isfinite(np.asarray(lights.intensity)))):
+        raise ValueError("lights contain NaN or inf")
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
+def _primary(camera, width, height, packet_size):
+    return camera.rays(width, height, packet_size)
+
+
+@functools.partial(jax.jit, static_argnames=("mode",))
+def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode):
+    surf = surface(scene, frame.vertices, o, d, prim)
+    if mode != "full":
+        return surf, None
+    extent = jnp.max(grid.hi - grid.lo)
+    return surf, shadow_rays(surf, frame.lights, extent)
+
+
+@functools.partial(jax.jit, static_argnames=("mode",))
+def _shade(scene, frame, surf, d, occluded, mode):
+    if mode == "raycast":
+        return shade_eye_light_scene(scene, surf, d)
+    n = surf.t.shape[0]
+    vis = None if occluded is None else 1.0 - occluded.reshape(-1, n).astype(jnp.float32)
+    return shade(scene, surf, d, frame.lights, vis)
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
+def _untile(rgb, width, height, packet_size):
+    return untile(rgb, width, height, packet_size)
+
+
+def _grid_for(scene, frame, grid, kw):
+    if grid is not None:
+        if not isinstance(grid, Grid):
+            raise TypeError(f"grid must be a jaxcgt.Grid, got {type(grid)}")
+        return grid
+    v = jax.lax.stop_gradient(frame.vertices)
+    return build_grid(v, scene.faces, **kw)
+
+
+def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: str = "full",
+                 grid: Grid | None = None, method: str = "cgt", packet_size: int = 8,
+                 shadows: bool = True, timings: dict | None = None, grid_kwargs=None):
+    """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
+
+    Args:
+      mode: ``"raycast"`` (primary rays, eye-light shading: the paper's first number) or
+        ``"full"`` (Lambert + Blinn-Phong, textures, one shadow ray per light per hit).
+      grid: a grid over ``frame.vertices`` (built here when None, from scratch: no refit).
+      shadows: trace shadow rays in ``"full"`` mode (False: every light visible).
+      timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
+        ``shadows``); stages are then synchronised one by one, which costs a little.
+      grid_kwargs: passed to `build_grid` (``resolution``, ``capacity``, ...).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if packet_size not in PACKET_SIZES:
+        raise ValueError(f"packet_size must be one of {PACKET_SIZES}, got {packet_size!r}")
+    if not isinstance(scene, Scene) or not isinstance(frame, Frame):
+        raise TypeError("render_frame needs a jaxcgt.Scene and a jaxcgt.Frame")
+    if int(width) < 1 or int(height) < 1:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    if tuple(frame.vertices.shape) != (scene.num_vertices, 3):
+        raise ValueError(f"frame.vertices must have shape ({scene.num_vertices}, 3), got "
+                         f"{tuple(frame.vertices.shape)}")
+    if not isinstance(frame.vertices, jax.core.Tracer):
+        if not np.all(np.isfinite(np.asarray(frame.vertices))):
+            raise ValueError("frame.vertices contain NaN or inf")
+    _check_camera(frame.camera)
+    _check_lights(frame.lights)
+    sync = timings is not None
+    clock = [time.perf_counter()]
+
+    def lap(name, value):
+        if sync:
+            jax.block_until_ready(value)
+            now = time.perf_counter()
+            timings[name] = timings.get(name, 0.0) + now - clock[0]
+            clock[0] = now
+        return value
+
+    grid = lap("build", _grid_for(scene, frame, grid, grid_kwargs or {}))
+    sg = jax.lax.stop_gradient
+    o, d = _primary(frame.camera, int(width), int(height), packet_size)
+    hits, _ = _trace(grid, sg(o), sg(d), jnp.zeros(o.shape[:1]), jnp.full(o.shape[:1], jnp.inf),
+                     method, packet_size, False, False, True, True)
+    prim = lap("primary", hits.prim)
+    surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode)
+    occ = None
+    if mode == "full" and shadows and frame.lights.count > 0:
+        lap("shade", srays)
+        so, sd, t0, t1, _ = srays
+        occ = lap("shadows", _trace(grid, so, sd, t0, t1, method, packet_size, True, False,
+                                    True, True)[0].prim >= 0)
+    rgb = _shade(scene, frame, surf, d, occ, mode)
+    return lap("shade", _untile(rgb, int(width), int(height), packet_size))
+
+
+def _mesh_frame(mesh: Mesh, camera: Camera, lights):
+    scene, v = make_scene([(mesh, Material())])
+    if lights is None:
+        vv = np.asarray(v)
+        lights = headlight(camera, float(np.linalg.norm(vv.max(0) - vv.min(0))))
+    return scene, Frame(vertices=v, camera=camera, lights=lights)
+
+
+def render(subject, camera, width: int, height: int, *, mode: str = "raycast",
+           method: str = "cgt", packet_size: int = 8, lights=None, grid: Grid | None = None,
+           **kwargs):
+    """Render an ``(H, W, 3) float32`` image (linear radiance).
+
+    ``render(scene, frame, W, H, mode=...)`` renders a `Scene` with a `Frame` (see
+    `render_frame`); ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid`
+    with a grey eye-light (``mode="full"`` on a `Mesh` adds a default light and shadows).
+    """
+    if isinstance(subject, Scene):
+        if not isinstance(camera, Frame):
+            raise TypeError("render(scene, frame, ...): the second argument must be a "
+                            f"jaxcgt.Frame, got {type(camera)}")
+        return render_frame(subject, camera, width, height, mode=mode, method=method,
+                            packet_size=packet_size, grid=grid, **kwargs)
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    _check_camera(camera)
+    if isinstance(subject, Mesh) and mode == "full":
+        scene, frame = _mesh_frame(subject, camera, lights)
+        return render_frame(scene, frame, width, height, mode=mode, method=method,
+                            packet_size=packet_size, grid=grid, **kwargs)
+    if isinstance(subject, Grid):
+        if mode == "full":
+            raise ValueError("mode='full' needs a Mesh or a Scene (a Grid has no materials)")
+        grid = subject
+    elif isinstance(subject, Mesh):
+        grid = grid if grid is not None else build_grid(subject)
+    else:
+        raise TypeError(f"cannot render a {type(subject)}: pass a Scene, a Mesh or a Grid")
+    o, d = _primary(camera, int(width), int(height), packet_size)
+    from .query import intersect
     hits = intersect(grid, o, d, method=method, packet_size=packet_size)
     rgb = shade_eye_light(grid, d, hits)
-    return untile(rgb, width, height, packet_size)
+    return _untile(rgb, int(width), int(height), packet_size)
 
 
 def save_image(path, img, gamma: bool = True) -> None:
@@ -41,11 +224,21 @@ def save_image(path, img, gamma: bool = True) -> None:
     to PNG (or any format Pillow knows from the extension)."""
     from PIL import Image
 
+    Image.fromarray(to_uint8(img, gamma)).save(_prepare_path(path))
+
+
+def to_uint8(img, gamma: bool = True) -> np.ndarray:
+    """``(H, W, 3) uint8`` of a linear float image (clipped to [0, 1], sRGB-encoded)."""
     a = np.asarray(img, np.float32)
     if a.ndim != 3 or a.shape[-1] not in (3, 4):
         raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
     a = np.clip(np.nan_to_num(a), 0.0, 1.0)
     if gamma:
         a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055)
-    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    Image.fromarray((a * 255 + 0.5).astype(np.uint8)).save(path)
+    return (a * 255 + 0.5).astype(np.uint8)
+
+
+def _prepare_path(path):
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    return path

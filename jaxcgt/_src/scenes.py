@@ -94,3 +94,346 @@ def default_camera(mesh: Mesh, fov: float = 40.0) -> Camera:
     eye = c + dist * direction / np.linalg.norm(direction)
     return Camera(eye=eye.astype(np.float32), target=c.astype(np.float32),
                   up=np.array([0, 1, 0], np.float32), fov=np.float32(fov))
+
+
+# --------------------------------------------------------------------------------------
+# Animated built-in scenes (no files needed): the paper's Marbles, Toys and a hand
+# --------------------------------------------------------------------------------------
+
+def checker_texture(n: int = 8, texels: int = 8, a=(0.9, 0.9, 0.9), b=(0.15, 0.15, 0.2)):
+    """``(n * texels, n * texels, 3)`` checkerboard of ``n x n`` squares (linear RGB)."""
+    i = np.arange(n * texels) // texels
+    mask = (i[:, None] + i[None, :]) % 2 == 0
+    return np.where(mask[..., None], np.asarray(a, np.float32), np.asarray(b, np.float32))
+
+
+def quad(corner, edge_u, edge_v, uv_repeat: float = 1.0):
+    """Two triangles spanning ``corner + [0, 1] edge_u + [0, 1] edge_v``, facing
+    ``edge_u x edge_v``, with UVs (``u`` along ``edge_u``, ``v`` along ``edge_v``):
+    ``(vertices (4, 3), faces (2, 3), uvs (4, 2))``."""
+    c, eu, ev = (np.asarray(x, np.float32) for x in (corner, edge_u, edge_v))
+    v = np.stack([c, c + eu, c + eu + ev, c + ev])
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32) * uv_repeat
+    return v, np.array([[0, 1, 2], [0, 2, 3]], np.int32), uv
+
+
+def _open_box(lo, hi, uv_repeat=4.0):
+    """Inward-facing box without its +z side, one quad per side (flat, UV-mapped)."""
+    lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+    e = hi - lo
+    X, Y, Z = (np.diag(e)[i] for i in range(3))
+    sides = [quad(lo, X, Z, uv_repeat),                      # floor   (y = lo, normal +y)
+             quad(lo + Y, Z, X, uv_repeat),                  # ceiling (normal -y)
+             quad(lo, Y, X, uv_repeat),                      # back    (z = lo, normal +z)
+             quad(lo, Z, Y, uv_repeat),                      # left    (x = lo, normal +x)
+             quad(lo + X, Y, Z, uv_repeat)]                  # right   (normal -x)
+    vs, fs, uvs = zip(*sides)
+    return (np.concatenate(vs), np.concatenate([f + 4 * k for k, f in enumerate(fs)]),
+            np.concatenate(uvs))
+
+
+def _triangle_wave(x, a, b):
+    """Reflect ``x`` into ``[a, b]`` (a ball bouncing between two walls)."""
+    L = b - a
+    u = np.mod(x - a, 2 * L)
+    return a + L - np.abs(u - L)
+
+
+_PALETTE = [(0.8, 0.2, 0.2), (0.2, 0.6, 0.9), (0.9, 0.75, 0.2), (0.3, 0.8, 0.4),
+            (0.7, 0.4, 0.9), (0.95, 0.5, 0.2)]
+
+
+def marbles_animation(n_side: int = 3, subdivisions: int = 2, seed: int = 0,
+                      duration: float = 4.0, fps: float = 24.0):
+    """Marbles (the paper's 8.8K scene): ``n_side**3`` spinning spheres bouncing in an open,
+    checker-textured box; the camera looks in through the open side."""
+    from .animation import RigidMotion, compose
+    from .scene import Material
+
+    rng = np.random.default_rng(seed)
+    r = 0.28 / (n_side / 3)
+    n = n_side ** 3
+    grid = np.stack(np.meshgrid(*[np.arange(n_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c0 = (grid + 0.5) / n_side * 2 - 1 + rng.uniform(-0.1, 0.1, (n, 3))
+    vel = rng.normal(size=(n, 3)) * 0.6
+    axes, rates = rng.normal(size=(n, 3)), rng.uniform(-3, 3, n)
+    sv, sf = icosphere(subdivisions, radius=r)
+    rest = (sv[None] + c0[:, None]).reshape(-1, 3)
+    labels = np.repeat(np.arange(n), len(sv))
+    faces = (sf[None] + len(sv) * np.arange(n)[:, None, None]).reshape(-1, 3)
+    wall = 1.4
+
+    def pose(t):
+        from .animation import _rotation
+        c = _triangle_wave(c0 + vel * t, -wall + r, wall - r)
+        return _rotation(axes, rates * t), c - c0
+
+    parts = []
+    by_colour = [np.flatnonzero(np.arange(n) % len(_PALETTE) == k) for k in range(len(_PALETTE))]
+    for k, idx in enumerate(by_colour):       # one part (material) per colour
+        sel = np.isin(labels, idx)
+        vid = np.flatnonzero(sel)
+        remap = np.full(len(rest), -1)
+        remap[vid] = np.arange(len(vid))
+        fsel = np.isin(labels[faces[:, 0]], idx)
+        motion = RigidMotion(rest=rest[vid], labels=np.searchsorted(idx, labels[vid]),
+                             pose=lambda t, idx=idx: tuple(a[idx] for a in pose(t)))
+        parts.append((Mesh(vertices=rest[vid], faces=remap[faces[fsel]]),
+                      Material(diffuse=_PALETTE[k], specular=(0.5, 0.5, 0.5),
+                               shininess=48.0), motion))
+    bv, bf, buv = _open_box([-wall] * 3, [wall] * 3)
+    parts.append((Mesh(vertices=bv, faces=bf), Material(diffuse=(1, 1, 1), smooth=False,
+                                                        texture=checker_texture()), None, buv))
+    cam = Camera(eye=np.array([0.9, 0.8, 4.6], np.float32), target=np.zeros(3, np.float32),
+                 up=np.array([0, 1, 0], np.float32), fov=np.float32(45.0))
+    from .scene import point_lights
+    lights = point_lights([[0.6, 1.2, 2.2]], 5.0)
+    return compose(parts, camera=cam, lights=lights, duration=duration, fps=fps,
+                   name="marbles", ambient=(0.08, 0.08, 0.08))
+
+
+def torus(R=1.0, r=0.35, n_major=24, n_minor=12):
+    """Closed torus around the y axis: ``(vertices, faces)``, ``2 n_major n_minor`` faces."""
+    a = np.arange(n_major) * 2 * np.pi / n_major
+    b = np.arange(n_minor) * 2 * np.pi / n_minor
+    A, B = np.meshgrid(a, b, indexing="ij")
+    v = np.stack([(R + r * np.cos(B)) * np.cos(A), r * np.sin(B),
+                  (R + r * np.cos(B)) * np.sin(A)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_major), np.arange(n_minor), indexing="ij")
+    p00 = i * n_minor + j
+    p10 = ((i + 1) % n_major) * n_minor + j
+    p01 = i * n_minor + (j + 1) % n_minor
+    p11 = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
+    f = np.concatenate([np.stack([p00, p01, p11], -1).reshape(-1, 3),
+                        np.stack([p00, p11, p10], -1).reshape(-1, 3)])
+    return v.astype(np.float32), f.astype(np.int32)
+
+
+def toys_animation(n_side: int = 6, seed: int = 1, duration: float = 4.0, fps: float = 24.0):
+    """Toys (the paper's 11K rigid-body scene): ``n_side**2`` tori, spheres and boxes
+    tumbling and hopping over a checker-textured floor."""
+    from .animation import RigidMotion, _rotation, compose
+    from .scene import Material, point_lights
+
+    rng = np.random.default_rng(seed)
+    n = n_side * n_side
+    shapes = [torus(0.3, 0.12, 24, 12), icosphere(2, 0.3), _box([-0.25] * 3, [0.25] * 3,
+                                                                inward=False)]
+    parts = []
+    spacing = 1.0
+    base = (np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij"), -1)
+            .reshape(-1, 2) - (n_side - 1) / 2) * spacing
+    centres = np.stack([base[:, 0], np.full(n, 0.6), base[:, 1]], -1)
+    for k, (sv, sf) in enumerate(shapes):
+        idx = np.flatnonzero(np.arange(n) % len(shapes) == k)
+        m = len(idx)
+        rest = (sv[None] + centres[idx, None]).reshape(-1, 3)
+        labels = np.repeat(np.arange(m), len(sv))
+        faces = (sf[None] + len(sv) * np.arange(m)[:, None, None]).reshape(-1, 3)
+        axes, rates = rng.normal(size=(m, 3)), rng.uniform(1.0, 3.0, m)
+        hop, phase = rng.uniform(0.3, 0.8, m), rng.uniform(0, 2 * np.pi, m)
+
+        def pose(t, axes=axes, rates=rates, hop=hop, phase=phase, m=m):
+            y = hop * np.abs(np.sin(np.pi * t / duration * 4 + phase))
+            drift = 0.2 * np.stack([np.cos(2 * np.pi * t / duration + phase), y / 0.2,
+                                    np.sin(2 * np.pi * t / duration + phase)], -1)
+            return _rotation(axes, rates * t), drift
+        parts.append((Mesh(vertices=rest, faces=faces),
+                      Material(diffuse=_PALETTE[k], specular=(0.4, 0.4, 0.4),
+                               smooth=(k != 2)),
+                      RigidMotion(rest=rest, labels=labels, pose=pose)))
+    half = n_side * spacing / 2 + 0.5
+    fv, ff, fuv = quad([-half, 0, half], [2 * half, 0, 0], [0, 0, -2 * half], n_side / 2)
+    parts.append((Mesh(vertices=fv, faces=ff), Material(texture=checker_texture(),
+                                                        smooth=False), None, fuv))
+    cam = Camera(eye=np.array([0.0, 4.0, 1.9 * half + 2.0], np.float32),
+                 target=np.array([0, 0.4, 0], np.float32), up=np.array([0, 1, 0], np.float32),
+                 fov=np.float32(50.0))
+    lights = point_lights([[2.0, 6.0, 3.0]], 60.0)
+    return compose(parts, camera=cam, lights=lights, duration=duration, fps=fps, name="toys",
+                   ambient=(0.08, 0.08, 0.08))
+
+
+def _finger(rings, segs):
+    """Topology and rest parameters of a capped tube: ring ``s`` in [0, 1], angle ``a``."""
+    s = np.linspace(0, 1, rings)
+    a = np.arange(segs) * 2 * np.pi / segs
+    i, j = np.meshgrid(np.arange(rings - 1), np.arange(segs), indexing="ij")
+    p00 = i * segs + j
+    p01 = i * segs + (j + 1) % segs
+    p10, p11 = p00 + segs, p01 + segs
+    side = np.concatenate([np.stack([p00, p10, p11], -1).reshape(-1, 3),
+                           np.stack([p00, p11, p01], -1).reshape(-1, 3)])
+    base, tip = rings * segs, rings * segs + 1
+    jj = np.arange(segs)
+    caps = np.concatenate([np.stack([np.full(segs, base), (jj + 1) % segs, jj], -1),
+                           np.stack([np.full(segs, tip), (rings - 1) * segs + jj,
+                                     (rings - 1) * segs + (jj + 1) % segs], -1)])
+    return s, a, np.concatenate([side, caps]).astype(np.int32)
+
+
+def hand_animation(rings: int = 48, segs: int = 20, duration: float = 3.0, fps: float = 24.0):
+    """A deforming hand (about 15K triangles, like the paper's 16K Hand): an ellipsoid palm
+    and five capped tubes whose three joints curl in a wave; topology never changes."""
+    from .animation import compose
+    from .scene import Material, point_lights
+
+    pv, pf = icosphere(4)
+    pv = pv * np.array([0.9, 0.22, 1.0], np.float32)
+    fingers = [  # base (x, y, z), heading about y (rad), length, radius, phase
+        ((-0.55, 0.0, 0.75), 0.05, 1.05, 0.13, 0.0),
+        ((-0.18, 0.0, 0.9), 0.0, 1.25, 0.14, 0.5),
+        ((0.2, 0.0, 0.9), -0.03, 1.15, 0.135, 1.0),
+        ((0.55, 0.0, 0.75), -0.1, 0.9, 0.12, 1.5),
+        ((-0.85, -0.02, 0.0), 0.9, 0.85, 0.15, 2.0)]            # thumb
+    s, a, ff = _finger(rings, segs)
+    joints = np.array([0.05, 0.42, 0.72])
+
+    def finger_vertices(t, base, heading, length, radius, phase):
+        curl = 0.5 - 0.5 * np.cos(2 * np.pi * t / duration - phase)
+        theta = curl * np.array([0.7, 0.9, 0.7])
+        phi = np.sum(theta[None] / (1 + np.exp(-(s[:, None] - joints[None]) / 0.03)), -1)
+        fwd = np.array([np.sin(heading), 0.0, np.cos(heading)])
+        up = np.array([0.0, 1.0, 0.0])
+        side = np.cross(up, fwd)
+        tang = np.cos(phi)[:, None] * fwd - np.sin(phi)[:, None] * up
+        nrm = np.sin(phi)[:, None] * fwd + np.cos(phi)[:, None] * up
+        ds = length / (rings - 1)
+        centre = np.asarray(base) + np.concatenate(
+            [np.zeros((1, 3)), np.cumsum(0.5 * (tang[1:] + tang[:-1]) * ds, 0)])
+        r = radius * (1.0 - 0.25 * s)                       # tapering towards the tip
+        ring = (centre[:, None] + r[:, None, None] * (np.cos(a)[None, :, None] * side
+                                                      + np.sin(a)[None, :, None] * nrm[:, None]))
+        caps = np.stack([centre[0] - 0.02 * tang[0], centre[-1] + radius * 0.6 * tang[-1]])
+        return np.concatenate([ring.reshape(-1, 3), caps]).astype(np.float32)
+
+    parts = [(Mesh(vertices=pv, faces=pf), Material(diffuse=(0.85, 0.65, 0.55),
+                                                    specular=(0.15, 0.15, 0.15)), None)]
+    for fdef in fingers:
+        v0 = finger_vertices(0.0, *fdef)
+        parts.append((Mesh(vertices=v0, faces=ff),
+                      Material(diffuse=(0.85, 0.65, 0.55), specular=(0.15, 0.15, 0.15)),
+                      lambda t, fdef=fdef: finger_vertices(t, *fdef)))
+    cam = Camera(eye=np.array([1.2, 2.6, 3.4], np.float32),
+                 target=np.array([0.0, -0.2, 0.6], np.float32),
+                 up=np.array([0, 1, 0], np.float32), fov=np.float32(45.0))
+    lights = point_lights([[1.5, 3.0, 2.5], [-2.0, 1.5, 1.0]], [[8.0] * 3, [3.0] * 3])
+    return compose(parts, camera=cam, lights=lights, duration=duration, fps=fps, name="hand",
+                   ambient=(0.06, 0.06, 0.07))
+
+
+BUILTIN_ANIMATIONS = {
+    "marbles": marbles_animation,
+    "toys": toys_animation,
+    "hand": hand_animation,
+}
+
+
+def builtin_animation(name: str, **kwargs):
+    """A built-in animated scene by name (see `BUILTIN_ANIMATIONS`); needs no files."""
+    if name not in BUILTIN_ANIMATIONS:
+        raise ValueError(f"unknown built-in animation {name!r}; choose from "
+                         f"{sorted(BUILTIN_ANIMATIONS)}")
+    return BUILTIN_ANIMATIONS[name](**kwargs)
+
+
+# --------------------------------------------------------------------------------------
+# Animated scenes from the shared meshes (files are read in place, never copied)
+# --------------------------------------------------------------------------------------
+
+def shared_root(root=None) -> str:
+    """Folder of the shared test scenes: ``root``, ``$JAXCGT_SHARED`` or ``../shared/scenes``
+    (relative to the working directory or to this checkout)."""
+    import os
+    cands = [root, os.environ.get("JAXCGT_SHARED"), os.path.join("..", "shared", "scenes"),
+             os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "scenes")]
+    for c in cands:
+        if c and os.path.isdir(c):
+            return os.path.abspath(c)
+    raise FileNotFoundError("shared scenes not found: pass root= or set JAXCGT_SHARED")
+
+
+def _placed(motion, scale, heading0, path):
+    """A keyframed character scaled, and moved along ``path(t) -> (position, heading)``."""
+    from .animation import _rotation
+
+    def at(t):
+        v = np.asarray(motion(t), np.float64) * scale
+        pos, heading = path(t)
+        R = _rotation(np.array([[0.0, 1.0, 0.0]]), np.array([heading + heading0]))[0]
+        return (v @ R.T + pos).astype(np.float32)
+    return at
+
+
+def shared_animation(name: str, root=None):
+    """Animated scenes built from the shared meshes:
+
+    ``toasters`` (the 56 rigid parts of utah_toasters flying about: the paper's Toys), ``horse_poses``
+    (16.8K deforming keyframes, Hand-sized), ``brainstem`` (62K skinned bake: Poser-sized),
+    ``fox``, ``horse_gallop`` (textured / morph bakes) and ``fairy`` (a static cathedral,
+    ``mcguire_sibenik``, with the fox and the horse running through it: Fairy-Forest-like).
+    """
+    import os
+
+    from .animation import Keyframes, compose, flying_objects, load_animation
+    from .mesh import load_mesh
+    from .scene import Material, point_lights
+
+    r = shared_root(root)
+    p = lambda *a: os.path.join(r, *a)                               # noqa: E731
+    if name == "toasters":
+        return flying_objects(load_mesh(p("utah_toasters", "Toasters004.obj")), speed=0.05,
+                              name=name)
+    if name == "horse_poses":
+        return load_animation(p("sumner_horse_poses", "horse_poses_frames.npz"), fps=4.0)
+    if name == "brainstem":
+        return load_animation(p("gltf_brainstem", "BrainStem_24fps_first48.npz"))
+    if name == "fox":
+        return load_animation(p("gltf_fox", "Fox_anim2_Run_30fps.npz"), fps=30.0,
+                              texture_from=p("gltf_fox", "Fox.glb"))
+    if name == "horse_gallop":
+        return load_animation(p("gltf_threejs_horse_morph", "Horse_gallop_30fps.npz"),
+                              fps=30.0)
+    if name == "fairy":
+        env = load_mesh(p("mcguire_sibenik", "sibenik.ply"))
+        fox = load_animation(p("gltf_fox", "Fox_anim2_Run_30fps.npz"), fps=30.0,
+                             texture_from=p("gltf_fox", "Fox.glb"))
+        horse = np.load(p("gltf_threejs_horse_morph", "Horse_gallop_30fps.npz"))
+        hk = Keyframes(horse["times"] - horse["times"][0], horse["vertices"])
+        floor = -12.9
+        duration = 4.0
+
+        def circle(radius, centre, speed, phase):
+            def path(t):
+                a = phase + speed * t
+                return (np.array([centre[0] + radius * np.cos(a), floor,
+                                  centre[1] + radius * np.sin(a)]), -a)
+            return path
+        fox_part = (Mesh(vertices=np.asarray(fox.vertices(0.0)), faces=fox.scene.faces),
+                    Material(diffuse=(1, 1, 1), texture=_first_texture(fox.scene)),
+                    _placed(fox.vertices, 0.03, np.pi, circle(3.0, (-6.0, 0.0), 1.2, 0.0)),
+                    np.asarray(fox.scene.uvs))
+        horse_part = (Mesh(vertices=hk.keys[0], faces=horse["faces"]),
+                      Material(diffuse=(0.55, 0.35, 0.2), specular=(0.2, 0.2, 0.2)),
+                      _placed(hk, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0)))
+        parts = [(env, Material(diffuse=(0.75, 0.7, 0.62), smooth=False), None),
+                 fox_part, horse_part]
+        for part in parts[1:]:                                   # place at frame 0
+            object.__setattr__(part[0], "vertices", np.asarray(part[2](0.0)))
+        cam = Camera(eye=np.array([-17.5, -9.0, 0.0], np.float32),
+                     target=np.array([0.0, -11.5, 0.0], np.float32),
+                     up=np.array([0, 1, 0], np.float32), fov=np.float32(60.0))
+        lights = point_lights([[-8.0, 2.0, 0.0], [8.0, 2.0, 0.0]], [[90.0] * 3, [90.0] * 3])
+        return compose(parts, camera=cam, lights=lights, duration=duration, fps=24.0,
+                       name=name, ambient=(0.12, 0.12, 0.12))
+    raise ValueError(f"unknown shared animation {name!r}; choose from {sorted(SHARED_ANIMATIONS)}")
+
+
+def _first_texture(scene):
+    size = np.asarray(scene.materials.texture_size[0])
+    if size[0] == 0:
+        return None
+    return np.asarray(scene.materials.texture[0, :size[0], :size[1]])
+
+
+SHARED_ANIMATIONS = ("toasters", "horse_poses", "brainstem", "fox", "horse_gallop", "fairy")

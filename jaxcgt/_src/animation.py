@@ -1,0 +1,308 @@
+"""Animation sources: keyframes, rigid motion, procedural scenes, composites.
+
+An `Animation` is a static `Scene` plus functions of time for the per-frame data (vertex
+positions, camera, lights). Vertex shapes never change, so every frame of one animation
+reuses the same compiled build, traversal and shading. Sources:
+
+- `Keyframes`: fixed-topology vertex sequences (the ``.npz`` bakes and pose series), linearly
+  interpolated at any time.
+- `RigidMotion`: per-object rotations and translations of rest vertices (the paper's Toys).
+- procedural callables ``t -> (V, 3)`` (Marbles, a deforming hand).
+- `compose`: several parts, each with its own material and motion, into one scene (a static
+  environment with animated characters in it, like the paper's Fairy Forest).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera
+from .mesh import Mesh
+from .scene import Frame, Lights, Material, Scene, make_scene
+
+__all__ = ["Animation", "Keyframes", "RigidMotion", "compose", "interpolate_keyframes",
+           "load_animation", "connected_components", "flying_objects", "orbit_camera"]
+
+
+def interpolate_keyframes(times, keys, t, loop: bool = False):
+    """Linear interpolation of ``keys (K, ...)`` at ``times (K,)`` (increasing) at time ``t``.
+
+    Exactly ``keys[i]`` at ``t == times[i]``; clamped outside ``[times[0], times[-1]]``, or
+    wrapped into it when ``loop``. Pure `jax.numpy`: jittable and differentiable in ``keys``
+    and ``t``.
+    """
+    times = jnp.asarray(times, jnp.float32)
+    keys = jnp.asarray(keys)
+    t = jnp.asarray(t, jnp.float32)
+    if keys.shape[0] == 1:
+        return keys[0]
+    if loop:                      # wrap times outside the keys; keep the last key itself
+        span = times[-1] - times[0]
+        wrapped = times[0] + jnp.mod(t - times[0], jnp.where(span > 0, span, 1.0))
+        t = jnp.where((t < times[0]) | (t > times[-1]), wrapped, t)
+    t = jnp.clip(t, times[0], times[-1])
+    i = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, keys.shape[0] - 2)
+    w = (t - times[i]) / (times[i + 1] - times[i])
+    w = jnp.where(t >= times[-1], 1.0, w)
+    a, b = keys[i], keys[i + 1]
+    out = a + w * (b - a)
+    # exact at the keys (a + 0 * (b - a) is a; a + 1 * (b - a) need not be b)
+    return jnp.where(w == 0, a, jnp.where(w == 1, b, out))
+
+
+@dataclasses.dataclass(frozen=True)
+class Keyframes:
+    """Vertex keyframes ``keys (K, V, 3)`` at ``times (K,)``; callable ``t -> (V, 3)``."""
+
+    times: np.ndarray
+    keys: np.ndarray
+    loop: bool = True
+
+    def __post_init__(self):
+        t = np.asarray(self.times, np.float32)
+        k = np.asarray(self.keys, np.float32)
+        if k.ndim != 3 or k.shape[-1] != 3 or len(t) != len(k) or len(k) < 1:
+            raise ValueError(f"keyframes need keys (K, V, 3) and times (K,), got {k.shape} "
+                             f"and {t.shape}")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("keyframe times must be strictly increasing")
+        if not np.all(np.isfinite(k)):
+            raise ValueError("keyframes contain NaN or inf")
+        object.__setattr__(self, "times", t)
+        object.__setattr__(self, "keys", k)
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1] - self.times[0])
+
+    def __call__(self, t):
+        return interpolate_keyframes(self.times, self.keys, t, self.loop)
+
+
+def _rotation(axis, angle):
+    """``(n, 3, 3)`` rotations about unit ``axis (n, 3)`` by ``angle (n,)`` (Rodrigues)."""
+    axis = np.asarray(axis, np.float64)
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
+    c, s = np.cos(angle), np.sin(angle)
+    C = 1 - c
+    return np.stack([np.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
+                     np.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
+                     np.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1)], -2)
+
+
+@dataclasses.dataclass(frozen=True)
+class RigidMotion:
+    """Rigid per-object motion: ``pose(t) -> (R (n, 3, 3), T (n, 3))`` moves each object's
+    rest vertices about its ``pivot``: ``x(t) = R (x0 - pivot) + pivot + T``."""
+
+    rest: np.ndarray            # (V, 3)
+    labels: np.ndarray          # (V,) object of each vertex
+    pose: Callable
+
+    @property
+    def pivots(self):
+        n = int(self.labels.max()) + 1
+        cnt = np.bincount(self.labels, minlength=n)[:, None]
+        acc = np.zeros((n, 3))
+        np.add.at(acc, self.labels, self.rest)
+        return acc / np.maximum(cnt, 1)
+
+    def __call__(self, t):
+        R, T = self.pose(float(t))
+        piv = self.pivots
+        x = self.rest - piv[self.labels]
+        out = np.einsum("vij,vj->vi", R[self.labels], x) + piv[self.labels] + T[self.labels]
+        return jnp.asarray(out.astype(np.float32))
+
+
+def connected_components(faces, num_vertices: int):
+    """``(V,)`` component label of each vertex (vertices joined by faces share a label)."""
+    parent = np.arange(num_vertices)
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for f in np.asarray(faces):
+        ra, rb, rc = find(f[0]), find(f[1]), find(f[2])
+        r = min(ra, rb, rc)
+        parent[ra] = parent[rb] = parent[rc] = r
+    roots = np.array([find(i) for i in range(num_vertices)])
+    _, labels = np.unique(roots, return_inverse=True)
+    return labels.astype(np.int32)
+
+
+@dataclasses.dataclass
+class Animation:
+    """A `Scene` plus per-frame data as functions of time ``t`` in seconds.
+
+    ``vertices(t) -> (V, 3)``; ``camera`` and ``lights`` are fixed or callables of ``t``.
+    ``duration`` (seconds) and ``fps`` set the default frame times.
+    """
+
+    scene: Scene
+    vertices: Callable
+    camera: Camera | Callable
+    lights: Lights | Callable
+    duration: float = 2.0
+    fps: float = 24.0
+    name: str = "animation"
+
+    def times(self, num_frames: int | None = None):
+        """Frame times: ``num_frames`` evenly over the duration (default: ``duration * fps``)."""
+        n = num_frames if num_frames is not None else max(1, round(self.duration * self.fps))
+        if n < 1:
+            raise ValueError(f"num_frames must be positive, got {n}")
+        return np.arange(n, dtype=np.float64) * (self.duration / n)
+
+    def frame(self, t) -> Frame:
+        cam = self.camera(t) if callable(self.camera) else self.camera
+        lights = self.lights(t) if callable(self.lights) else self.lights
+        v = jnp.asarray(self.vertices(t), jnp.float32)
+        return Frame(vertices=v, camera=cam, lights=lights)
+
+    def bounds(self, samples: int = 8):
+        """World bounds ``(lo, hi)`` over a few frames."""
+        vs = [np.asarray(self.vertices(t)) for t in
+              np.linspace(0, self.duration, samples, endpoint=False)]
+        return (np.min([v.min(0) for v in vs], 0), np.max([v.max(0) for v in vs], 0))
+
+
+def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="scene",
+            ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)) -> Animation:
+    """One `Animation` from parts ``(mesh, material, motion)`` or ``(mesh, material, motion,
+    uvs)``; ``motion`` is None (static: the mesh's own vertices) or a callable
+    ``t -> (V_i, 3)``. Default camera: `orbit_camera`-style view of the bounds, fixed;
+    default light: a headlight."""
+    scene, v0 = make_scene([(p[0], p[1]) + ((p[3],) if len(p) > 3 else ()) for p in parts],
+                           ambient=ambient, background=background)
+    statics = [np.asarray(p[0].vertices if isinstance(p[0], Mesh) else p[0][0], np.float32)
+               for p in parts]
+    motions = [p[2] for p in parts]
+
+    def vertices(t):
+        return jnp.concatenate([jnp.asarray(m(t) if m is not None else s, jnp.float32)
+                                for m, s in zip(motions, statics)])
+    anim = Animation(scene=scene, vertices=vertices, camera=camera, lights=lights,
+                     duration=duration, fps=fps, name=name)
+    if camera is None or lights is None:
+        lo, hi = anim.bounds()
+        cam = view_camera(lo, hi)
+        if camera is None:
+            anim.camera = cam
+        if lights is None:
+            from .render import headlight
+            anim.lights = headlight(cam, float(np.linalg.norm(hi - lo)))
+    return anim
+
+
+def view_camera(lo, hi, direction=(0.25, 0.3, 1.0), fov=40.0, up=(0.0, 1.0, 0.0)) -> Camera:
+    """A camera that frames the box ``[lo, hi]`` from ``direction``."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    c = 0.5 * (lo + hi)
+    r = 0.5 * np.linalg.norm(hi - lo)
+    dist = r / np.sin(np.deg2rad(fov) / 2) * 1.05
+    direction = np.asarray(direction, np.float64)
+    eye = c + dist * direction / np.linalg.norm(direction)
+    return Camera(eye=eye.astype(np.float32), target=c.astype(np.float32),
+                  up=np.asarray(up, np.float32), fov=np.float32(fov))
+
+
+def orbit_camera(lo, hi, period: float = 4.0, fov=40.0, elevation=0.3):
+    """``t -> Camera`` circling the box ``[lo, hi]`` once per ``period`` seconds."""
+    def cam(t):
+        a = 2 * np.pi * t / period
+        return view_camera(lo, hi, (np.sin(a), elevation, np.cos(a)), fov)
+    return cam
+
+
+def flying_objects(mesh: Mesh, material: Material | None = None, seed: int = 0,
+                   speed: float = 0.15, spin: float = 1.5, duration: float = 4.0,
+                   fps: float = 24.0, static_above: float = 0.5,
+                   name: str = "toys") -> Animation:
+    """Every connected component of ``mesh`` tumbles about its centre and drifts (the
+    paper's Toys: rigid objects, grid rebuilt every frame). ``speed`` is in scene sizes
+    per second, ``spin`` in radians per second; components larger than ``static_above``
+    times the scene (a floor) stay put."""
+    v = np.asarray(mesh.vertices, np.float64)
+    labels = connected_components(np.asarray(mesh.faces), len(v))
+    n = int(labels.max()) + 1
+    rng = np.random.default_rng(seed)
+    size = float(np.linalg.norm(v.max(0) - v.min(0)))
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, labels, v)
+    np.maximum.at(hi, labels, v)
+    moving = (np.linalg.norm(hi - lo, axis=1) <= static_above * size)[:, None]
+    axes = rng.normal(size=(n, 3))
+    rates = spin * rng.uniform(0.5, 1.5, n) * rng.choice([-1, 1], n) * moving[:, 0]
+    vel = rng.normal(size=(n, 3)) * speed * size / np.sqrt(3) * moving
+    vel[:, 1] = np.abs(vel[:, 1])                      # fly up and come back down
+    phase = rng.uniform(0, 2 * np.pi, n)
+    w = 2 * np.pi / duration
+
+    def pose(t):
+        R = _rotation(axes, rates * t)
+        T = vel * (np.sin(w * t + phase) - np.sin(phase))[:, None] / w
+        return R, T
+    motion = RigidMotion(rest=v, labels=labels, pose=pose)
+    return compose([(mesh, material or Material(diffuse=(0.75, 0.7, 0.6),
+                                                specular=(0.3, 0.3, 0.3)), motion)],
+                   duration=duration, fps=fps, name=name)
+
+
+def load_animation(path, material: Material | None = None, fps: float = 24.0,
+                   texture_from=None) -> Animation:
+    """An `Animation` from a file.
+
+    - ``.npz`` bake (``faces (F, 3)``, ``vertices (K, V, 3)``, optional ``times (K,)``):
+      keyframes, looped; without ``times`` the keys are ``1 / fps`` apart. ``texture_from``:
+      a mesh file with the same vertex order whose UVs and texture to use (e.g. the glTF the
+      bake came from).
+    - any mesh file (OBJ/PLY/GLB/glTF, textures where trimesh finds them): static geometry
+      seen by a camera orbiting it.
+    """
+    import os
+
+    from .scene import _trimesh_parts
+
+    path = os.fspath(path)
+    material = material or Material(specular=(0.2, 0.2, 0.2))
+    if path.endswith(".npz"):
+        z = np.load(path)
+        if "vertices" not in z or "faces" not in z:
+            raise ValueError(f"{path}: an animation bake needs 'vertices' and 'faces'")
+        keys = np.asarray(z["vertices"], np.float32)
+        if keys.ndim == 2:
+            keys = keys[None]
+        times = (np.asarray(z["times"], np.float32) if "times" in z
+                 else np.arange(len(keys), dtype=np.float32) / fps)
+        kf = Keyframes(times - times[0], keys)
+        mesh = Mesh(vertices=keys[0], faces=np.asarray(z["faces"], np.int32))
+        uv = None
+        if texture_from is not None:
+            import trimesh
+            tm = trimesh.load(texture_from, force="mesh", process=False)
+            _, material, uv = _trimesh_parts(tm, material)
+            if uv is not None and len(uv) != len(keys[0]):
+                raise ValueError(f"{texture_from}: {len(uv)} UVs for {len(keys[0])} vertices")
+        duration = kf.duration + (float(times[1] - times[0]) if len(times) > 1 else 1.0)
+        part = (mesh, material, kf) + ((uv,) if uv is not None else ())
+        return compose([part], duration=duration, fps=fps,
+                       name=os.path.splitext(os.path.basename(path))[0])
+    from .scene import load_scene
+    scene, v = load_scene(path, material)
+    lo, hi = np.asarray(v).min(0), np.asarray(v).max(0)
+    cam = orbit_camera(lo, hi)
+
+    def lights(t):
+        from .render import headlight
+        return headlight(cam(t), float(np.linalg.norm(hi - lo)))
+    return Animation(scene=scene, vertices=lambda t: v, camera=cam, lights=lights,
+                     duration=4.0, fps=fps, name=os.path.splitext(os.path.basename(path))[0])

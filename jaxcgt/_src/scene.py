@@ -1,0 +1,258 @@
+"""Scenes: static structure (topology, materials, textures) apart from per-frame data.
+
+What is static, said once: a `Scene` holds everything that does not change from frame to
+frame of an animation -- face indices, per-face material ids, per-vertex texture coordinates,
+the material table with its textures, the ambient term and the background colour. A `Frame`
+holds what does: vertex positions, the `Camera` and the `Lights`. Both are pytrees whose
+leaves are arrays, so all of them can be differentiated (issue 7) and frames of one scene
+share compiled code (their shapes never change).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera
+from .mesh import Mesh, validate_mesh_arrays
+
+__all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
+           "point_lights"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """One surface description (host side; `make_scene` packs them into `Materials`).
+
+    ``diffuse`` RGB albedo, ``specular`` RGB Blinn-Phong weight with exponent ``shininess``,
+    an optional ``texture`` image ``(H, W, 3)`` in [0, 1] (linear) that multiplies the
+    diffuse albedo, read with the per-vertex UVs; ``smooth``: interpolate vertex normals
+    (False: flat, geometric normals).
+    """
+
+    diffuse: tuple = (0.8, 0.8, 0.8)
+    specular: tuple = (0.0, 0.0, 0.0)
+    shininess: float = 32.0
+    texture: np.ndarray | None = None
+    smooth: bool = True
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Materials:
+    """Material table, ``M`` entries. Textures are padded to one ``(M, Ht, Wt, 3)`` array
+    (so every texel is a differentiable leaf); ``texture_size (M, 2) int32`` holds each
+    texture's true ``(H, W)``, ``(0, 0)`` for no texture."""
+
+    diffuse: jax.Array
+    specular: jax.Array
+    shininess: jax.Array
+    smooth: jax.Array
+    texture: jax.Array
+    texture_size: jax.Array
+
+    @property
+    def count(self) -> int:
+        return int(self.diffuse.shape[0])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Lights:
+    """Point lights: ``position (L, 3)``, RGB ``intensity (L, 3)``. The irradiance from a
+    light at distance ``r`` is ``intensity / r**2``."""
+
+    position: jax.Array
+    intensity: jax.Array
+
+    @property
+    def count(self) -> int:
+        return int(self.position.shape[0])
+
+
+def point_lights(positions, intensities=1.0) -> Lights:
+    """`Lights` from ``(L, 3)`` (or ``(3,)``) positions; ``intensities`` a scalar, an RGB
+    ``(3,)`` for every light, ``(L, 1)`` per-light greys or ``(L, 3)``."""
+    p = jnp.atleast_2d(jnp.asarray(positions, jnp.float32))
+    if p.ndim != 2 or p.shape[-1] != 3:
+        raise ValueError(f"light positions must have shape (L, 3), got {p.shape}")
+    i = jnp.asarray(intensities, jnp.float32)
+    try:
+        i = jnp.broadcast_to(i, p.shape)
+    except ValueError:
+        raise ValueError(f"light intensities of shape {i.shape} do not fit {p.shape[0]} "
+                         "lights (scalar, (3,), (L, 1) or (L, 3))") from None
+    return Lights(position=p, intensity=i)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Static scene structure.
+
+    Attributes:
+      faces: ``(F, 3) int32`` vertex indices of all meshes, concatenated.
+      face_material: ``(F,) int32`` index into ``materials``.
+      uvs: ``(V, 2) float32`` per-vertex texture coordinates (zeros where a mesh has none).
+      materials: the `Materials` table.
+      ambient: ``(3,)`` ambient radiance (multiplied by the albedo).
+      background: ``(3,)`` radiance of rays that hit nothing.
+    """
+
+    faces: jax.Array
+    face_material: jax.Array
+    uvs: jax.Array
+    materials: Materials
+    ambient: jax.Array
+    background: jax.Array
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.uvs.shape[0])
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.faces.shape[0])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """Per-frame data: ``vertices (V, 3)``, the `Camera` and the `Lights`."""
+
+    vertices: jax.Array
+    camera: Camera
+    lights: Lights
+
+    def __post_init__(self):
+        v = self.vertices
+        if isinstance(v, (np.ndarray, list, tuple)):
+            object.__setattr__(self, "vertices", jnp.asarray(v, jnp.float32))
+
+
+def _pack_textures(textures):
+    """``(M, Ht, Wt, 3)`` zero-padded stack and ``(M, 2)`` true sizes."""
+    sizes = [(0, 0) if t is None else t.shape[:2] for t in textures]
+    ht = max([1] + [s[0] for s in sizes])
+    wt = max([1] + [s[1] for s in sizes])
+    out = np.zeros((len(textures), ht, wt, 3), np.float32)
+    for k, t in enumerate(textures):
+        if t is not None:
+            out[k, :t.shape[0], :t.shape[1]] = t
+    return out, np.asarray(sizes, np.int32).reshape(-1, 2)
+
+
+def _as_texture(img) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=-1)
+    if a.ndim != 3 or a.shape[-1] not in (3, 4) or min(a.shape[:2]) < 1:
+        raise ValueError(f"texture must have shape (H, W, 3), got {a.shape}")
+    a = a[..., :3]
+    if np.issubdtype(a.dtype, np.integer):
+        a = (a.astype(np.float32) / 255.0) ** 2.2        # 8-bit images are sRGB-encoded
+    a = a.astype(np.float32)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("texture contains NaN or inf")
+    return a
+
+
+def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)):
+    """Concatenate meshes into one `Scene` and its first vertex positions.
+
+    Args:
+      parts: a sequence of ``(mesh, material)`` or ``(mesh, material, uvs)``: ``mesh`` a
+        `Mesh` (or ``(vertices, faces)``), ``material`` a `Material`, ``uvs (V_i, 2)``.
+    Returns:
+      ``(scene, vertices (V, 3))``; ``offsets`` of each part's vertices are in the order given.
+    """
+    faces, fmat, uvs, verts, mats = [], [], [], [], []
+    off = 0
+    if not parts:
+        raise ValueError("a scene needs at least one mesh")
+    for k, part in enumerate(parts):
+        mesh, material = part[0], part[1]
+        uv = part[2] if len(part) > 2 else None
+        if isinstance(mesh, Mesh):
+            v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        else:
+            v, f = np.asarray(mesh[0]), np.asarray(mesh[1])
+        validate_mesh_arrays(v, f)
+        if material is None:
+            material = Material()
+        if not isinstance(material, Material):
+            raise TypeError(f"part {k}: material must be a jaxcgt.Material, got {type(material)}")
+        if uv is None:
+            uv = np.zeros((len(v), 2), np.float32)
+        uv = np.asarray(uv, np.float32)
+        if uv.shape != (len(v), 2):
+            raise ValueError(f"part {k}: uvs must have shape ({len(v)}, 2), got {uv.shape}")
+        faces.append(f.astype(np.int32) + off)
+        fmat.append(np.full(len(f), k, np.int32))
+        uvs.append(uv)
+        verts.append(v.astype(np.float32))
+        mats.append(material)
+        off += len(v)
+    tex, size = _pack_textures([None if m.texture is None else _as_texture(m.texture)
+                                for m in mats])
+
+    def col(x, name):
+        a = np.broadcast_to(np.asarray(x, np.float32), (3,))
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} contains NaN or inf")
+        return a
+
+    materials = Materials(
+        diffuse=jnp.asarray(np.stack([col(m.diffuse, "diffuse") for m in mats])),
+        specular=jnp.asarray(np.stack([col(m.specular, "specular") for m in mats])),
+        shininess=jnp.asarray(np.array([m.shininess for m in mats], np.float32)),
+        smooth=jnp.asarray(np.array([bool(m.smooth) for m in mats])),
+        texture=jnp.asarray(tex), texture_size=jnp.asarray(size))
+    scene = Scene(faces=jnp.asarray(np.concatenate(faces)),
+                  face_material=jnp.asarray(np.concatenate(fmat)),
+                  uvs=jnp.asarray(np.concatenate(uvs)), materials=materials,
+                  ambient=jnp.asarray(col(ambient, "ambient")),
+                  background=jnp.asarray(col(background, "background")))
+    return scene, jnp.asarray(np.concatenate(verts))
+
+
+def _trimesh_parts(tm, default: Material):
+    """``(mesh, material, uvs)`` of one trimesh.Trimesh, with its texture if it has one."""
+    v = np.asarray(tm.vertices, np.float32)
+    f = np.asarray(tm.faces, np.int32)
+    uv, tex, diffuse = None, None, default.diffuse
+    vis = getattr(tm, "visual", None)
+    if vis is not None and getattr(vis, "kind", None) == "texture":
+        if getattr(vis, "uv", None) is not None and len(vis.uv) == len(v):
+            uv = np.asarray(vis.uv, np.float32)
+        mat = getattr(vis, "material", None)
+        img = getattr(mat, "baseColorTexture", None) or getattr(mat, "image", None)
+        if img is not None and uv is not None:
+            tex = _as_texture(np.asarray(img.convert("RGB")))
+        factor = getattr(mat, "baseColorFactor", None)
+        if factor is not None:
+            diffuse = tuple(np.asarray(factor[:3], np.float32) / 255.0)
+    return (Mesh(vertices=v, faces=f),
+            dataclasses.replace(default, texture=tex, diffuse=diffuse), uv)
+
+
+def load_scene(path, material: Material | None = None, **scene_kwargs):
+    """Load a mesh file (OBJ/PLY/GLB/glTF, textures and UVs where trimesh finds them) as a
+    one-part `Scene`. Returns ``(scene, vertices)``."""
+    import trimesh
+
+    from .mesh import load_mesh
+
+    path = os.fspath(path)
+    material = material or Material()
+    if path.endswith(".gz") or not path.lower().endswith((".obj", ".glb", ".gltf")):
+        return make_scene([(load_mesh(path), material)], **scene_kwargs)
+    try:
+        tm = trimesh.load(path, force="mesh", process=False)
+    except (ValueError, IndexError):
+        return make_scene([(load_mesh(path), material)], **scene_kwargs)
+    return make_scene([_trimesh_parts(tm, material)], **scene_kwargs)

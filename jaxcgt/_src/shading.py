@@ -1,0 +1,206 @@
+"""Shading: the surface record of the winning hit, Lambert + Blinn-Phong, textures, shadows.
+
+The traversal only says *which* triangle a ray hits. Here that triangle is re-intersected with
+plain differentiable arithmetic (Moller-Trumbore, `safe_div`), so ``t``, the barycentrics, the
+hit point, the normals, the texture coordinates and the radiance all carry gradients with
+respect to vertices, camera, lights and materials (pbrt and Mitsuba build the surface record
+once, for the winner, the same way). Shadow visibility is piecewise constant: it comes from a
+discrete `occluded` query and carries no gradient.
+
+Radiance at a hit (no ``1/pi``; intensities are radiance at unit distance)::
+
+    kd = diffuse * texture(uv)
+    L  = kd * ambient + sum_l vis_l * I_l / r_l**2 * (kd * max(0, n.l) + ks * max(0, n.h)**s)
+
+with ``n`` the shading normal turned towards the viewer, ``h`` the half vector, and the
+specular term only where ``n.l > 0``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .numerics import safe_div, safe_norm, safe_normalize
+
+__all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
+           "shade", "shade_eye_light_scene", "SHADOW_TMAX"]
+
+#: shadow rays run from the light (t = 0) to just above the shaded point (t = 1)
+SHADOW_TMAX = 1.0
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Surface:
+    """Surface record of ``N`` primary hits (all differentiable except ``hit``/``prim``).
+
+    ``t`` ray parameter, ``b1, b2`` barycentrics of the face's vertices 1 and 2,
+    ``position (N, 3)``, ``geometric`` unit normal and ``shading`` unit normal, both turned
+    towards the ray's origin, ``uv (N, 2)``, ``material (N,) int32``."""
+
+    hit: jax.Array
+    prim: jax.Array
+    t: jax.Array
+    b1: jax.Array
+    b2: jax.Array
+    position: jax.Array
+    geometric: jax.Array
+    shading: jax.Array
+    uv: jax.Array
+    material: jax.Array
+
+
+def vertex_normals(vertices, faces):
+    """``(V, 3)`` area-weighted vertex normals (zero for vertices of degenerate faces only)."""
+    tri = vertices[faces]
+    fn = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
+    acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(fn, 3, axis=0))
+    return safe_normalize(acc)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def surface(scene, vertices, origins, directions, prim) -> Surface:
+    """Differentiable re-intersection of triangle ``prim (N,)`` (``-1``: miss) by the rays.
+
+    Misses get finite placeholder values (face 0's) and ``hit = False``: every output is
+    finite, and so is every gradient.
+    """
+    hit = prim >= 0
+    p = jnp.maximum(prim, 0)
+    f = scene.faces[p]
+    v0, v1, v2 = vertices[f[:, 0]], vertices[f[:, 1]], vertices[f[:, 2]]
+    o, d = origins, directions
+    # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
+    e1, e2 = v1 - v0, v2 - v0
+    pvec = jnp.cross(d, e2)
+    inv_det = safe_div(1.0, _dot(e1, pvec))
+    tvec = o - v0
+    b1 = _dot(tvec, pvec) * inv_det
+    qvec = jnp.cross(tvec, e1)
+    b2 = _dot(d, qvec) * inv_det
+    t = _dot(e2, qvec) * inv_det
+    b0 = 1.0 - b1 - b2
+    pos = b0[:, None] * v0 + b1[:, None] * v1 + b2[:, None] * v2
+    ng = safe_normalize(jnp.cross(e1, e2))
+    side = jnp.where(_dot(ng, d) > 0, -1.0, 1.0)[:, None]     # face the viewer
+    ng = ng * side
+    vn = vertex_normals(vertices, scene.faces)
+    ns_raw = b0[:, None] * vn[f[:, 0]] + b1[:, None] * vn[f[:, 1]] + b2[:, None] * vn[f[:, 2]]
+    ns = safe_normalize(ns_raw) * side
+    m = scene.face_material[p]
+    # geometric normal where the material is flat, the interpolation degenerates or turns
+    # the shading normal below the surface
+    use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
+    ns = jnp.where(use_ng[:, None], ng, ns)
+    uv_f = scene.uvs[f]
+    uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
+    zero = jnp.zeros_like(t)
+    return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
+                   b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero), position=pos,
+                   geometric=ng, shading=ns, uv=uv, material=m)
+
+
+def texture_lookup(materials, material, uv):
+    """Bilinear, wrapping lookup ``(N, 3)`` of each hit's material texture at ``uv (N, 2)``
+    (1 where the material has none). ``v`` points up the image (OBJ/glTF-as-loaded
+    convention): ``v = 1`` is the top row; texel ``(i, j)`` has its centre at
+    ``u = (j + 0.5) / W``, ``v = 1 - (i + 0.5) / H``."""
+    size = materials.texture_size[material]
+    has = size[:, 0] > 0
+    h = jnp.maximum(size[:, 0], 1)
+    w = jnp.maximum(size[:, 1], 1)
+    x = uv[:, 0] * w - 0.5
+    y = (1.0 - uv[:, 1]) * h - 0.5
+    x0, y0 = jnp.floor(x), jnp.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    ix0, ix1 = jnp.mod(x0, w), jnp.mod(x0 + 1, w)
+    iy0, iy1 = jnp.mod(y0, h), jnp.mod(y0 + 1, h)
+    tex = materials.texture
+
+    def at(iy, ix):
+        return tex[material, iy, ix]
+    rgb = ((1 - fy) * ((1 - fx) * at(iy0, ix0) + fx * at(iy0, ix1))
+           + fy * ((1 - fx) * at(iy1, ix0) + fx * at(iy1, ix1)))
+    return jnp.where(has[:, None], rgb, 1.0)
+
+
+def shadow_offset(position, extent):
+    """Distance to push a shadow ray's origin off its surface: above float32 rounding of
+    ``position`` (a few ulps of its magnitude) and of the scene (``extent``)."""
+    mag = jnp.max(jnp.abs(position), axis=-1)
+    return 1e-4 * extent + 4e-6 * mag
+
+
+def shadow_rays(surf: Surface, lights, extent):
+    """Shadow rays, one per light per hit, as ``(L * N, ...)`` arrays in light-major order.
+
+    Each ray is the segment from the light (origin) to the hit point pushed off its surface,
+    towards the viewer's side, by `shadow_offset` (``t`` in ``[0, 1]``). Starting every ray
+    of a packet at the light gives the packet a common origin, as for primary rays: its
+    frustum is tight and CGT walked half the cells it walked for rays leaving the surface
+    (measured on Marbles). The surface itself lies beyond ``t = 1`` and cannot shadow
+    itself. A light behind the surface is not tested (its term is zero anyway); inactive
+    rays (misses, back-lit) get an empty interval ``tmin > tmax``.
+    Returns ``origins, directions, tmin, tmax, active (L, N)``.
+    """
+    pos = jax.lax.stop_gradient(surf.position)
+    ng = jax.lax.stop_gradient(surf.geometric)
+    lp = jax.lax.stop_gradient(lights.position)
+    eps = shadow_offset(pos, extent)[:, None]
+    target = pos + eps * ng                                     # (N, 3)
+    from_light = target[None] - lp[:, None, :]                  # (L, N, 3)
+    active = surf.hit[None] & (_dot(from_light, ng[None]) < 0)
+    d = jnp.where(active[..., None], from_light, 1.0)
+    o = jnp.where(active[..., None], jnp.broadcast_to(lp[:, None, :], d.shape), 0.0)
+    t0 = jnp.where(active, 0.0, 1.0)
+    t1 = jnp.where(active, SHADOW_TMAX, 0.0)
+    return o.reshape(-1, 3), d.reshape(-1, 3), t0.reshape(-1), t1.reshape(-1), active
+
+
+def _safe_pow(x, s):
+    pos = x > 0
+    return jnp.where(pos, jnp.where(pos, x, 1.0) ** s, 0.0)
+
+
+def shade(scene, surf: Surface, directions, lights, visibility=None):
+    """``(N, 3)`` radiance (see the module docstring); ``visibility (L, N)`` in [0, 1]
+    (None: every light visible, no shadows)."""
+    mats = scene.materials
+    m = surf.material
+    kd = mats.diffuse[m] * texture_lookup(mats, m, surf.uv)
+    ks = mats.specular[m]
+    shin = mats.shininess[m][:, None]
+    n = surf.shading
+    view = -safe_normalize(directions)
+    rgb = kd * scene.ambient
+    for k in range(lights.count):
+        to_l = lights.position[k][None] - surf.position
+        r = safe_norm(to_l)
+        ldir = to_l / r[:, None]
+        ndl = _dot(n, ldir)
+        lit = (ndl > 0) & (_dot(surf.geometric, ldir) > 0)
+        ndl = jnp.where(lit, ndl, 0.0)[:, None]
+        hv = safe_normalize(ldir + view)
+        spec = jnp.where(lit[:, None], _safe_pow(_dot(n, hv)[:, None], shin), 0.0)
+        e = lights.intensity[k][None] * safe_div(1.0, r * r)[:, None]
+        if visibility is not None:
+            e = e * visibility[k][:, None]
+        rgb = rgb + e * (kd * ndl + ks * spec)
+    return jnp.where(surf.hit[:, None], rgb, scene.background)
+
+
+def shade_eye_light_scene(scene, surf: Surface, directions):
+    """Ray-cast shading (the paper's first number): material diffuse times
+    ``0.15 + 0.85 |cos|`` of the geometric normal with the view ray; no lights, textures or
+    shadows."""
+    kd = scene.materials.diffuse[surf.material]
+    cos = jnp.abs(_dot(surf.geometric, safe_normalize(directions)))
+    rgb = kd * (0.15 + 0.85 * cos)[:, None]
+    return jnp.where(surf.hit[:, None], rgb, scene.background)

@@ -1,0 +1,187 @@
+"""Shading against formulas: Lambert and Blinn-Phong radiance, shadows, textures, no acne."""
+
+import numpy as np
+import pytest
+
+import jaxcgt
+from jaxcgt._src.render import _primary
+from conftest import shared_scene
+from reference import pair_test
+
+W = H = 32
+
+
+def _hit_points(cam, plane_z=0.0):
+    """Pixel grid ``(H, W, 3)`` of hit points of the camera rays on the plane z = plane_z."""
+    o, d = (np.asarray(jaxcgt.untile(a, W, H, 8), np.float64) for a in _primary(cam, W, H, 8))
+    t = (plane_z - o[..., 2]) / d[..., 2]
+    return o + t[..., None] * d, d
+
+
+def _quad_scene(material, ambient=(0.0, 0.0, 0.0), half=2.0):
+    v, f, uv = jaxcgt._src.scenes.quad([-half, -half, 0], [2 * half, 0, 0], [0, 2 * half, 0])
+    return jaxcgt.make_scene([((v, f), material, uv)], ambient=ambient, background=(0, 0, 0))
+
+
+def test_lambert_quad_has_the_formula_radiance_everywhere():
+    kd = np.array([0.5, 0.7, 0.9])
+    scene, verts = _quad_scene(jaxcgt.Material(diffuse=tuple(kd), smooth=False))
+    cam = jaxcgt.Camera(eye=[0.3, -0.2, 4.0], target=[0.0, 0.0, 0.0], fov=40.0)
+    light, power = np.array([0.7, 0.4, 2.0]), 3.0
+    frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=jaxcgt.point_lights(light, power))
+    img = np.asarray(jaxcgt.render(scene, frame, W, H, mode="full"))
+    p, _ = _hit_points(cam)
+    inside = np.all(np.abs(p[..., :2]) < 2.0 - 1e-3, axis=-1)
+    assert inside.mean() > 0.5
+    to_l = light - p
+    r2 = np.sum(to_l ** 2, -1)
+    cos = to_l[..., 2] / np.sqrt(r2)                       # the quad's normal is +z
+    want = kd * (power * cos / r2)[..., None]
+    np.testing.assert_allclose(img[inside], want[inside], rtol=2e-5, atol=1e-6)
+    assert np.all(img[~inside] == 0)                        # background
+
+
+def test_blinn_phong_highlight_matches_the_formula():
+    ks, shin = np.array([0.4, 0.4, 0.4]), 20.0
+    scene, verts = _quad_scene(jaxcgt.Material(diffuse=(0, 0, 0), specular=tuple(ks),
+                                               shininess=shin, smooth=False))
+    cam = jaxcgt.Camera(eye=[0.0, -1.0, 3.0], target=[0.0, 0.0, 0.0], fov=50.0)
+    light = np.array([0.0, 1.0, 2.0])
+    frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=jaxcgt.point_lights(light, 2.0))
+    img = np.asarray(jaxcgt.render(scene, frame, W, H, mode="full"))
+    p, _ = _hit_points(cam)
+    inside = np.all(np.abs(p[..., :2]) < 2.0 - 1e-3, axis=-1)
+    l = light - p
+    r2 = np.sum(l ** 2, -1)
+    l /= np.sqrt(r2)[..., None]
+    v = np.asarray(cam.eye, np.float64) - p
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    h = l + v
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    want = ks * (2.0 / r2 * np.maximum(h[..., 2], 0) ** shin)[..., None]
+    np.testing.assert_allclose(img[inside], want[inside], rtol=1e-4, atol=1e-6)
+    assert img[inside].max() > 0.1                          # a real highlight is in view
+
+
+def test_sphere_over_plane_casts_the_geometric_shadow():
+    sv, sf = jaxcgt.icosphere(3, radius=1.0, center=(0.0, 0.0, 1.5))
+    pv, pf, _ = jaxcgt._src.scenes.quad([-4, -4, 0], [8, 0, 0], [0, 8, 0])
+    ambient = 0.1
+    scene, verts = jaxcgt.make_scene(
+        [((sv, sf), jaxcgt.Material()), ((pv, pf), jaxcgt.Material(diffuse=(1, 1, 1),
+                                                                   smooth=False))],
+        ambient=(ambient,) * 3)
+    light = np.array([0.8, 0.3, 5.0])
+    cam = jaxcgt.Camera(eye=[0.0, -6.0, 7.0], target=[0.0, 0.0, 0.0], fov=45.0)
+    frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=jaxcgt.point_lights(light, 20.0))
+    img = np.asarray(jaxcgt.render(scene, frame, 64, 64, mode="full"))
+    o, d = (np.asarray(jaxcgt.untile(a, 64, 64, 8), np.float64) for a in _primary(cam, 64, 64, 8))
+    # plane pixels: those whose ray reaches z = 0 before coming near the sphere
+    t = -o[..., 2] / d[..., 2]
+    p = o + t[..., None] * d
+    oc = o - np.array([0, 0, 1.5])
+    b = np.sum(oc * d, -1)
+    disc = b * b - (np.sum(oc * oc, -1) - 1.1 ** 2)
+    on_plane = (disc < 0) & np.all(np.abs(p[..., :2]) < 3.9, -1)
+    # analytic shadow: the segment plane point -> light passes the sphere's centre closer
+    # than the inscribed radius (in shadow) or farther than the circumscribed one (lit)
+    seg = light - p
+    s = np.clip(np.sum((np.array([0, 0, 1.5]) - p) * seg, -1) / np.sum(seg * seg, -1), 0, 1)
+    dist = np.linalg.norm(p + s[..., None] * seg - np.array([0, 0, 1.5]), axis=-1)
+    r_in = np.cos(np.deg2rad(4.0))            # icosphere(3) faces lie within 1% of r = 1
+    shadowed = on_plane & (dist < 0.98 * r_in)
+    lit = on_plane & (dist > 1.02)
+    assert shadowed.sum() > 20 and lit.sum() > 200
+    np.testing.assert_allclose(img[shadowed], ambient, rtol=1e-6)
+    assert np.all(img[lit].min(-1) > ambient + 0.05)
+
+
+def test_checker_texture_maps_to_the_right_texels():
+    rng = np.random.default_rng(3)
+    tex = rng.uniform(0.05, 1.0, (4, 6, 3)).astype(np.float32)
+    scene, verts = _quad_scene(jaxcgt.Material(diffuse=(1, 1, 1), texture=tex, smooth=False),
+                               ambient=(1, 1, 1), half=1.0)
+    cam = jaxcgt.Camera(eye=[0.0, 0.0, 2.5], target=[0.0, 0.0, 0.0], fov=40.0)
+    frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=jaxcgt.point_lights([0, 0, 3], 0))
+    img = np.asarray(jaxcgt.render(scene, frame, W, H, mode="full"))
+    p, _ = _hit_points(cam)
+    u, v = (p[..., 0] + 1) / 2, (p[..., 1] + 1) / 2         # the quad's UV layout
+    inside = (u > 1e-3) & (u < 1 - 1e-3) & (v > 1e-3) & (v < 1 - 1e-3)
+    # bilinear lookup with wrapping, row 0 at the top (v = 1), written out independently
+    x, y = u * 6 - 0.5, (1 - v) * 4 - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    T = lambda yy, xx: tex[yy % 4, xx % 6]                 # noqa: E731
+    want = ((1 - fy) * ((1 - fx) * T(y0, x0) + fx * T(y0, x0 + 1))
+            + fy * ((1 - fx) * T(y0 + 1, x0) + fx * T(y0 + 1, x0 + 1)))
+    np.testing.assert_allclose(img[inside], want[inside], atol=2e-5)
+
+    # squares of 4 x 4 equal texels: a pixel well inside square (row i, column j) shows
+    # exactly that square's colour, row 0 at the top of the image (v = 1)
+    colours = rng.uniform(0.05, 1.0, (4, 4, 3)).astype(np.float32)
+    blocks = np.repeat(np.repeat(colours, 4, axis=0), 4, axis=1)
+    scene, verts = _quad_scene(jaxcgt.Material(diffuse=(1, 1, 1), texture=blocks, smooth=False),
+                               ambient=(1, 1, 1), half=1.0)
+    frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=frame.lights)
+    img = np.asarray(jaxcgt.render(scene, frame, W, H, mode="full"))
+    i, j = np.floor((1 - v) * 4).astype(int), np.floor(u * 4).astype(int)
+    margin = np.minimum(np.abs((1 - v) * 16 - 4 * np.round((1 - v) * 4)),
+                        np.abs(u * 16 - 4 * np.round(u * 4)))
+    well_inside = inside & (margin > 1.0)
+    assert well_inside.sum() > 100
+    np.testing.assert_allclose(img[well_inside], colours[i, j][well_inside], atol=1e-6)
+
+
+@pytest.mark.parametrize("path", [("keenan_spot", "spot_triangulated.obj"),
+                                  ("utah_teapot", "teapot.obj")])
+def test_shadow_rays_never_hit_their_own_surface(path):
+    mesh = jaxcgt.load_mesh(shared_scene(*path))
+    scene, verts = jaxcgt.make_scene([(mesh, jaxcgt.Material())])
+    grid = jaxcgt.build_grid(verts, scene.faces)
+    lo, hi = np.asarray(grid.lo), np.asarray(grid.hi)
+    size = np.linalg.norm(hi - lo)
+    cam = jaxcgt.view_camera(lo, hi)
+    c = 0.5 * (lo + hi)
+    lights = jaxcgt.point_lights(c + size * np.array([[0.6, 1.0, 0.8], [-1.0, 0.1, 1.0]]))
+    o, d = _primary(cam, 64, 64, 8)
+    hits = jaxcgt.intersect(grid, o, d)
+    surf = jaxcgt.surface(scene, verts, o, d, hits.prim)
+    so, sd, t0, t1, active = jaxcgt.shadow_rays(surf, lights, float(np.max(hi - lo)))
+    act = np.asarray(active).reshape(-1)
+    assert act.sum() > 500
+    so, sd = np.asarray(so)[act], np.asarray(sd)[act]
+    own = np.tile(np.asarray(hits.prim), 2)[act]
+    tris = np.asarray(mesh.triangles)
+    # the ray's own triangle is not hit on [0, 1], by the float32 test nor in float64
+    t_own, _, _ = jaxcgt.intersect_triangles(so, sd, tris[own], 0.0, 1.0)
+    assert np.all(np.isinf(np.asarray(t_own)))
+    t64, bmin = pair_test(tris[own], so, sd)
+    assert not np.any((bmin >= 0) & (t64 >= 0) & (t64 <= 1))
+    # any-hit agrees with closest-hit on every shadow ray
+    occ = np.asarray(jaxcgt.occluded(grid, so, sd, tmax=1.0))
+    closest = jaxcgt.intersect(grid, so, sd, tmax=1.0)
+    np.testing.assert_array_equal(occ, np.asarray(closest.hit))
+    assert np.all(np.asarray(closest.prim)[np.asarray(closest.hit)] >= 0)
+    assert 0 < occ.mean() < 1
+
+
+def test_smooth_normals_interpolate_and_flat_materials_do_not():
+    v, f = jaxcgt.icosphere(2)
+    cam = jaxcgt.Camera(eye=[0.0, 0.0, 3.0], target=[0.0, 0.0, 0.0], fov=40.0)
+    o, d = _primary(cam, W, H, 8)
+    out = []
+    for smooth in (True, False):
+        scene, verts = jaxcgt.make_scene([((v, f), jaxcgt.Material(smooth=smooth))])
+        grid = jaxcgt.build_grid(verts, scene.faces)
+        hits = jaxcgt.intersect(grid, o, d)
+        s = jaxcgt.surface(scene, verts, o, d, hits.prim)
+        hit = np.asarray(s.hit)
+        out.append((np.asarray(s.shading)[hit], np.asarray(s.geometric)[hit],
+                    np.asarray(s.position)[hit]))
+    (ns, ng, p), (fs, fg, _) = out
+    np.testing.assert_allclose(fs, fg)                      # flat: the geometric normal
+    # smooth normals are closer to the true sphere normal than the facets are
+    err_s = np.linalg.norm(ns - p / np.linalg.norm(p, axis=1, keepdims=True), axis=1)
+    err_f = np.linalg.norm(ng - p / np.linalg.norm(p, axis=1, keepdims=True), axis=1)
+    assert err_s.mean() < 0.5 * err_f.mean()
+    assert np.all(np.sum(ns * ng, 1) > 0)                   # both face the viewer
