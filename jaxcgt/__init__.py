@@ -20,7 +20,7 @@ from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
 from ._src.query import METHODS, PACKET_SIZES, intersect, occluded
-from ._src.render import MODES, headlight, render, render_frame, save_image
+from ._src.render import MODES, headlight, render, render_buffers, render_frame, save_image
 from ._src.scene import (Frame, Lights, Material, Materials, Scene, load_scene, make_scene,
                          point_lights)
 from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
@@ -39,7 +39,7 @@ __all__ = [
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
     "make_scene", "load_scene", "Surface", "surface", "shade", "shadow_rays",
-    "texture_lookup", "render", "render_frame", "MODES", "headlight", "save_image",
+    "texture_lookup", "render", "render_frame", "render_buffers", "MODES", "headlight", "save_image",
     # animation
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",

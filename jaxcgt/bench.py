@@ -43,7 +43,7 @@ EXTRA_MESHES = {"horse": ("cyberware_horse", "horse.ply"),
 
 #: Wald et al. 2006, 1024x1024 on a dual 3.2 GHz Xeon: raycast fps / full fps
 PAPER_FPS = {"Hand (16K)": (34.5, 15.3), "Poser (78K)": (15.8, 7.8), "Toys (11K)": (29.3, 10.2),
-             "Marbles (8.8K)": (57.1, 26.2), "Fairy (174K)": (3.4, 1.2)}
+             "Marbles (8.8K)": (57.1, 26.2), "Fairy (174K)": (3.4, 1.4)}
 PAPER_NOTES = ("paper: CGT 6.5x-20.9x (usually 10x) faster than single-ray 3D-DDA; mailboxing "
                "cuts tests up to 2x, frustum culling 4x-9x; best packets 4x4 or 8x8; "
                "2.2M-triangle build in 110 ms")
@@ -206,6 +206,76 @@ def bench_build_scaling(names, runs):
     return {"rows": rows, "ms_per_million_triangles": slope}
 
 
+#: animated scene -> paper scene it stands for (built-in ones need no files)
+ANIMATED = {"marbles": "Marbles (8.8K)", "toys": "Toys (11K)", "hand": "Hand (16K)",
+            "toasters": "Toys (11K)", "horse_poses": "Hand (16K)",
+            "brainstem": "Poser (78K)", "fairy": "Fairy (174K)"}
+
+
+def _animation(name):
+    from ._src.scenes import BUILTIN_ANIMATIONS, shared_animation
+    if name in BUILTIN_ANIMATIONS:
+        return BUILTIN_ANIMATIONS[name]()
+    try:
+        return shared_animation(name, SHARED if os.path.isdir(SHARED) else None)
+    except FileNotFoundError:
+        return None
+
+
+def bench_animated(name, width, height, frames, packet=8):
+    """Per-frame rebuild + raycast and full frames of one animation: build ms, fps by mode,
+    per-stage breakdown (medians over frames 2..N; frame 1 is reported as compile time)."""
+    from ._src.animate import AnimationRenderer
+
+    anim = _animation(name)
+    if anim is None:
+        return None
+    times = anim.times(frames)
+    out = {"scene": name, "paper_scene": ANIMATED[name], "triangles": anim.scene.num_triangles,
+           "frames": frames, "width": width, "height": height, "packet": packet}
+    for mode in ("raycast", "full"):
+        r = AnimationRenderer(anim, width, height, mode=mode, packet_size=packet)
+        first = None
+        stats = []
+        for k, t in enumerate(times):
+            _, timing = r.render(t)
+            if k == 0:
+                first = timing
+            else:
+                stats.append(timing)
+        med = lambda key: statistics.median(getattr(x, key) for x in stats)  # noqa: E731
+        out["resolution"] = list(r.resolution)
+        out[mode] = {"ms": 1e3 * med("total"), "fps": 1.0 / med("total"),
+                     "build_ms": 1e3 * med("build"), "primary_ms": 1e3 * med("primary"),
+                     "shade_ms": 1e3 * med("shade"), "shadows_ms": 1e3 * med("shadows"),
+                     "refs": [x.refs for x in [first] + stats],
+                     "first_frame_s": first.total,
+                     "compile_s": first.total - med("total")}
+    out["build_ms"] = out["full"]["build_ms"]
+    # validate the primary hits of the last frame against brute force
+    frame = anim.frame(times[-1])
+    grid = build_grid(frame.vertices, anim.scene.faces)
+    o, d = frame.camera.rays(width, height, packet)
+    hits = intersect(grid, o, d, packet_size=packet)
+    out["mismatches"] = _validate(grid, np.asarray(o), np.asarray(d), hits, f"{name} frame")
+    return out
+
+
+def markdown_animated(rows):
+    lines = ["| scene | paper scene | tris | grid | build ms | raycast fps | full fps | "
+             "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pr, pf = PAPER_FPS[r["paper_scene"]]
+        rc, fu = r["raycast"], r["full"]
+        lines.append(
+            f"| {r['scene']} | {r['paper_scene']} | {r['triangles']} | "
+            f"{'x'.join(map(str, r['resolution']))} | {r['build_ms']:.1f} | {rc['fps']:.2f} | "
+            f"{fu['fps']:.2f} | {fu['primary_ms']:.0f} / {fu['shade_ms']:.0f} / "
+            f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} |")
+    return "\n".join(lines)
+
+
 def markdown(result):
     m = result["machine"]
     lines = [f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
@@ -282,7 +352,13 @@ def main(argv=None):
     p.add_argument("--build-scaling", action="store_true", help="also time builds up to 1M tris")
     p.add_argument("--tighten", action="store_true",
                    help="build grids with the triangle-plane/cell overlap test")
+    p.add_argument("--animated", nargs="?", const="default",
+                   help="animated scenes, per-frame rebuild, raycast and full fps "
+                        "(comma-separated: " + ",".join(ANIMATED) + ")")
+    p.add_argument("--frames", type=int, help="frames per animated scene")
     a = p.parse_args(argv)
+    if a.animated:
+        return _main_animated(a)
     scenes = (a.scenes.split(",") if a.scenes else
               (["marbles", "hand"] if a.quick else ["marbles", "hand", "toasters", "ben"]))
     w = a.width or (96 if a.quick else 1024)
@@ -308,6 +384,38 @@ def main(argv=None):
         with open(a.json, "w") as fh:
             json.dump(result, fh, indent=2)
     bad = sum(s["mismatches"] for s in result["scenes"])
+    if bad:
+        print(f"{bad} validation mismatches", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _main_animated(a):
+    names = (list(ANIMATED) if a.animated == "default" and not a.quick else
+             ["marbles"] if a.animated == "default" else a.animated.split(","))
+    w = a.width or (64 if a.quick else 1024)
+    h = a.height or (64 if a.quick else 1024)
+    frames = a.frames or (3 if a.quick else 6)
+    packet = int(a.packet) if a.packet else 8
+    result = {"machine": _machine(), "local_devices": len(jax.local_devices()),
+              "animated": []}
+    for name in names:
+        if name not in ANIMATED:
+            raise SystemExit(f"unknown animated scene {name!r}; choose from {list(ANIMATED)}")
+        r = bench_animated(name, w, h, frames, packet)
+        if r is None:
+            print(f"skipped {name}: shared scenes not found", file=sys.stderr)
+            continue
+        result["animated"].append(r)
+        print(f"done {name}", file=sys.stderr, flush=True)
+    m = result["machine"]
+    print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+          f"{result['local_devices']} XLA devices; {w}x{h}, {frames} frames, packets {packet}\n")
+    print(markdown_animated(result["animated"]))
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    bad = sum(r["mismatches"] for r in result["animated"])
     if bad:
         print(f"{bad} validation mismatches", file=sys.stderr)
         return 1

@@ -45,7 +45,8 @@ class Camera:
     def rays(self, width: int, height: int, packet_size: int = 8):
         """Primary rays through pixel centres, in tile order.
 
-        Returns ``origins, directions`` of shape ``(Hp * Wp, 3)`` where ``Hp, Wp`` round the
+        Returns ``origins, directions`` of shape ``(Hp * Wp, 3)`` (the camera's dtype:
+        float32 unless given float64 with x64 enabled) where ``Hp, Wp`` round the
         image up to multiples of ``packet_size`` (rays past the border are real rays, cropped
         by `untile`). Directions are unit length, so ``t`` is the distance.
         """
@@ -61,7 +62,7 @@ class Camera:
         right, up, fwd = self.basis()
         d = safe_normalize(fwd[None] + sx[:, None] * right[None] + sy[:, None] * up[None])
         o = jnp.broadcast_to(self.eye, d.shape)
-        return o.astype(jnp.float32), d.astype(jnp.float32)
+        return o, d
 
 
 def tile_order(hp: int, wp: int, P: int):

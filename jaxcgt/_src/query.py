@@ -70,6 +70,17 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
 
 def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
            devices=None):
+    """The discrete search, always in 32 bits: under ``jax_enable_x64`` (e.g. a float64
+    gradient check) the traversals are still traced with 32-bit defaults, so their loop
+    carries keep one dtype; hits come back as float32 / int32."""
+    f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
+    with jax.enable_x64(False):
+        return _trace32(grid, f32(o), f32(d), f32(t0), f32(t1), method, packet_size,
+                        any_hit, stats, mailbox, cull, devices)
+
+
+def _trace32(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
+             devices):
     rays = (o, d, t0, t1)
     if method == "brute":
         return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None

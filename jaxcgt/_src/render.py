@@ -25,7 +25,7 @@ from .query import METHODS, PACKET_SIZES, _trace
 from .scene import Frame, Material, Scene, make_scene, point_lights
 from .shading import shade, shade_eye_light_scene, shadow_rays, surface
 
-__all__ = ["render", "render_frame", "save_image", "shade_eye_light", "MODES",
+__all__ = ["render", "render_frame", "render_buffers", "save_image", "shade_eye_light", "MODES",
            "headlight"]
 
 MODES = ("raycast", "full")
@@ -114,20 +114,7 @@ def _grid_for(scene, frame, grid, kw):
     return build_grid(v, scene.faces, **kw)
 
 
-def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: str = "full",
-                 grid: Grid | None = None, method: str = "cgt", packet_size: int = 8,
-                 shadows: bool = True, timings: dict | None = None, grid_kwargs=None):
-    """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
-
-    Args:
-      mode: ``"raycast"`` (primary rays, eye-light shading: the paper's first number) or
-        ``"full"`` (Lambert + Blinn-Phong, textures, one shadow ray per light per hit).
-      grid: a grid over ``frame.vertices`` (built here when None, from scratch: no refit).
-      shadows: trace shadow rays in ``"full"`` mode (False: every light visible).
-      timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
-        ``shadows``); stages are then synchronised one by one, which costs a little.
-      grid_kwargs: passed to `build_grid` (``resolution``, ``capacity``, ...).
-    """
+def _check_frame(scene, frame, width, height, mode, method, packet_size):
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
@@ -146,6 +133,12 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
             raise ValueError("frame.vertices contain NaN or inf")
     _check_camera(frame.camera)
     _check_lights(frame.lights)
+
+
+def _render_core(scene, frame, width, height, mode, grid, method, packet_size, shadows,
+                 timings, grid_kwargs):
+    """Tiled ``(rgb (N, 3), Surface, origins, directions)`` of one frame."""
+    _check_frame(scene, frame, width, height, mode, method, packet_size)
     sync = timings is not None
     clock = [time.perf_counter()]
 
@@ -158,20 +151,64 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
         return value
 
     grid = lap("build", _grid_for(scene, frame, grid, grid_kwargs or {}))
-    sg = jax.lax.stop_gradient
+    f32 = lambda x: jax.lax.stop_gradient(x).astype(jnp.float32)      # noqa: E731
     o, d = _primary(frame.camera, int(width), int(height), packet_size)
-    hits, _ = _trace(grid, sg(o), sg(d), jnp.zeros(o.shape[:1]), jnp.full(o.shape[:1], jnp.inf),
-                     method, packet_size, False, False, True, True)
+    n = o.shape[0]
+    hits, _ = _trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), method,
+                     packet_size, False, False, True, True)
     prim = lap("primary", hits.prim)
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode)
     occ = None
     if mode == "full" and shadows and frame.lights.count > 0:
         lap("shade", srays)
-        so, sd, t0, t1, _ = srays
+        so, sd, t0, t1, _ = (f32(x) for x in srays)
         occ = lap("shadows", _trace(grid, so, sd, t0, t1, method, packet_size, True, False,
                                     True, True)[0].prim >= 0)
     rgb = _shade(scene, frame, surf, d, occ, mode)
-    return lap("shade", _untile(rgb, int(width), int(height), packet_size))
+    return lap("shade", rgb), surf, o, d, occ
+
+
+def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: str = "full",
+                 grid: Grid | None = None, method: str = "cgt", packet_size: int = 8,
+                 shadows: bool = True, timings: dict | None = None, grid_kwargs=None):
+    """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
+
+    Args:
+      mode: ``"raycast"`` (primary rays, eye-light shading: the paper's first number) or
+        ``"full"`` (Lambert + Blinn-Phong, textures, one shadow ray per light per hit).
+      grid: a grid over ``frame.vertices`` (built here when None, from scratch: no refit).
+        Inside `jax.jit` pass one (built outside, or with static ``resolution`` and
+        ``capacity`` in ``grid_kwargs``).
+      shadows: trace shadow rays in ``"full"`` mode (False: every light visible).
+      timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
+        ``shadows``); stages are then synchronised one by one, which costs a little.
+      grid_kwargs: passed to `build_grid` (``resolution``, ``capacity``, ...).
+    """
+    rgb = _render_core(scene, frame, width, height, mode, grid, method,
+                       packet_size, shadows, timings, grid_kwargs)[0]
+    return _untile(rgb, int(width), int(height), packet_size)
+
+
+def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
+                   mode: str = "full", grid: Grid | None = None, method: str = "cgt",
+                   packet_size: int = 8, shadows: bool = True, grid_kwargs=None) -> dict:
+    """The image and its geometry buffers, all ``(H, W, ...)`` and differentiable where
+    continuous: ``rgb``; ``depth`` (distance along the camera's forward axis) and ``t``
+    (along the unit ray), both ``inf`` on a miss; ``position``, ``normal`` (shading),
+    ``geometric`` normal, ``uv``; and the discrete ``prim`` (``-1``), ``hit`` and
+    ``occluded`` ``(H, W, L)`` (True where light ``l`` is blocked; all False without
+    shadow rays)."""
+    rgb, surf, o, d, occ = _render_core(scene, frame, width, height, mode, grid, method,
+                                   packet_size, shadows, None, grid_kwargs)
+    _, _, fwd = frame.camera.basis()
+    depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)
+    out = {"rgb": rgb, "depth": depth, "t": surf.t, "position": surf.position,
+           "normal": surf.shading, "geometric": surf.geometric, "uv": surf.uv,
+           "prim": surf.prim, "hit": surf.hit}
+    n, nl = surf.t.shape[0], frame.lights.count
+    out["occluded"] = (jnp.zeros((n, nl), bool) if occ is None
+                       else occ.reshape(nl, n).T)
+    return {k: _untile(v, int(width), int(height), packet_size) for k, v in out.items()}
 
 
 def _mesh_frame(mesh: Mesh, camera: Camera, lights):

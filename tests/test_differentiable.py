@@ -1,0 +1,159 @@
+"""Gradients through the renderer: finite differences, analytic cases, finiteness, jit/vmap.
+
+Derivatives are compared with central differences in float64 at the pixels where the
+function is smooth for the step taken: the same triangle is hit and the same lights are
+visible in the base render and in both perturbed ones (away from silhouettes and shadow
+boundaries, which are not differentiated).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcgt
+from conftest import shared_scene
+
+W = H = 24
+
+
+def _buffers(scene, vertices, eye, camera, light_pos, light_int, diffuse, grid=None):
+    mats = dataclasses.replace(scene.materials, diffuse=diffuse)
+    sc = dataclasses.replace(scene, materials=mats)
+    cam = dataclasses.replace(camera, eye=eye)
+    frame = jaxcgt.Frame(vertices=vertices, camera=cam,
+                         lights=jaxcgt.Lights(position=light_pos, intensity=light_int))
+    return jaxcgt.render_buffers(sc, frame, W, H, mode="full", grid=grid)
+
+
+def _params(scene, frame):
+    f64 = lambda x: jnp.asarray(x, jnp.float64)                # noqa: E731
+    return [f64(frame.vertices), f64(frame.camera.eye), f64(frame.lights.position),
+            f64(frame.lights.intensity), f64(scene.materials.diffuse)]
+
+
+def _check_against_fd(scene, frame, which, outputs=("depth", "position", "rgb"), h=1e-5,
+                      seed=0, min_pixels=40):
+    """Directional derivative of every pixel of ``outputs`` w.r.t. parameter ``which``
+    (0 vertices, 1 eye, 2 light position, 3 intensity, 4 albedo): JVP and VJP vs FD."""
+    with jax.enable_x64(True):
+        params = _params(scene, frame)
+        rng = np.random.default_rng(seed)
+        direction = jnp.asarray(rng.normal(size=params[which].shape))
+        cam = frame.camera
+
+        def f(x):
+            p = list(params)
+            p[which] = x
+            return _buffers(scene, p[0], p[1], cam, *p[2:])
+        base = f(params[which])
+        plus = f(params[which] + h * direction)
+        minus = f(params[which] - h * direction)
+        _, tangent = jax.jvp(f, (params[which],), (direction,))
+        same = (np.asarray(base["prim"]) == np.asarray(plus["prim"])) & \
+               (np.asarray(base["prim"]) == np.asarray(minus["prim"])) & np.asarray(base["hit"])
+        for key in ("occluded",):
+            same &= np.all(np.asarray(base[key]) == np.asarray(plus[key]), -1)
+            same &= np.all(np.asarray(base[key]) == np.asarray(minus[key]), -1)
+        assert same.sum() >= min_pixels
+        for key in outputs:
+            fd = (np.asarray(plus[key])[same] - np.asarray(minus[key])[same]) / (2 * h)
+            jv = np.asarray(tangent[key])[same]
+            scale = np.abs(fd).max() + 1e-12
+            np.testing.assert_allclose(jv, fd, rtol=1e-4, atol=1e-4 * scale,
+                                       err_msg=f"{key} w.r.t. parameter {which}")
+        # reverse mode agrees with forward mode on a weighted sum over the smooth pixels
+        w = jnp.asarray(rng.normal(size=base["rgb"].shape)) * jnp.asarray(same)[..., None]
+        g = jax.grad(lambda x: jnp.sum(w * f(x)["rgb"]))(params[which])
+        np.testing.assert_allclose(float(jnp.sum(g * direction)),
+                                   float(jnp.sum(w * tangent["rgb"])), rtol=1e-6, atol=1e-9)
+        return same
+
+
+@pytest.fixture(scope="module")
+def marbles():
+    anim = jaxcgt.builtin_animation("marbles")
+    return anim.scene, anim.frame(0.3)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2, 3, 4])
+def test_builtin_scene_gradients_match_finite_differences(marbles, which):
+    scene, frame = marbles
+    outputs = ("depth", "position", "rgb") if which < 2 else ("rgb",)
+    _check_against_fd(scene, frame, which, outputs)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_shared_mesh_gradients_match_finite_differences(which):
+    mesh = jaxcgt.load_mesh(shared_scene("keenan_spot", "spot_triangulated.obj"))
+    anim = jaxcgt.compose([(mesh, jaxcgt.Material(specular=(0.3, 0.3, 0.3)), None)])
+    _check_against_fd(anim.scene, anim.frame(0.0), which)
+
+
+def test_depth_of_a_plane_moves_one_to_one_with_it():
+    v, f, _ = jaxcgt._src.scenes.quad([-3, -3, 0], [6, 0, 0], [0, 6, 0])
+    scene, verts = jaxcgt.make_scene([((v, f), jaxcgt.Material())])
+    cam = jaxcgt.Camera(eye=[0.0, 0.0, -5.0], target=[0.0, 0.0, 0.0], fov=40.0)
+    lights = jaxcgt.point_lights([0.0, 0.0, -3.0])
+
+    def depth(c):
+        shifted = verts + jnp.array([0.0, 0.0, 1.0]) * c
+        frame = jaxcgt.Frame(vertices=shifted, camera=cam, lights=lights)
+        return jaxcgt.render_buffers(scene, frame, W, H, mode="raycast")["depth"]
+    d = depth(0.7)
+    hit = np.isfinite(np.asarray(d))
+    assert hit.all()
+    np.testing.assert_allclose(np.asarray(d), 5.7, rtol=1e-6)
+    dd = np.asarray(jax.jacfwd(depth)(0.7))
+    np.testing.assert_allclose(dd, 1.0, rtol=1e-6)
+    g = jax.grad(lambda c: depth(c)[5, 7])(0.7)
+    np.testing.assert_allclose(float(g), 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(jaxcgt.BUILTIN_ANIMATIONS))
+def test_gradients_are_finite_on_every_builtin_scene(name):
+    anim = jaxcgt.builtin_animation(name)
+    frame = anim.frame(0.5)
+    scene = anim.scene
+
+    def loss(v, eye, lp, li, kd, tex):
+        mats = dataclasses.replace(scene.materials, diffuse=kd, texture=tex)
+        fr = jaxcgt.Frame(vertices=v, camera=dataclasses.replace(frame.camera, eye=eye),
+                          lights=jaxcgt.Lights(position=lp, intensity=li))
+        img = jaxcgt.render(dataclasses.replace(scene, materials=mats), fr, 32, 32,
+                            mode="full")
+        return jnp.sum(img ** 2)
+    args = (frame.vertices, frame.camera.eye, frame.lights.position, frame.lights.intensity,
+            scene.materials.diffuse, scene.materials.texture)
+    grads = jax.grad(loss, argnums=tuple(range(6)))(*args)
+    textured = bool(np.any(np.asarray(scene.materials.texture_size) > 0))
+    for g, what in zip(grads, ("vertices", "eye", "light position", "intensity", "albedo",
+                               "texels")):
+        assert np.all(np.isfinite(np.asarray(g))), what
+        if what != "texels" or textured:
+            assert np.any(np.asarray(g) != 0), what
+
+
+def test_render_composes_with_jit_vmap_and_grad(marbles):
+    scene, frame = marbles
+    grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+
+    @jax.jit
+    def img(v, eye):
+        fr = dataclasses.replace(frame, vertices=v,
+                                 camera=dataclasses.replace(frame.camera, eye=eye))
+        return jaxcgt.render(scene, fr, 16, 16, mode="full", grid=grid)
+    eyes = frame.camera.eye + jnp.array([[0.0, 0.0, 0.0], [0.05, -0.03, 0.02]])
+    batch = jax.vmap(img, in_axes=(None, 0))(frame.vertices, eyes)
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(batch[k]),
+                                   np.asarray(img(frame.vertices, eyes[k])), atol=1e-6)
+    g = jax.jit(jax.grad(lambda v: jnp.sum(img(v, frame.camera.eye))))(frame.vertices)
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    vs = jnp.stack([frame.vertices, frame.vertices * 1.001])
+    gb = jax.vmap(jax.grad(lambda v: jnp.sum(img(v, frame.camera.eye))))(vs)
+    # float32 sums fused differently under vmap: equal up to rounding, in norm
+    err = np.linalg.norm(np.asarray(gb[0]) - np.asarray(g))
+    assert err <= 1e-3 * np.linalg.norm(np.asarray(g))
