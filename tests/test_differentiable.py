@@ -157,3 +157,34 @@ def test_render_composes_with_jit_vmap_and_grad(marbles):
     # float32 sums fused differently under vmap: equal up to rounding, in norm
     err = np.linalg.norm(np.asarray(gb[0]) - np.asarray(g))
     assert err <= 1e-3 * np.linalg.norm(np.asarray(g))
+
+
+def test_reverse_mode_memory_stays_near_the_forward_pass():
+    """A 256x256 full frame of a shared mesh: the gradient's working memory is the forward
+    pass's plus per-pixel shading residuals, not the traversal loop's history (the traversal
+    is outside the differentiated path; XLA's own buffer assignment is measured)."""
+    mesh = jaxcgt.load_mesh(shared_scene("keenan_spot", "spot_triangulated.obj"))
+    anim = jaxcgt.compose([(mesh, jaxcgt.Material(), None)])
+    frame, scene = anim.frame(0.0), anim.scene
+    grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+
+    def loss(v, lp):
+        fr = jaxcgt.Frame(vertices=v, camera=frame.camera,
+                          lights=jaxcgt.Lights(position=lp, intensity=frame.lights.intensity))
+        return jnp.sum(jaxcgt.render(scene, fr, 256, 256, mode="full", grid=grid))
+    args = (frame.vertices, frame.lights.position)
+    fwd = jax.jit(loss).lower(*args).compile().memory_analysis().temp_size_in_bytes
+    bwd = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(*args).compile()
+    temp = bwd.memory_analysis().temp_size_in_bytes
+    pixels = 256 * 256
+    assert temp <= 4 * fwd and temp <= 400 * pixels, (fwd, temp)
+    g = bwd(*args)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+
+
+def test_inverse_problem_recovers_light_and_translation():
+    from jaxcgt.examples.inverse import solve
+    history, found, true = solve(steps=100, size=32, verbose=False)
+    assert history[0] / history[-1] >= 100
+    np.testing.assert_allclose(np.asarray(found["light"]), np.asarray(true["light"]), atol=0.15)
+    np.testing.assert_allclose(np.asarray(found["shift"]), np.asarray(true["shift"]), atol=0.15)
