@@ -16,6 +16,7 @@ from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_
                              interpolate_keyframes, load_animation, orbit_camera, view_camera)
 from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, CGTConfig
+from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
@@ -35,7 +36,8 @@ __all__ = [
     # meshes, grids, queries
     "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
     "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
-    "CGTConfig", "STAT_NAMES",
+    "CGTConfig", "STAT_NAMES", "ResultCode", "check", "describe",
+    "MemoryBudgetError",
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
     "make_scene", "load_scene", "Surface", "surface", "shade", "shadow_rays",

@@ -152,3 +152,12 @@ def assert_same_hits(a, b, tris, o, d, label=""):
     both = (pa == pb) & (pa >= 0)
     np.testing.assert_allclose(ta[both], tb[both], rtol=1e-5, atol=1e-6, err_msg=label)
     return len(diff)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_compile_caches():
+    """Each test module starts with empty JAX caches: a long session otherwise keeps every
+    executable of every earlier module loaded (hundreds of traversal variants)."""
+    jax.clear_caches()
+    yield
+    jax.clear_caches()

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-SCENE_KINDS = ("soup", "degenerate", "coplanar", "coincident", "slivers")
-RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow")
+SCENE_KINDS = ("soup", "degenerate", "coplanar", "coincident", "slivers", "stadium", "far",
+               "tiny", "spanning")
+RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow", "surface")
 
 
 def make_scene(seed: int, kind: str, n_tris: int = 64):
@@ -28,6 +29,21 @@ def make_scene(seed: int, kind: str, n_tris: int = 64):
         a = rng.uniform(-1, 1, (k, 3))
         b = -a
         tris[:k] = np.stack([a, b, b + rng.normal(size=(k, 3)) * 0.01], 1)   # long and thin
+    elif kind == "stadium":                                  # a teapot in a stadium
+        tris = c * 1e-3 + rng.normal(size=(n_tris, 3, 3)) * 1e-3
+        tris[0] = [[-1e3, -0.01, -1e3], [1e3, -0.01, -1e3], [0.0, -0.01, 1e3]]
+        tris[1] = [[-1e3, -1e3, 2.0], [1e3, -1e3, 2.0], [0.0, 1e3, 2.0]]
+    elif kind == "far":                                      # a 1e6 offset
+        tris = tris * 10.0 + np.array([1e6, -2e6, 5e5])
+    elif kind == "tiny":                                     # a scene of size 1e-6
+        tris = tris * 1e-6
+    elif kind == "spanning":                                 # thin triangles across it all
+        k = n_tris // 4
+        axis = rng.integers(0, 3, k)
+        a = rng.uniform(-1, 1, (k, 3))
+        b = a.copy()
+        a[np.arange(k), axis], b[np.arange(k), axis] = -1.5, 1.5
+        tris[:k] = np.stack([a, b, b + rng.normal(size=(k, 3)) * 0.02], 1)
     tris = tris.astype(np.float32)
     return tris.reshape(-1, 3), np.arange(3 * n_tris, dtype=np.int32).reshape(-1, 3)
 
@@ -72,6 +88,11 @@ def make_rays(seed: int, kind: str, verts, faces, n: int = 256):
         d = rng.normal(size=(n, 3))
         d[rng.random((n, 3)) < 0.15] = 0.0
         d[np.all(d == 0, axis=1), 0] = 1.0
+    elif kind == "surface":                              # starting exactly on a triangle
+        i = rng.integers(0, len(tris), n)
+        w = rng.dirichlet([1, 1, 1], n)
+        o = np.einsum("nk,nkc->nc", w, tris[i]).astype(np.float32)
+        d = rng.normal(size=(n, 3))
     elif kind == "shadow":
         i = rng.integers(0, len(tris), n)
         w = rng.dirichlet([1, 1, 1], n)

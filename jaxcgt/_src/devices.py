@@ -52,7 +52,15 @@ def shard_rays(fn, grid, rays, multiple: int, devices: int | None = None, **stat
     packets). Padding rays have an empty interval (``tmin > tmax``) and are trimmed. ``fn``
     (a module-level function; ``static`` are hashable keyword arguments) returns a pytree
     of per-ray ``(N, ...)`` arrays or per-packet ``(ceil(N / multiple), ...)`` arrays.
+
+    Inside a caller's trace (jit, vmap, grad) the default is one device: a multi-device
+    program inside someone else's computation would make its devices wait on each other,
+    and a failing result-code check on one of them would leave the others waiting forever.
+    Pass ``devices`` explicitly to shard there anyway.
     """
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, rays)))
+    if devices is None and traced:
+        devices = 1
     ndev = len(jax.local_devices()) if devices is None else int(devices)
     ndev = max(1, min(ndev, len(jax.local_devices())))
     n = rays[0].shape[0]

@@ -24,7 +24,8 @@ from .mesh import Mesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
 from .triangle import canonical_triangles
 
-__all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references"]
+__all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references",
+           "build_bytes"]
 
 #: padding of triangle boxes and traversal boxes, in cells: keeps every conservative test
 #: conservative under float32 rounding
@@ -215,9 +216,28 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") ->
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
 
 
+def build_bytes(num_triangles: int, resolution, capacity: int) -> int:
+    """Estimated peak bytes of `build_grid_static` (reference arrays and sort buffers,
+    cell offsets, triangle copies), used to refuse a build before allocating it."""
+    ncells = int(np.prod(resolution))
+    return 28 * int(capacity) + 12 * ncells + 200 * int(num_triangles)
+
+
+def _check_budget(num_triangles, resolution, capacity, budget):
+    from .errors import MemoryBudgetError, memory_budget
+    need = build_bytes(num_triangles, resolution, capacity)
+    have = memory_budget(budget)
+    if need > have:
+        raise MemoryBudgetError(
+            f"building a grid of {num_triangles} triangles at resolution {resolution} with "
+            f"{capacity} references needs about {need / 2**30:.2f} GiB, over the memory "
+            f"budget of {have / 2**30:.2f} GiB (set memory_budget= or JAXCGT_MEMORY_BUDGET, "
+            "or lower cells_per_triangle)")
+
+
 def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: float = 4.0,
                capacity: int | None = None, tighten: bool = False,
-               density: float | None = None) -> Grid:
+               density: float | None = None, memory_budget=None) -> Grid:
     """Build a `Grid` over a mesh; grows the reference bucket instead of dropping triangles.
 
     Args:
@@ -228,6 +248,9 @@ def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: flo
         alias). Pass it (and ``capacity``) to keep one compiled build across frames.
       capacity: reference bucket; rounded up to a power of two; grown when exceeded.
       tighten: also drop references whose cell the triangle's plane misses.
+      memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
+        3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
+        allocating (`build_bytes` is the estimate).
     """
     if density is not None:
         cells_per_triangle = density
@@ -259,10 +282,13 @@ def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: flo
             raise ValueError("capacity must be given when building inside jit")
         capacity = int(count_references(tris, resolution))
     capacity = next_pow2(max(int(capacity), 1024))
+    if not traced:
+        _check_budget(tris.shape[0], resolution, capacity, memory_budget)
     grid = build_grid_static(tris, resolution, capacity, tighten)
     if traced:
         return grid
     needed = int(grid.num_refs)
     if needed > capacity:                                  # grow the bucket, rebuild
+        _check_budget(tris.shape[0], resolution, next_pow2(needed), memory_budget)
         grid = build_grid_static(tris, resolution, next_pow2(needed), tighten)
     return grid

@@ -16,6 +16,7 @@ from .brute import trace_brute
 from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
 from .devices import shard_rays
+from .errors import ERRORS, raise_in_jit, result_code
 from .grid import Grid
 
 __all__ = ["intersect", "occluded", "METHODS", "PACKET_SIZES"]
@@ -28,7 +29,13 @@ def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
+def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors="raise"):
+    """Static checks (always raise), then value checks: on the host for concrete inputs
+    with ``errors="raise"``, else a result code computed with the query. Returns the rays
+    (all replaced by empty-interval dummies when the code fails, so a bad batch costs
+    nothing and returns misses) and the code (None when checked on the host)."""
+    if errors not in ERRORS:
+        raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a jaxcgt.Grid (see build_grid), got {type(grid)}")
     if method not in METHODS:
@@ -49,23 +56,44 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size):
     d = d.astype(jnp.float32)
     t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))
     t1 = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), (n,))
-    if all(_concrete(x) for x in (o, d, t0, t1)):
-        on, dn, t0n, t1n = (np.asarray(x) for x in (o, d, t0, t1))
-        if not np.all(np.isfinite(on)):
-            raise ValueError("origins contain NaN or inf")
-        if not np.all(np.isfinite(dn)):
-            raise ValueError("directions contain NaN or inf")
-        if np.any(np.all(dn == 0, axis=1)):
-            raise ValueError(f"directions contain {int(np.sum(np.all(dn == 0, axis=1)))} "
-                             "zero-length vectors")
-        if np.any(np.isnan(t0n)) or np.any(np.isnan(t1n)):
-            raise ValueError("tmin/tmax contain NaN")
-        if np.any(t0n > t1n):
-            raise ValueError(f"tmin > tmax for {int(np.sum(t0n > t1n))} rays")
+    if errors == "return" or not all(_concrete(x) for x in (o, d, t0, t1, grid.num_refs)):
+        code = result_code(grid, o, d, t0, t1)
+        ok = code == 0
+        o = jnp.where(ok, o, 0.0)
+        d = jnp.where(ok, d, 1.0)
+        t0, t1 = jnp.where(ok, t0, 1.0), jnp.where(ok, t1, 0.0)
+        return o, d, t0, t1, code
+    on, dn, t0n, t1n = (np.asarray(x) for x in (o, d, t0, t1))
+    if not np.all(np.isfinite(on)):
+        raise ValueError("origins contain NaN or inf")
+    if not np.all(np.isfinite(dn)):
+        raise ValueError("directions contain NaN or inf")
+    if np.any(np.all(dn == 0, axis=1)):
+        raise ValueError(f"directions contain {int(np.sum(np.all(dn == 0, axis=1)))} "
+                         "zero-length vectors")
+    if np.any(np.isnan(t0n)) or np.any(np.isnan(t1n)):
+        raise ValueError("tmin/tmax contain NaN")
+    if np.any(t0n > t1n):
+        raise ValueError(f"tmin > tmax for {int(np.sum(t0n > t1n))} rays")
     if _concrete(grid.num_refs) and bool(grid.overflowed):
         raise ValueError(f"grid overflowed its reference capacity ({int(grid.num_refs)} > "
                          f"{grid.capacity}); rebuild it with jaxcgt.build_grid")
-    return o, d, t0, t1
+    return o, d, t0, t1, None
+
+
+def _check_devices(code, errors, devices):
+    if code is not None and errors == "raise" and devices is not None and int(devices) > 1:
+        raise ValueError("devices > 1 inside jit/vmap/grad needs errors='return': a check "
+                         "that raises on one device would leave the others waiting")
+
+
+def _finish(code, errors, *out):
+    """Attach the result code: raise when the computation runs, or return it."""
+    if code is not None and errors == "raise":
+        out = raise_in_jit(code, out)
+    if errors == "return":
+        out = out + (code,)
+    return out[0] if len(out) == 1 else out
 
 
 def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
@@ -105,7 +133,8 @@ def _cgt_fn(grid, o, d, t0, t1, cfg):
 
 def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
               tmax=float("inf"), packet_size: int = 8, stats: bool = False,
-              mailbox: bool = True, cull: bool = True, devices: int | None = None):
+              mailbox: bool = True, cull: bool = True, devices: int | None = None,
+              errors: str = "raise"):
     """Closest hits of rays against the grid's triangles.
 
     Args:
@@ -119,27 +148,36 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
       stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
         DDA: loop iterations per ray).
       mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits).
-      devices: how many local devices to shard whole packets over (default: all; 1: none).
-        The hits do not depend on it.
+      devices: how many local devices to shard whole packets over (default: all for
+        concrete rays, one inside a caller's jit/vmap/grad; 1: none). The hits do not
+        depend on it. Under a trace, ``devices > 1`` needs ``errors="return"``.
+      errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
+        the host for concrete inputs; under an outer jit when the computation runs);
+        ``"return"``: return a `ResultCode` int as the last output instead (then a failed
+        batch is all misses).
     Returns:
       `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)``;
-      ``(Hits, dict)`` when ``stats``.
+      ``(Hits, dict)`` when ``stats``; the code appended when ``errors="return"``.
     """
-    o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
+    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
+                                  errors)
+    _check_devices(code, errors, devices)
     hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull,
                       devices)
-    return (hits, st) if stats else hits
+    return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 
 def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
              tmax=float("inf"), packet_size: int = 8, mailbox: bool = True,
-             cull: bool = True, devices: int | None = None):
+             cull: bool = True, devices: int | None = None, errors: str = "raise"):
     """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
 
-    Same traversal as `intersect`, with any-hit termination (for shadow rays: origin on the
-    surface, direction ``light - origin``, ``tmax`` just below 1).
+    Same traversal as `intersect`, with any-hit termination (for shadow rays: a segment
+    between a surface point and a light, ``t`` in ``[0, 1]``). ``errors`` as in `intersect`.
     """
-    o, d, t0, t1 = _prepare(grid, origins, directions, tmin, tmax, method, packet_size)
+    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
+                                  errors)
+    _check_devices(code, errors, devices)
     hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
                      devices)
-    return hits.prim >= 0
+    return _finish(code, errors, hits.prim >= 0)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera, untile
+from .errors import ERRORS, ResultCode, raise_in_jit, result_code
 from .grid import Grid, build_grid
 from .mesh import Mesh
 from .numerics import safe_normalize
@@ -135,9 +136,22 @@ def _check_frame(scene, frame, width, height, mode, method, packet_size):
     _check_lights(frame.lights)
 
 
+def _frame_code(grid, frame):
+    """Result code of a frame's values (checked on device: under jit they are unknown)."""
+    cam = frame.camera
+    bad_cam = ~(jnp.all(jnp.isfinite(cam.eye)) & jnp.all(jnp.isfinite(cam.target))
+                & jnp.all(jnp.isfinite(cam.up)) & jnp.isfinite(cam.fov))
+    bad_lights = ~(jnp.all(jnp.isfinite(frame.lights.position))
+                   & jnp.all(jnp.isfinite(frame.lights.intensity)))
+    code = result_code(grid, vertices=frame.vertices)
+    return code | jnp.where(bad_cam | bad_lights, ResultCode.NONFINITE_RAYS, 0)
+
+
 def _render_core(scene, frame, width, height, mode, grid, method, packet_size, shadows,
-                 timings, grid_kwargs):
-    """Tiled ``(rgb (N, 3), Surface, origins, directions)`` of one frame."""
+                 timings, grid_kwargs, errors="raise"):
+    """Tiled ``(rgb (N, 3), Surface, origins, directions, occluded, code)`` of a frame."""
+    if errors not in ERRORS:
+        raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
     _check_frame(scene, frame, width, height, mode, method, packet_size)
     sync = timings is not None
     clock = [time.perf_counter()]
@@ -165,12 +179,20 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
         occ = lap("shadows", _trace(grid, so, sd, t0, t1, method, packet_size, True, False,
                                     True, True)[0].prim >= 0)
     rgb = _shade(scene, frame, surf, d, occ, mode)
-    return lap("shade", rgb), surf, o, d, occ
+    code = None
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))
+    if traced or errors == "return":
+        code = _frame_code(grid, frame)
+        rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
+        if errors == "raise":
+            rgb = raise_in_jit(code, rgb)
+    return lap("shade", rgb), surf, o, d, occ, code
 
 
 def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: str = "full",
                  grid: Grid | None = None, method: str = "cgt", packet_size: int = 8,
-                 shadows: bool = True, timings: dict | None = None, grid_kwargs=None):
+                 shadows: bool = True, timings: dict | None = None, grid_kwargs=None,
+                 errors: str = "raise"):
     """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
 
     Args:
@@ -183,10 +205,14 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
       timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
         ``shadows``); stages are then synchronised one by one, which costs a little.
       grid_kwargs: passed to `build_grid` (``resolution``, ``capacity``, ...).
+      errors: ``"raise"``: bad values raise (on the host, or when a jitted computation
+        runs); ``"return"``: return ``(image, code)`` (a `ResultCode`; the image is NaN
+        when the code fails).
     """
-    rgb = _render_core(scene, frame, width, height, mode, grid, method,
-                       packet_size, shadows, timings, grid_kwargs)[0]
-    return _untile(rgb, int(width), int(height), packet_size)
+    out = _render_core(scene, frame, width, height, mode, grid, method, packet_size,
+                       shadows, timings, grid_kwargs, errors)
+    img = _untile(out[0], int(width), int(height), packet_size)
+    return (img, out[-1]) if errors == "return" else img
 
 
 def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
@@ -198,7 +224,7 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     ``geometric`` normal, ``uv``; and the discrete ``prim`` (``-1``), ``hit`` and
     ``occluded`` ``(H, W, L)`` (True where light ``l`` is blocked; all False without
     shadow rays)."""
-    rgb, surf, o, d, occ = _render_core(scene, frame, width, height, mode, grid, method,
+    rgb, surf, o, d, occ, _ = _render_core(scene, frame, width, height, mode, grid, method,
                                    packet_size, shadows, None, grid_kwargs)
     _, _, fwd = frame.camera.basis()
     depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)

@@ -1,0 +1,126 @@
+"""Result codes: failures detected inside jit travel back as bit flags, raised outside.
+
+Concrete inputs are checked on the host before anything is traced (`query`, `render`), with
+messages that name the argument. Inside an outer `jax.jit` / `jax.vmap` the values are not
+known when the function is traced, so the same checks run on device and produce a
+`ResultCode`; by default (``errors="raise"``) a failing code raises when the computation
+runs (surfacing as a `JaxRuntimeError` that carries the message below), and with
+``errors="return"`` the code is returned next to the result for batching users to inspect
+with `check` or `describe`. A failed query never returns a silently wrong picture: its hits
+are all misses (``prim = -1``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit",
+           "MemoryBudgetError", "memory_budget"]
+
+ERRORS = ("raise", "return")
+
+
+class ResultCode:
+    """Bit flags of a query's result code (0: success)."""
+
+    OK = 0
+    GRID_OVERFLOW = 1           # the grid needed more references than its bucket holds
+    NONFINITE_RAYS = 2          # NaN / inf in origins or directions
+    ZERO_DIRECTION = 4          # a direction of length zero
+    BAD_INTERVAL = 8            # tmin > tmax, or NaN in them
+    NONFINITE_VERTICES = 16     # NaN / inf in a frame's vertices
+
+    MESSAGES = {
+        GRID_OVERFLOW: "the grid overflowed its reference capacity (rebuild it with "
+                       "jaxcgt.build_grid, which grows the bucket)",
+        NONFINITE_RAYS: "origins or directions contain NaN or inf",
+        ZERO_DIRECTION: "directions contain zero-length vectors",
+        BAD_INTERVAL: "tmin > tmax (or NaN) for some rays",
+        NONFINITE_VERTICES: "vertices contain NaN or inf",
+    }
+
+
+def describe(code) -> str:
+    """Human-readable list of the failures in ``code`` ("ok" for 0)."""
+    c = int(np.bitwise_or.reduce(np.asarray(code, np.int64).ravel())) if np.size(code) else 0
+    if c == 0:
+        return "ok"
+    return "; ".join(msg for bit, msg in ResultCode.MESSAGES.items() if c & bit)
+
+
+def check(code) -> None:
+    """Raise `ValueError` if (any element of) ``code`` is not `ResultCode.OK`."""
+    if np.any(np.asarray(code) != 0):
+        raise ValueError(f"jaxcgt: {describe(code)}")
+
+
+def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
+                vertices=None):
+    """``() int32`` code of the given arrays, computed with jax.numpy (works under jit)."""
+    code = jnp.int32(0)
+
+    def flag(cond, bit):
+        return jnp.where(cond, jnp.int32(bit), jnp.int32(0))
+    if grid is not None:
+        code |= flag(grid.num_refs > grid.capacity, ResultCode.GRID_OVERFLOW)
+    if origins is not None:
+        bad = ~jnp.all(jnp.isfinite(origins)) | ~jnp.all(jnp.isfinite(directions))
+        code |= flag(bad, ResultCode.NONFINITE_RAYS)
+        code |= flag(jnp.any(jnp.all(directions == 0, axis=-1)), ResultCode.ZERO_DIRECTION)
+    if tmin is not None:
+        bad = jnp.any(jnp.isnan(tmin)) | jnp.any(jnp.isnan(tmax)) | jnp.any(tmin > tmax)
+        code |= flag(bad, ResultCode.BAD_INTERVAL)
+    if vertices is not None:
+        code |= flag(~jnp.all(jnp.isfinite(vertices)), ResultCode.NONFINITE_VERTICES)
+    return code
+
+
+def _raise_callback(code):
+    check(code)
+    return np.zeros(np.shape(code), np.int32)
+
+
+def raise_in_jit(code, outputs):
+    """Make a traced ``code`` raise when the computation runs; returns ``outputs`` made to
+    depend on the check, so that it cannot be optimised away.
+
+    A `jax.pure_callback` (not a `jax.debug.callback`: an error raised there also poisons
+    the runtime's effect tokens and resurfaces at exit) returns zeros or raises; the
+    outputs are selected through it.
+    """
+    ok = jax.pure_callback(_raise_callback, jax.ShapeDtypeStruct(jnp.shape(code), jnp.int32),
+                           code, vmap_method="expand_dims") == 0
+
+    def tie(a):
+        fill = jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else (
+            False if a.dtype == jnp.bool_ else -1)
+        return jnp.where(ok, a, jnp.asarray(fill, a.dtype))
+    return jax.tree.map(tie, outputs)
+
+
+class MemoryBudgetError(MemoryError):
+    """A build would need more memory than the configured budget (raised before
+    allocating anything)."""
+
+
+def _parse_bytes(text: str) -> int:
+    t = text.strip().upper().rstrip("B")
+    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}.get(t[-1:], 1)
+    return int(float(t[:-1] if mult > 1 else t) * mult)
+
+
+def memory_budget(budget=None) -> int:
+    """Bytes a single build may use: ``budget`` (int or "8G"), else ``$JAXCGT_MEMORY_BUDGET``,
+    else three quarters of physical memory."""
+    import os
+
+    if budget is None:
+        budget = os.environ.get("JAXCGT_MEMORY_BUDGET")
+    if budget is None:
+        try:
+            return int(0.75 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+        except (ValueError, OSError, AttributeError):
+            return 1 << 34
+    return _parse_bytes(budget) if isinstance(budget, str) else int(budget)
