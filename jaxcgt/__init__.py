@@ -41,7 +41,8 @@ __all__ = [
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
     "make_scene", "load_scene", "Surface", "surface", "shade", "shadow_rays",
-    "texture_lookup", "render", "render_frame", "render_buffers", "MODES", "headlight", "save_image",
+    "texture_lookup", "render", "render_frame", "render_buffers", "MODES", "headlight",
+    "save_image",
     # animation
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",

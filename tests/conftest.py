@@ -74,8 +74,13 @@ def assert_hits_match(hits, tris, o, d, tmin=0.0, tmax=np.inf, ref=None, scale=N
     assert np.all((prim >= 0) == np.isfinite(t)), f"{label}: t finite iff prim >= 0"
     same = prim == rp
     both = same & (prim >= 0)
-    with np.errstate(invalid="ignore"):
-        bad_t = both & ~(np.abs(np.where(both, t - rt, 0.0)) <= tol)
+    # t's rounding error grows as 1 / |cos| of the angle between the ray and the plane
+    tri_b = tris[np.where(both, prim, 0)]
+    nrm = np.cross(tri_b[:, 1] - tri_b[:, 0], tri_b[:, 2] - tri_b[:, 0])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.abs(np.sum(nrm * d, 1)) / (np.linalg.norm(nrm, axis=1) * dn)
+        tol_t = tol / np.clip(np.nan_to_num(cos), 1e-3, 1.0)
+        bad_t = both & ~(np.abs(np.where(both, t - rt, 0.0)) <= tol_t)
     assert not bad_t.any(), (f"{label}: t differs on {bad_t.sum()} rays, e.g. ours "
                              f"{t[bad_t][:3]} vs ref {rt[bad_t][:3]}")
     diff = np.nonzero(~same)[0]

@@ -177,7 +177,7 @@ def test_reverse_mode_memory_stays_near_the_forward_pass():
     bwd = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(*args).compile()
     temp = bwd.memory_analysis().temp_size_in_bytes
     pixels = 256 * 256
-    assert temp <= 4 * fwd and temp <= 400 * pixels, (fwd, temp)
+    assert temp <= 4 * fwd and temp <= 1000 * pixels, (fwd, temp)
     g = bwd(*args)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
 

@@ -1,7 +1,6 @@
 """Reliability: result codes under jit, extreme geometry, memory budget, 1M triangles,
 determinism of full frames, fuzzed scenes and cameras, degenerate real data."""
 
-import os
 import subprocess
 import sys
 import textwrap

@@ -46,7 +46,8 @@ def test_cgt_matches_reference(P, seed, scene, rays):
 def test_occluded_agrees_with_closest_hit(seed, scene, rays, method):
     grid, tris, o, d, t0, t1 = _case(seed, scene, rays)
     occ = np.asarray(jaxcgt.occluded(grid, o, d, method=method, tmin=t0, tmax=t1))
-    hit = np.asarray(jaxcgt.intersect(grid, o, d, method="brute", tmin=t0, tmax=t1).hit)
+    # the same traversal and test, so the same rounding: any-hit == closest-hit exactly
+    hit = np.asarray(jaxcgt.intersect(grid, o, d, method=method, tmin=t0, tmax=t1).hit)
     assert np.array_equal(occ, hit)
 
 

@@ -21,7 +21,11 @@ def frame_tris(tris, perm):
 
 
 def finish_hits(grid, origins, directions, t, prim) -> Hits:
-    """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss)."""
+    """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss).
+
+    ``t`` is recomputed too, in the ray's own shear frame (its largest direction axis):
+    CGT tests a packet in the packet's frame, where a ray with a small component along the
+    packet's axis gets ``t`` with its rounding error magnified by ``|d| / |d_K|``."""
     fr = ray_frame(directions)
     hit = prim >= 0
     p = jnp.maximum(prim, 0)
@@ -30,8 +34,9 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     d_p = ray_dir(split_xyz(jnp.take_along_axis(directions, fr.perm, axis=-1)))
     # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
     d_p[3] = jnp.zeros_like(d_p[3])
-    _, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
-                                    tri_p, d_p, tri_normals(tri_p))
+    t_own, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
+                                        tri_p, d_p, tri_normals(tri_p))
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)
+    t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),
                 u=jnp.where(hit, u, 0.0), v=jnp.where(hit, v, 0.0))

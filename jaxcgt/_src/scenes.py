@@ -368,8 +368,9 @@ def _placed(motion, scale, heading0, path):
 def shared_animation(name: str, root=None):
     """Animated scenes built from the shared meshes:
 
-    ``toasters`` (the 56 rigid parts of utah_toasters flying about: the paper's Toys), ``horse_poses``
-    (16.8K deforming keyframes, Hand-sized), ``brainstem`` (62K skinned bake: Poser-sized),
+    ``toasters`` (the 56 rigid parts of utah_toasters flying about: the paper's Toys),
+    ``horse_poses`` (16.8K deforming keyframes, Hand-sized), ``brainstem`` (62K skinned
+    bake: Poser-sized),
     ``fox``, ``horse_gallop`` (textured / morph bakes) and ``fairy`` (a static cathedral,
     ``mcguire_sibenik``, with the fox and the horse running through it: Fairy-Forest-like).
     """
@@ -409,17 +410,14 @@ def shared_animation(name: str, root=None):
                 return (np.array([centre[0] + radius * np.cos(a), floor,
                                   centre[1] + radius * np.sin(a)]), -a)
             return path
-        fox_part = (Mesh(vertices=np.asarray(fox.vertices(0.0)), faces=fox.scene.faces),
-                    Material(diffuse=(1, 1, 1), texture=_first_texture(fox.scene)),
-                    _placed(fox.vertices, 0.03, np.pi, circle(3.0, (-6.0, 0.0), 1.2, 0.0)),
-                    np.asarray(fox.scene.uvs))
-        horse_part = (Mesh(vertices=hk.keys[0], faces=horse["faces"]),
-                      Material(diffuse=(0.55, 0.35, 0.2), specular=(0.2, 0.2, 0.2)),
-                      _placed(hk, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0)))
+        fox_motion = _placed(fox.vertices, 0.03, np.pi, circle(3.0, (-6.0, 0.0), 1.2, 0.0))
+        horse_motion = _placed(hk, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0))
         parts = [(env, Material(diffuse=(0.75, 0.7, 0.62), smooth=False), None),
-                 fox_part, horse_part]
-        for part in parts[1:]:                                   # place at frame 0
-            object.__setattr__(part[0], "vertices", np.asarray(part[2](0.0)))
+                 (Mesh(vertices=fox_motion(0.0), faces=fox.scene.faces),
+                  Material(diffuse=(1, 1, 1), texture=_first_texture(fox.scene)), fox_motion,
+                  np.asarray(fox.scene.uvs)),
+                 (Mesh(vertices=horse_motion(0.0), faces=horse["faces"]),
+                  Material(diffuse=(0.55, 0.35, 0.2), specular=(0.2, 0.2, 0.2)), horse_motion)]
         cam = Camera(eye=np.array([-17.5, -9.0, 0.0], np.float32),
                      target=np.array([0.0, -11.5, 0.0], np.float32),
                      up=np.array([0, 1, 0], np.float32), fov=np.float32(60.0))

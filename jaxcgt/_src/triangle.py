@@ -94,12 +94,29 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
 
 def tri_normals(tri_p):
     """Unnormalised normals of ``[vertex][coord]`` triangles: ``(nx, ny, nz, |n|)``.
-    The shear permutations are rotations, so normals of permuted triangles are permuted
-    normals."""
-    e1 = [tri_p[1][c] - tri_p[0][c] for c in range(3)]
-    e2 = [tri_p[2][c] - tri_p[0][c] for c in range(3)]
-    n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
-         e1[0] * e2[1] - e1[1] * e2[0]]
+
+    The cross product is taken of the two edges at the triangle's largest angle (those
+    beside its longest edge): its rounding error relative to ``|n|`` is about
+    ``eps / sin(angle)``, so a sliver's normal stays accurate and the edge-on test
+    (``n.d`` near 0) still recognises a ray lying in its plane. The shear permutations are
+    rotations, so normals of permuted triangles are permuted normals."""
+    v0, v1, v2 = tri_p
+    e01 = [v1[c] - v0[c] for c in range(3)]
+    e02 = [v2[c] - v0[c] for c in range(3)]
+    e12 = [v2[c] - v1[c] for c in range(3)]
+
+    def cross(a, b):
+        return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0]]
+
+    def sq(e):
+        return e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+    l01, l02, l12 = sq(e01), sq(e02), sq(e12)
+    # e01 x e02 == e01 x e12 == e02 x e12 in exact arithmetic (same orientation)
+    at0 = (l12 >= l01) & (l12 >= l02)              # longest edge 1-2: the angle at vertex 0
+    at1 = ~at0 & (l02 >= l01)                      # longest edge 0-2: the angle at vertex 1
+    n0, n1, n2 = cross(e01, e02), cross(e01, e12), cross(e02, e12)
+    n = [jnp.where(at0, a, jnp.where(at1, b, c)) for a, b, c in zip(n0, n1, n2)]
     return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
 
 
