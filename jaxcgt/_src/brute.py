@@ -14,7 +14,7 @@ from jax import lax
 
 from .hits import closest, merge
 from .record import finish_hits, frame_tris
-from .triangle import intersect_canonical, ray_dir, ray_frame, split_xyz, tri_normals
+from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
 __all__ = ["trace_brute"]
 
@@ -34,6 +34,7 @@ def trace_brute(grid, origins, directions, tmin, tmax, any_hit=False, ray_chunk=
     t0 = pad(tmin, nr, 0.0).reshape(-1, ray_chunk)
     t1 = pad(tmax, nr, -1.0).reshape(-1, ray_chunk)
     tr = pad(grid.tris, nt, 0.0).reshape(-1, tri_chunk, 3, 3)
+    tn = pad(grid.normals, nt, 0.0).reshape(-1, tri_chunk, 3)
     tv = pad(grid.tri_valid, nt, False).reshape(-1, tri_chunk)
     ids = jnp.arange(nt, dtype=jnp.int32).reshape(-1, tri_chunk)
 
@@ -45,16 +46,16 @@ def trace_brute(grid, origins, directions, tmin, tmax, any_hit=False, ray_chunk=
         d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[:, None, :]))
 
         def tri_block(best, blk):
-            tt, vv, ii = blk
+            tt, nn, vv, ii = blk
             t_hi = t1 if any_hit else jnp.minimum(t1, best[0])
             tri_p = frame_tris(tt[None], fr.perm[:, None, :])
-            t, _, _ = intersect_canonical(o_p, s, t0[:, None], t_hi[:, None], tri_p, d_p,
-                                          tri_normals(tri_p))
+            n_p = frame_normals(nn[None], fr.perm[:, None, :])
+            t, _, _ = intersect_canonical(o_p, s, t0[:, None], t_hi[:, None], tri_p, d_p, n_p)
             t = jnp.where(vv[None], t, jnp.inf)
             return merge(*best, *closest(t, ii[None])), None
 
         init = (jnp.full((ray_chunk,), jnp.inf), jnp.full((ray_chunk,), -1, jnp.int32))
-        best, _ = lax.scan(tri_block, init, (tr, tv, ids))
+        best, _ = lax.scan(tri_block, init, (tr, tn, tv, ids))
         return best
 
     t, prim = lax.map(ray_block, (o, d, t0, t1))

@@ -32,7 +32,7 @@ from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
 from .triangle import (intersect_canonical, permute_xyz, ray_dir, ray_frame, split_tris,
-                       split_xyz, tri_normals)
+                       split_xyz, frame_normals)
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
 
@@ -266,8 +266,9 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     best = st.best
     t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
     tri_p = split_tris(permute_xyz(grid.tris[bid], s.perm)[:, None])   # [vertex][coord] (T, 1)
+    n_p = frame_normals(grid.normals[bid], s.perm)
     t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[None], t_hi[None], tri_p, s.d_p,
-                                  tri_normals(tri_p))                     # (T, R)
+                                  [x[:, None] for x in n_p])              # (T, R)
     t = jnp.where(bvalid[:, None] & s.live[None], t, jnp.inf)
     best = merge(*best, *closest(t, bid[:, None], axis=0))
 

@@ -16,7 +16,7 @@ from jax import lax
 
 from .hits import closest, merge
 from .record import finish_hits, frame_tris
-from .triangle import intersect_canonical, ray_dir, ray_frame, split_xyz, tri_normals
+from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
 __all__ = ["trace_dda", "dda_tp", "clip_to_grid"]
 
@@ -66,7 +66,8 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
         ids = jnp.where(m, grid.tri_ids[jnp.where(m, idx, 0)], 0)
         t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
         tri_p = frame_tris(grid.tris[ids], fr.perm)
-        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, tri_normals(tri_p))
+        n_p = frame_normals(grid.normals[ids], fr.perm)
+        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
         t = jnp.where(m, t, jnp.inf)
         best = merge(*best, *closest(t, ids))
         cell_done = start + cursor + chunk >= end

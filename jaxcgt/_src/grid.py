@@ -22,7 +22,7 @@ from jax import lax
 
 from .mesh import Mesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
-from .triangle import canonical_triangles
+from .triangle import canonical_triangles, world_normals
 
 __all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references",
            "build_bytes"]
@@ -34,7 +34,7 @@ CELL_EPS = 1e-3
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
-                                "tris", "tri_order", "tri_valid"],
+                                "tris", "normals", "tri_order", "tri_valid"],
                    meta_fields=["resolution"])
 @dataclasses.dataclass(frozen=True)
 class Grid:
@@ -46,6 +46,7 @@ class Grid:
       num_refs: ``() int32`` references the build needed (``> capacity`` means overflow).
       tris: ``(F, 3, 3)`` triangle vertices in canonical (lexicographic) order, see
         `triangle.canonical_triangles`; tri_order: ``(F, 3) int32`` original slot of each.
+      normals: ``(F, 3)`` unnormalised normals (for the edge-on test; `world_normals`).
       tri_valid: ``(F,) bool`` (False: degenerate, never referenced, never hit).
       resolution: static ``(nx, ny, nz)``.
     """
@@ -57,6 +58,7 @@ class Grid:
     tri_ids: jax.Array
     num_refs: jax.Array
     tris: jax.Array
+    normals: jax.Array
     tri_order: jax.Array
     tri_valid: jax.Array
     resolution: tuple
@@ -213,6 +215,7 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") ->
     canon, order = canonical_triangles(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start.astype(jnp.int32),
                 tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=canon,
+                normals=world_normals(canon),
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
 
 

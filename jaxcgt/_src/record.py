@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from .hits import Hits
 from .triangle import (intersect_canonical, original_barycentrics, permute_xyz, ray_dir,
-                       ray_frame, split_tris, split_xyz, tri_normals)
+                       ray_frame, split_tris, split_xyz, frame_normals)
 
 __all__ = ["finish_hits", "frame_tris"]
 
@@ -35,7 +35,7 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
     d_p[3] = jnp.zeros_like(d_p[3])
     t_own, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
-                                        tri_p, d_p, tri_normals(tri_p))
+                                        tri_p, d_p, frame_normals(grid.normals[p], fr.perm))
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 
 __all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
-           "split_xyz", "split_tris", "tri_normals", "ray_dir", "EDGE_ON"]
+           "split_xyz", "split_tris", "tri_normals", "world_normals", "frame_normals", "ray_dir",
+           "EDGE_ON"]
 
 
 #: |cos| between a ray and a triangle's plane normal below which the triangle is seen
@@ -117,6 +118,19 @@ def tri_normals(tri_p):
     at1 = ~at0 & (l02 >= l01)                      # longest edge 0-2: the angle at vertex 1
     n0, n1, n2 = cross(e01, e02), cross(e01, e12), cross(e02, e12)
     n = [jnp.where(at0, a, jnp.where(at1, b, c)) for a, b, c in zip(n0, n1, n2)]
+    return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
+
+
+def world_normals(tris):
+    """``(F, 3)`` unnormalised normals of ``(F, 3, 3)`` triangles (see `tri_normals`),
+    computed once per grid build."""
+    n = tri_normals(split_tris(tris))
+    return jnp.stack(n[:3], axis=-1)
+
+
+def frame_normals(normals, perm):
+    """World normals ``(..., 3)`` permuted to a ray frame ``perm``: ``(nx, ny, nz, |n|)``."""
+    n = split_xyz(permute_xyz(normals, perm))
     return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
 
 
