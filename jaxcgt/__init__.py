@@ -15,7 +15,7 @@ from ._src.animate import AnimationRenderer, FrameTiming, animate  # noqa: E402
 from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_objects,
                              interpolate_keyframes, load_animation, orbit_camera, view_camera)
 from ._src.camera import Camera, untile
-from ._src.cgt import STAT_NAMES, CGTConfig
+from ._src.cgt import STAT_NAMES, CGTConfig, packet_frustum
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
@@ -36,7 +36,7 @@ __all__ = [
     # meshes, grids, queries
     "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
     "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
-    "CGTConfig", "STAT_NAMES", "ResultCode", "check", "describe",
+    "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
     "MemoryBudgetError",
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",

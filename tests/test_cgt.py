@@ -114,3 +114,26 @@ def test_cgt_under_jit_and_vmap(teapot):
     shift = np.stack([o, o + np.float32(0.01)])
     tv = jax.vmap(lambda oo: jaxcgt.intersect(grid, oo, d, method="cgt").t)(shift)
     np.testing.assert_array_equal(np.asarray(tv[0]), np.asarray(t))
+
+
+def test_packet_frustum_boxes_contain_every_ray_of_the_packet():
+    mesh = jaxcgt.builtin_scene("marbles")
+    grid = jaxcgt.build_grid(mesh)
+    cam = jaxcgt.default_camera(mesh)
+    o, d = (np.asarray(a) for a in cam.rays(64, 64, 8))
+    for p in (0, 27, 40):
+        po, pd = o[64 * p:64 * (p + 1)], d[64 * p:64 * (p + 1)]
+        fr = jaxcgt.packet_frustum(grid, po, pd)
+        K, U, V = fr["axes"]
+        lo, inv = np.asarray(grid.lo, np.float64), np.asarray(grid.inv_cell, np.float64)
+        res = np.asarray(grid.resolution)
+        boxes = {int(k): (a, b, c, e) for k, a, b, c, e in
+                 zip(fr["k"], fr["u0"], fr["u1"], fr["v0"], fr["v1"])}
+        ts = np.linspace(0, 3 * np.linalg.norm(np.asarray(grid.hi) - lo), 4000)
+        for ro, rd in zip(po[::7], pd[::7]):
+            g = (ro + ts[:, None] * rd - lo) * inv
+            inside = np.all((g > 1e-3) & (g < res - 1e-3), axis=1)
+            cells = np.floor(g[inside]).astype(int)
+            for c in cells[::5]:
+                u0, u1, v0, v1 = boxes[int(c[K])]
+                assert u0 <= c[U] <= u1 and v0 <= c[V] <= v1, (p, c, boxes[int(c[K])])

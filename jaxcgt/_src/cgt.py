@@ -34,7 +34,7 @@ from .record import finish_hits
 from .triangle import (intersect_canonical, permute_xyz, ray_dir, ray_frame, split_tris,
                        split_xyz, frame_normals)
 
-__all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES"]
+__all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 
 #: rays whose |du/dk| or |dv/dk| exceeds this (in cells per slice) go to the DDA fallback
 SLOPE_MAX = 64.0
@@ -413,3 +413,27 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     stats = stats.at[:, -1].set(fb)
     npk = -(-n // R)
     return best, stats[:npk]
+
+
+def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
+    """The slices one packet walks and its overlap box in each (for pictures and tests).
+
+    ``origins, directions (R, 3)``: one packet. Returns a dict of NumPy values: ``axes``
+    ``(K, U, V)``, and per slice walked, in walking order, ``k`` (the grid index along K)
+    and the inclusive cell box ``u0, u1, v0, v1`` that CGT visits there.
+    """
+    import numpy as np
+
+    o = jnp.asarray(origins, jnp.float32)
+    d = jnp.asarray(directions, jnp.float32)
+    r = o.shape[0]
+    s, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
+                  jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
+    js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
+    u0, u1, v0, v1 = _slice_boxes(s, js)
+    nK = s.n[s.K]
+    walked = np.asarray((js >= s.j_first) & (js <= s.j_last) & (js < nK))
+    k = jnp.where(s.sgn > 0, js, nK - 1 - js)
+    pick = lambda a: np.asarray(a)[walked]                        # noqa: E731
+    return {"axes": (int(s.K), int(s.U), int(s.V)), "k": pick(k), "u0": pick(u0),
+            "u1": pick(u1), "v0": pick(v0), "v1": pick(v1)}
