@@ -1,9 +1,9 @@
 """The query API: `intersect` (closest hit) and `occluded` (any hit) over a `Grid`.
 
-Validation happens here, at the boundary and on concrete arrays only; the traversals below
-are pure jitted functions. Under an outer `jax.jit` the checks that need values are skipped
-(shapes are still checked) and a grid overflow cannot raise: build with `build_grid` outside
-jit, or check ``grid.overflowed`` yourself.
+Validation happens here, at the boundary. Concrete inputs are checked on the host before
+anything is traced, with errors that name the argument; the traversals below are pure jitted
+functions. Under a caller's `jax.jit` / `vmap` / `grad` the same value checks run on the
+device as a `ResultCode` (see `errors`), raised when the computation runs or returned.
 """
 
 from __future__ import annotations
