@@ -245,21 +245,26 @@ def _mesh_frame(mesh: Mesh, camera: Camera, lights):
     return scene, Frame(vertices=v, camera=camera, lights=lights)
 
 
-def render(subject, camera, width: int, height: int, *, mode: str = "raycast",
+def render(subject, camera, width: int, height: int, *, mode: str | None = None,
            method: str = "cgt", packet_size: int = 8, lights=None, grid: Grid | None = None,
            **kwargs):
     """Render an ``(H, W, 3) float32`` image (linear radiance).
 
-    ``render(scene, frame, W, H, mode=...)`` renders a `Scene` with a `Frame` (see
-    `render_frame`); ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid`
-    with a grey eye-light (``mode="full"`` on a `Mesh` adds a default light and shadows).
+    ``render(scene, frame, W, H)`` renders a `Scene` with a `Frame` (default
+    ``mode="full"``, see `render_frame` for the keyword arguments);
+    ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid` with a grey
+    eye-light (default ``mode="raycast"``; ``"full"`` on a `Mesh` adds ``lights``, by
+    default a `headlight`, and shadows).
     """
     if isinstance(subject, Scene):
         if not isinstance(camera, Frame):
             raise TypeError("render(scene, frame, ...): the second argument must be a "
                             f"jaxcgt.Frame, got {type(camera)}")
-        return render_frame(subject, camera, width, height, mode=mode, method=method,
-                            packet_size=packet_size, grid=grid, **kwargs)
+        if lights is not None:
+            raise ValueError("a Scene's lights are in its Frame: pass Frame(lights=...)")
+        return render_frame(subject, camera, width, height, mode=mode or "full",
+                            method=method, packet_size=packet_size, grid=grid, **kwargs)
+    mode = mode or "raycast"
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     _check_camera(camera)
