@@ -1,0 +1,19 @@
+"""The benchmark's own checks: peers agree with us on the same rays, or are skipped."""
+
+import jaxcgt.bench as bench
+
+
+def test_peers_agree_on_the_same_rays_or_are_skipped():
+    res = bench.bench_peers("marbles", 32, 32, runs=1)
+    rows = {r["tracer"]: r for r in res["rows"]}
+    assert rows["jaxcgt CGT 8x8"]["mrays_s"] > 0
+    assert len(rows) == 1 + len(bench.PEERS)
+    for name in bench.PEERS:
+        r = rows[name]
+        if "skipped" in r:
+            assert "pip install" in r["skipped"]
+        else:
+            assert r["agree"] >= 0.99, (name, r["agree"])
+            assert r["jaxcgt_over_peer"] > 0
+    table = bench.markdown_peers([res])
+    assert table.count("\n") == len(rows) + 1
