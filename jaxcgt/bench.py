@@ -37,7 +37,9 @@ SCENES = {
     "teapot": (None, ("utah_teapot", "teapot.obj")),
     "bunny": (None, ("stanford_bunny", "stanford-bunny.obj")),
 }
-BUILD_SCALING = ["toasters", "hand", "bunny", "horse", "buddha"]
+BUILD_SCALING = ["toasters", "hand", "ico5", "bunny", "horse", "ico6", "ico7", "buddha"]
+#: subdivided built-in meshes for build scaling (20 * 4**k triangles)
+ICOSPHERES = {"ico5": 5, "ico6": 6, "ico7": 7}
 EXTRA_MESHES = {"horse": ("cyberware_horse", "horse.ply"),
                 "buddha": ("stanford_happy_buddha", "happy_buddha_quantized.ply")}
 
@@ -81,6 +83,11 @@ def _time(fn, runs):
 def _load(name):
     if name in SCENES and SCENES[name][1] is None:
         return builtin_scene(name)
+    if name in ICOSPHERES:
+        from ._src.mesh import Mesh
+        from ._src.scenes import icosphere
+        v, f = icosphere(ICOSPHERES[name])
+        return Mesh(vertices=v, faces=f)
     rel = SCENES[name][1] if name in SCENES else EXTRA_MESHES[name]
     path = os.path.join(SHARED, *rel)
     if not os.path.exists(path):
@@ -194,9 +201,14 @@ def bench_build_scaling(names, runs):
         first = time.perf_counter() - t0
         tris = mesh.triangles
         _, med = _time(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
+        # peak device memory of the build: XLA's buffer assignment (inputs, outputs, temps)
+        mem = build_grid_static.lower(tris, grid.resolution, grid.capacity).compile()
+        ma = mem.memory_analysis()
+        peak = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
         rows.append({"scene": name, "triangles": mesh.num_triangles,
                      "resolution": list(grid.resolution), "refs": int(grid.num_refs),
-                     "compile_s": first - med, "build_ms": 1e3 * med})
+                     "compile_s": first - med, "build_ms": 1e3 * med,
+                     "peak_mb": peak / 2 ** 20})
     if len(rows) >= 2:
         x = np.array([r["triangles"] for r in rows]) / 1e6
         y = np.array([r["build_ms"] for r in rows])
@@ -443,11 +455,12 @@ def markdown(result):
                          f"{r['mrays_s']:.2f} |")
     bs = result.get("build_scaling")
     if bs and bs["rows"]:
-        lines += ["", "Grid build scaling:", "", "| mesh | triangles | grid | refs | build ms |",
-                  "|---|---|---|---|---|"]
+        lines += ["", "Grid build scaling:", "",
+                  "| mesh | triangles | grid | refs | build ms | peak MiB (XLA buffers) |",
+                  "|---|---|---|---|---|---|"]
         for r in bs["rows"]:
             lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
-                         f"| {r['refs']} | {r['build_ms']:.1f} |")
+                         f"| {r['refs']} | {r['build_ms']:.1f} | {r.get('peak_mb', 0):.0f} |")
         if bs["ms_per_million_triangles"] is not None:
             lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
     lines += ["", PAPER_NOTES]
