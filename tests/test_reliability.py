@@ -180,8 +180,10 @@ BUDDHA_SCRIPT = textwrap.dedent("""
 
 def test_million_triangle_mesh_renders_within_8_gib():
     path = shared_scene("stanford_happy_buddha", "happy_buddha_quantized.ply")
-    r = subprocess.run([sys.executable, "-c", BUDDHA_SCRIPT, path], capture_output=True,
-                       text=True, timeout=900)
+    # warnings are errors there too (as in the suite): the quantised mesh's degenerate
+    # triangles must not raise NumPy or JAX warnings on the way
+    r = subprocess.run([sys.executable, "-W", "error", "-W", "ignore::DeprecationWarning", "-c",
+                        BUDDHA_SCRIPT, path], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     rss = int(r.stdout.split("maxrss_kib")[1].split()[0]) * 1024
     assert rss <= 8 * 2 ** 30, f"peak RSS {rss / 2 ** 30:.2f} GiB"
