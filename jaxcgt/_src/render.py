@@ -200,7 +200,9 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
         ``"full"`` (Lambert + Blinn-Phong, textures, one shadow ray per light per hit).
       grid: a grid over ``frame.vertices`` (built here when None, from scratch: no refit).
         Inside `jax.jit` pass one (built outside, or with static ``resolution`` and
-        ``capacity`` in ``grid_kwargs``).
+        ``capacity`` in ``grid_kwargs``). A grid built here takes its resolution from this
+        frame's bounds, so a loop over frames may recompile when they change: animation
+        loops should use `AnimationRenderer`, which fixes the resolution once.
       shadows: trace shadow rays in ``"full"`` mode (False: every light visible).
       timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
         ``shadows``); stages are then synchronised one by one, which costs a little.
