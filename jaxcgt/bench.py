@@ -515,10 +515,15 @@ def main(argv=None):
     if result.get("peers"):
         print("\nPeers, same rays, same run:\n")
         print(markdown_peers(result["peers"]))
-    if a.json:
-        with open(a.json, "w") as fh:
+    return _save_and_check(result, a.json, result["scenes"])
+
+
+def _save_and_check(result, path, rows):
+    """Write the JSON (when asked) and fail the run on any validation mismatch."""
+    if path:
+        with open(path, "w") as fh:
             json.dump(result, fh, indent=2)
-    bad = sum(s["mismatches"] for s in result["scenes"])
+    bad = sum(r["mismatches"] for r in rows)
     if bad:
         print(f"{bad} validation mismatches", file=sys.stderr)
         return 1
@@ -547,14 +552,7 @@ def _main_animated(a):
     print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
           f"{result['local_devices']} XLA devices; {w}x{h}, {frames} frames, packets {packet}\n")
     print(markdown_animated(result["animated"]))
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(result, fh, indent=2)
-    bad = sum(r["mismatches"] for r in result["animated"])
-    if bad:
-        print(f"{bad} validation mismatches", file=sys.stderr)
-        return 1
-    return 0
+    return _save_and_check(result, a.json, result["animated"])
 
 
 if __name__ == "__main__":
