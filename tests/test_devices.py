@@ -1,10 +1,12 @@
-"""Sharding packets over local devices never changes a result."""
+"""Sharding packets (screen tiles) over devices never changes a result, and balances work."""
 
 import numpy as np
 import jax
 import pytest
+from hypothesis import given, settings, strategies as st
 
 import jaxcgt
+from jaxcgt._src.devices import TILES, device_loads, tile_order
 
 
 def test_two_host_devices_are_configured():
@@ -21,9 +23,51 @@ def test_sharded_equals_single_device_bit_for_bit(method):
     grid = jaxcgt.build_grid(mesh)
     o, d = jaxcgt.default_camera(mesh).rays(72, 40, 8)
     one = jaxcgt.intersect(grid, o, d, method=method, devices=1)
-    many = jaxcgt.intersect(grid, o, d, method=method)
-    for a, b in zip((one.t, one.prim, one.u, one.v), (many.t, many.prim, many.u, many.v)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for tiles in TILES:
+        many = jaxcgt.intersect(grid, o, d, method=method, tiles=tiles)
+        for a, b in zip((one.t, one.prim, one.u, one.v), (many.t, many.prim, many.u, many.v)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     occ1 = jaxcgt.occluded(grid, o, d, method=method, devices=1, tmax=5.0)
     occ = jaxcgt.occluded(grid, o, d, method=method, tmax=5.0)
     np.testing.assert_array_equal(np.asarray(occ1), np.asarray(occ))
+
+
+def test_per_packet_stats_follow_their_packets():
+    anim = jaxcgt.builtin_animation("hand")
+    frame = anim.frame(0.0)
+    grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+    o, d = frame.camera.rays(56, 40, 8)                      # 35 packets: padding on 2 devices
+    _, one = jaxcgt.intersect(grid, o, d, stats=True, devices=1)
+    _, many = jaxcgt.intersect(grid, o, d, stats=True, tiles="interleaved")
+    for name in jaxcgt.STAT_NAMES:
+        np.testing.assert_array_equal(np.asarray(one[name]), np.asarray(many[name]))
+
+
+def test_full_frame_on_two_devices_equals_one_device_bit_for_bit():
+    anim = jaxcgt.builtin_animation("toys")
+    frame = anim.frame(0.5)
+    one = jaxcgt.render_frame(anim.scene, frame, 48, 40, devices=1)
+    two = jaxcgt.render_frame(anim.scene, frame, 48, 40, devices=2, tiles="interleaved")
+    np.testing.assert_array_equal(np.asarray(one), np.asarray(two))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3000), st.integers(1, 70), st.sampled_from(TILES))
+def test_tile_order_deals_every_packet_once_in_equal_shares(npk, ndev, tiles):
+    order = tile_order(npk, ndev, tiles)
+    per = -(-npk // ndev)
+    assert sorted(order.tolist()) == list(range(per * ndev))
+    if tiles == "interleaved":           # a device walks its own tiles in screen order
+        assert np.all(np.diff(order.reshape(ndev, per), axis=1) > 0)
+
+
+@pytest.mark.parametrize("ndev", [2, 16, 64])
+def test_interleaved_tiles_balance_a_screen_with_a_busy_region(ndev):
+    # 128 x 128 tiles (a 1024^2 frame of 8x8 packets); the bottom-left region costs 20x
+    rows, cols = np.mgrid[:128, :128]
+    cost = np.where((rows > 80) & (cols < 50), 20.0, 1.0) + (cols % 7 == 0)
+    imbalance = {t: (lambda x: x.max() / x.mean())(device_loads(cost, ndev, t))
+                 for t in TILES}
+    assert imbalance["interleaved"] < 1.1
+    assert imbalance["contiguous"] > 1.3
+    assert imbalance["interleaved"] <= imbalance["strided"] + 1e-9

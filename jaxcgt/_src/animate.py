@@ -42,18 +42,21 @@ class AnimationRenderer:
     """Renders frames of one `Animation` with static grid resolution and a growing bucket.
 
     ``cells_per_triangle`` sets the resolution (from the first frame's bounds);
-    ``headroom`` pads the first bucket so that later frames rarely need a bigger one.
+    ``headroom`` pads the first bucket so that later frames rarely need a bigger one;
+    ``devices`` and ``tiles`` shard each frame's packets (see `jaxcgt.intersect`).
     """
 
     def __init__(self, animation: Animation, width: int, height: int, *, mode: str = "full",
                  method: str = "cgt", packet_size: int = 8, cells_per_triangle: float = 4.0,
-                 headroom: float = 1.25, resolution=None, tighten: bool = False):
+                 headroom: float = 1.25, resolution=None, tighten: bool = False,
+                 devices=None, tiles: str = "interleaved"):
         if not isinstance(animation, Animation):
             raise TypeError(f"expected a jaxcgt.Animation, got {type(animation)}")
         self.animation = animation
         self.width, self.height = int(width), int(height)
         self.mode, self.method, self.packet_size = mode, method, packet_size
         self.tighten = tighten
+        self.devices, self.tiles = devices, tiles
         tris = np.asarray(animation.vertices(0.0))[np.asarray(animation.scene.faces)]
         valid = np.asarray(triangle_valid(tris))
         pts = tris[valid] if valid.any() else tris
@@ -75,7 +78,8 @@ class AnimationRenderer:
         timings["build"] = time.perf_counter() - start
         img = render_frame(self.animation.scene, frame, self.width, self.height,
                            mode=self.mode, grid=grid, method=self.method,
-                           packet_size=self.packet_size, timings=timings)
+                           packet_size=self.packet_size, timings=timings,
+                           devices=self.devices, tiles=self.tiles)
         total = time.perf_counter() - start
         return img, FrameTiming(time=float(t), build=timings["build"],
                                 primary=timings.get("primary", 0.0),

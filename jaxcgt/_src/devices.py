@@ -1,4 +1,4 @@
-"""Use every core: rays (whole packets) are sharded over the local devices.
+"""Use every device: rays (whole packets, i.e. screen tiles) are sharded over devices.
 
 On this project's 2-core CPU machines XLA's own threading slows a vmapped while-loop tracer,
 while one host device per core, each running its own loop on its share of the packets, was
@@ -6,87 +6,195 @@ measured 2.6x faster (BENCHMARKS.md). `jaxcgt` therefore asks XLA for one CPU de
 when it is imported before JAX's backend starts (opt out with ``JAXCGT_HOST_DEVICES=0``, or set
 ``--xla_force_host_platform_device_count`` yourself). Results do not depend on the number of
 devices: every packet is traced the same way wherever it runs.
+
+Tiles are interleaved over devices (``tiles="interleaved"``, see `tile_order`) because
+neighbouring tiles cost alike: a contiguous split hands one device the sky and another the
+geometry (BENCHMARKS.md measures the imbalance of each assignment). The grid is
+replicated. After `jax.distributed.initialize` the default mesh is every device of every
+process: each process then must make the same call with the same arguments (JAX's
+multi-controller model), and each gets the whole result.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["configure_host_devices", "shard_rays"]
+__all__ = ["configure_host_devices", "shard_rays", "device_mesh", "device_loads", "tile_order",
+           "TILES"]
+
+#: tile-to-device assignments (see `tile_order`)
+TILES = ("interleaved", "strided", "contiguous")
+
+_FLAG = "--xla_force_host_platform_device_count"
 
 
-def configure_host_devices() -> None:
-    """Request one XLA CPU device per core, if the backend has not started yet."""
-    want = os.environ.get("JAXCGT_HOST_DEVICES", "")
-    if want == "0":
-        return
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
-        return
+def _backends_started() -> bool | None:
     try:
         from jax._src import xla_bridge
-        if xla_bridge.backends_are_initialized():
-            return
-    except Exception:      # private API moved: leave XLA as it is
-        return
-    n = int(want) if want.isdigit() else (os.cpu_count() or 1)
-    if n > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:      # private API moved: assume started, leave XLA as it is
+        return None
+
+
+def configure_host_devices(count: int | None = None) -> bool:
+    """Request ``count`` XLA CPU devices (default: ``$JAXCGT_HOST_DEVICES`` or one per
+    core), if JAX's backend has not started yet. An explicit ``count`` replaces a count
+    already in ``XLA_FLAGS``. Returns whether the request can still take effect."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _backends_started() is not False:
+        return False
+    if count is None:
+        want = os.environ.get("JAXCGT_HOST_DEVICES", "")
+        if want == "0" or _FLAG in flags:
+            return True
+        count = int(want) if want.isdigit() else (os.cpu_count() or 1)
+    flags = re.sub(_FLAG + r"=\S*", "", flags).strip()
+    if count > 1:
+        flags = f"{flags} {_FLAG}={int(count)}".strip()
+    os.environ["XLA_FLAGS"] = flags
+    return True
 
 
 @functools.lru_cache(maxsize=None)
-def _mesh(ndev):
+def _local_mesh(ndev):
     return Mesh(np.array(jax.local_devices()[:ndev]), ("rays",))
 
 
-def shard_rays(fn, grid, rays, multiple: int, devices: int | None = None, **static):
-    """Run ``fn(grid, *rays, **static)`` with the ray arrays split over local devices.
+def device_mesh(devices=None, traced: bool = False) -> Mesh | None:
+    """The 1-D ``("rays",)`` mesh a query shards over, or None for one device.
 
-    ``rays`` are ``(N, ...)`` arrays; each shard gets a multiple of ``multiple`` rays (whole
-    packets). Padding rays have an empty interval (``tmin > tmax``) and are trimmed. ``fn``
-    (a module-level function; ``static`` are hashable keyword arguments) returns a pytree
-    of per-ray ``(N, ...)`` arrays or per-packet ``(ceil(N / multiple), ...)`` arrays.
+    ``devices``: None (default) for every device JAX has (all processes' after
+    `jax.distributed.initialize`; one device inside a caller's trace), ``"all"`` for the
+    same outside a trace too, or an int: the first ``devices`` local devices.
+    """
+    if devices is None and traced:
+        return None
+    if devices is None or devices == "all":
+        if jax.process_count() > 1:
+            return Mesh(np.array(jax.devices()), ("rays",))
+        ndev = len(jax.local_devices())
+    elif isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
+        ndev = max(1, min(int(devices), len(jax.local_devices())))
+    else:
+        raise ValueError(f"devices must be None, 'all' or a positive int, got {devices!r}")
+    return _local_mesh(ndev) if ndev > 1 else None
+
+
+def tile_order(num_packets: int, num_devices: int, tiles: str = "interleaved") -> np.ndarray:
+    """Packet indices in shard order: device ``k`` gets ``order[k * per:(k + 1) * per]``
+    with ``per = ceil(num_packets / num_devices)`` (indices ``>= num_packets`` are padding).
+
+    ``"interleaved"`` sorts packets by ``frac(i * phi)`` (a Kronecker sequence), so every
+    device gets an even sample of every part of the screen at any device count (and walks
+    its sample in screen order, for cache locality between consecutive packets);
+    ``"strided"`` deals them round-robin (packet ``i`` to device ``i mod D``), which aliases
+    with the image when ``D`` divides the tiles per row; ``"contiguous"`` gives each device
+    one block.
+    """
+    if tiles not in TILES:
+        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
+    per = -(-num_packets // num_devices)
+    i = np.arange(per * num_devices)
+    if tiles == "contiguous":
+        return i
+    if tiles == "strided":
+        return i.reshape(per, num_devices).T.ravel()
+    order = np.argsort((i * _PHI) % 1.0, kind="stable").reshape(num_devices, per)
+    return np.sort(order, axis=1).ravel()     # each device walks its tiles in screen order
+
+
+_PHI = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+def device_loads(costs, num_devices: int, tiles: str = "interleaved") -> np.ndarray:
+    """Per-device sums of per-packet ``costs`` under a tile assignment (the load
+    imbalance is ``loads.max() / loads.mean()``)."""
+    c = np.asarray(costs, np.float64).ravel()
+    order = tile_order(c.size, num_devices, tiles)
+    c = np.concatenate([c, np.zeros(order.size - c.size)])
+    return c[order].reshape(num_devices, -1).sum(axis=1)
+
+
+def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interleaved",
+               **static):
+    """Run ``fn(grid, *rays, **static)`` with the ray arrays split over devices.
+
+    ``rays`` are ``(N, ...)`` arrays; each device gets whole packets of ``multiple`` rays,
+    dealt by ``tiles`` (see `TILES`). Padding rays have an empty interval
+    (``tmin > tmax``) and are trimmed. ``fn`` (a module-level function; ``static`` are
+    hashable keyword arguments) returns a pytree of per-ray ``(N, ...)`` arrays or
+    per-packet ``(ceil(N / multiple), ...)`` arrays.
 
     Inside a caller's trace (jit, vmap, grad) the default is one device: a multi-device
     program inside someone else's computation would make its devices wait on each other,
     and a failing result-code check on one of them would leave the others waiting forever.
     Pass ``devices`` explicitly to shard there anyway.
     """
+    if tiles not in TILES:
+        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, rays)))
-    if devices is None and traced:
-        devices = 1
-    ndev = len(jax.local_devices()) if devices is None else int(devices)
-    ndev = max(1, min(ndev, len(jax.local_devices())))
+    mesh = device_mesh(devices, traced)
     n = rays[0].shape[0]
-    if ndev == 1 or n < ndev * multiple:
+    if mesh is None or n < mesh.size * multiple:
         return fn(grid, *rays, **static)
-    return _sharded(fn, tuple(sorted(static.items())), ndev, multiple, grid, *rays)
+    static = tuple(sorted(static.items()))
+    if jax.process_count() == 1 or traced:
+        return _sharded(fn, static, mesh, multiple, tiles, False, grid, *rays)
+    # multi-process: every process holds the same grid and rays; make them global
+    # (replicated) arrays, and bring the replicated result back as local arrays
+    rep = NamedSharding(mesh, PartitionSpec())
+    glob = lambda x: jax.make_array_from_callback(                 # noqa: E731
+        np.shape(x), rep, functools.partial(_index, np.asarray(x)))
+    grid, rays = jax.tree.map(glob, (grid, tuple(rays)))
+    out = _sharded(fn, static, mesh, multiple, tiles, True, grid, *rays)
+    return jax.tree.map(lambda a: a.addressable_data(0), out)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _sharded(fn, static, ndev, multiple, grid, *rays):
+def _index(a, idx):
+    return a[idx]
+
+
+def _packets(a, multiple, order):
+    """Rows of ``a`` regrouped as whole packets taken in ``order``."""
+    rest = a.shape[1:]
+    return a.reshape((-1, multiple) + rest)[order].reshape(a.shape)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
+def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
+    ndev = mesh.size
     n = rays[0].shape[0]
     per = -(-n // (ndev * multiple)) * multiple
     total = per * ndev
+    npk, per_pk = -(-n // multiple), per // multiple
     fills = (0.0, 1.0, 1.0, 0.0)             # origins, directions, tmin, tmax: empty interval
     padded = [jnp.concatenate([r, jnp.full((total - n,) + r.shape[1:], f, r.dtype)])
               for r, f in zip(rays, fills)]
+    order = tile_order(npk, ndev, tiles)
+    inverse = np.argsort(order)
+    if tiles != "contiguous":
+        padded = [_packets(r, multiple, order) for r in padded]
     spec = PartitionSpec("rays")
     body = functools.partial(fn, **dict(static))
-    out = jax.shard_map(body, mesh=_mesh(ndev),
+    out = jax.shard_map(body, mesh=mesh,
                         in_specs=(PartitionSpec(),) + (spec,) * len(rays), out_specs=spec,
                         check_vma=False)(grid, *padded)
-    npk, per_pk = -(-n // multiple), per // multiple
 
     def trim(a):
-        if a.shape[0] == total:
-            return a[:n]
-        # per-packet rows: shard k holds packets [k * per_pk, (k + 1) * per_pk)
-        return a[:npk] if a.shape[0] == ndev * per_pk else a
+        per_ray = a.shape[0] == total
+        if a.shape[0] not in (total, ndev * per_pk):
+            return a
+        if tiles != "contiguous":
+            a = _packets(a, multiple if per_ray else 1, inverse)
+        a = a[:n] if per_ray else a[:npk]
+        if replicate:
+            a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec()))
+        return a
     return jax.tree.map(trim, out)

@@ -82,7 +82,8 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors=
 
 
 def _check_devices(code, errors, devices):
-    if code is not None and errors == "raise" and devices is not None and int(devices) > 1:
+    many = devices == "all" or (isinstance(devices, int) and devices > 1)
+    if code is not None and errors == "raise" and many:
         raise ValueError("devices > 1 inside jit/vmap/grad needs errors='return': a check "
                          "that raises on one device would leave the others waiting")
 
@@ -97,27 +98,27 @@ def _finish(code, errors, *out):
 
 
 def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
-           devices=None):
+           devices=None, tiles="interleaved"):
     """The discrete search, always in 32 bits: under ``jax_enable_x64`` (e.g. a float64
     gradient check) the traversals are still traced with 32-bit defaults, so their loop
     carries keep one dtype; hits come back as float32 / int32."""
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
     with jax.enable_x64(False):
         return _trace32(grid, f32(o), f32(d), f32(t0), f32(t1), method, packet_size,
-                        any_hit, stats, mailbox, cull, devices)
+                        any_hit, stats, mailbox, cull, devices, tiles)
 
 
 def _trace32(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
-             devices):
+             devices, tiles):
     rays = (o, d, t0, t1)
     if method == "brute":
         return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None
     if method == "dda":
-        hits, iters = shard_rays(_dda_fn, grid, rays, 1, devices, any_hit=any_hit)
+        hits, iters = shard_rays(_dda_fn, grid, rays, 1, devices, tiles, any_hit=any_hit)
         return hits, ({"iterations": iters} if stats else None)
     cfg = CGTConfig(packet_size=packet_size, any_hit=any_hit, stats=stats, mailbox=mailbox,
                     cull=cull)
-    hits, st = shard_rays(_cgt_fn, grid, rays, packet_size ** 2, devices, cfg=cfg)
+    hits, st = shard_rays(_cgt_fn, grid, rays, packet_size ** 2, devices, tiles, cfg=cfg)
     if stats:
         st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
     return hits, st
@@ -133,8 +134,8 @@ def _cgt_fn(grid, o, d, t0, t1, cfg):
 
 def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
               tmax=float("inf"), packet_size: int = 8, stats: bool = False,
-              mailbox: bool = True, cull: bool = True, devices: int | None = None,
-              errors: str = "raise"):
+              mailbox: bool = True, cull: bool = True, devices: int | str | None = None,
+              tiles: str = "interleaved", errors: str = "raise"):
     """Closest hits of rays against the grid's triangles.
 
     Args:
@@ -148,9 +149,13 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
       stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
         DDA: loop iterations per ray).
       mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits).
-      devices: how many local devices to shard whole packets over (default: all for
-        concrete rays, one inside a caller's jit/vmap/grad; 1: none). The hits do not
-        depend on it. Under a trace, ``devices > 1`` needs ``errors="return"``.
+      devices: where to shard whole packets: None (default) is every device JAX has for
+        concrete rays (every process's after `jax.distributed.initialize`: then a
+        collective call) and one device inside a caller's jit/vmap/grad; ``"all"`` is
+        every device there too; an int is that many local devices (1: no sharding). The
+        hits do not depend on it. Under a trace, more than one needs ``errors="return"``.
+      tiles: ``"interleaved"`` (packets dealt round-robin to devices: balanced) or
+        ``"contiguous"`` (one block of packets per device); never changes a hit.
       errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
         the host for concrete inputs; under an outer jit when the computation runs);
         ``"return"``: return a `ResultCode` int as the last output instead (then a failed
@@ -163,21 +168,23 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
                                   errors)
     _check_devices(code, errors, devices)
     hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull,
-                      devices)
+                      devices, tiles)
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 
 def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
              tmax=float("inf"), packet_size: int = 8, mailbox: bool = True,
-             cull: bool = True, devices: int | None = None, errors: str = "raise"):
+             cull: bool = True, devices: int | str | None = None,
+             tiles: str = "interleaved", errors: str = "raise"):
     """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
 
     Same traversal as `intersect`, with any-hit termination (for shadow rays: a segment
-    between a surface point and a light, ``t`` in ``[0, 1]``). ``errors`` as in `intersect`.
+    between a surface point and a light, ``t`` in ``[0, 1]``). ``devices``, ``tiles`` and
+    ``errors`` as in `intersect`.
     """
     o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
                                   errors)
     _check_devices(code, errors, devices)
     hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
-                     devices)
+                     devices, tiles)
     return _finish(code, errors, hits.prim >= 0)

@@ -148,7 +148,7 @@ def _frame_code(grid, frame):
 
 
 def _render_core(scene, frame, width, height, mode, grid, method, packet_size, shadows,
-                 timings, grid_kwargs, errors="raise"):
+                 timings, grid_kwargs, errors="raise", devices=None, tiles="interleaved"):
     """Tiled ``(rgb (N, 3), Surface, origins, directions, occluded, code)`` of a frame."""
     if errors not in ERRORS:
         raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
@@ -169,7 +169,7 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
     o, d = _primary(frame.camera, int(width), int(height), packet_size)
     n = o.shape[0]
     hits, _ = _trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), method,
-                     packet_size, False, False, True, True)
+                     packet_size, False, False, True, True, devices, tiles)
     prim = lap("primary", hits.prim)
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode)
     occ = None
@@ -177,7 +177,7 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
         lap("shade", srays)
         so, sd, t0, t1, _ = (f32(x) for x in srays)
         occ = lap("shadows", _trace(grid, so, sd, t0, t1, method, packet_size, True, False,
-                                    True, True)[0].prim >= 0)
+                                    True, True, devices, tiles)[0].prim >= 0)
     rgb = _shade(scene, frame, surf, d, occ, mode)
     code = None
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))
@@ -192,7 +192,7 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
 def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: str = "full",
                  grid: Grid | None = None, method: str = "cgt", packet_size: int = 8,
                  shadows: bool = True, timings: dict | None = None, grid_kwargs=None,
-                 errors: str = "raise"):
+                 errors: str = "raise", devices=None, tiles: str = "interleaved"):
     """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
 
     Args:
@@ -210,16 +210,21 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
       errors: ``"raise"``: bad values raise (on the host, or when a jitted computation
         runs); ``"return"``: return ``(image, code)`` (a `ResultCode`; the image is NaN
         when the code fails).
+      devices, tiles: where the traversals shard their packets (screen tiles), as in
+        `jaxcgt.intersect`; the image does not depend on them. After
+        `jax.distributed.initialize` every process must call this alike (see
+        `jaxcgt.distributed`).
     """
     out = _render_core(scene, frame, width, height, mode, grid, method, packet_size,
-                       shadows, timings, grid_kwargs, errors)
+                       shadows, timings, grid_kwargs, errors, devices, tiles)
     img = _untile(out[0], int(width), int(height), packet_size)
     return (img, out[-1]) if errors == "return" else img
 
 
 def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
                    mode: str = "full", grid: Grid | None = None, method: str = "cgt",
-                   packet_size: int = 8, shadows: bool = True, grid_kwargs=None) -> dict:
+                   packet_size: int = 8, shadows: bool = True, grid_kwargs=None,
+                   devices=None, tiles: str = "interleaved") -> dict:
     """The image and its geometry buffers, all ``(H, W, ...)`` and differentiable where
     continuous: ``rgb``; ``depth`` (distance along the camera's forward axis) and ``t``
     (along the unit ray), both ``inf`` on a miss; ``position``, ``normal`` (shading),
@@ -227,7 +232,8 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     ``occluded`` ``(H, W, L)`` (True where light ``l`` is blocked; all False without
     shadow rays)."""
     rgb, surf, o, d, occ, _ = _render_core(scene, frame, width, height, mode, grid, method,
-                                   packet_size, shadows, None, grid_kwargs)
+                                           packet_size, shadows, None, grid_kwargs,
+                                           "raise", devices, tiles)
     _, _, fwd = frame.camera.basis()
     depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)
     out = {"rgb": rgb, "depth": depth, "t": surf.t, "position": surf.position,
@@ -249,14 +255,15 @@ def _mesh_frame(mesh: Mesh, camera: Camera, lights):
 
 def render(subject, camera, width: int, height: int, *, mode: str | None = None,
            method: str = "cgt", packet_size: int = 8, lights=None, grid: Grid | None = None,
-           **kwargs):
+           devices=None, tiles: str = "interleaved", **kwargs):
     """Render an ``(H, W, 3) float32`` image (linear radiance).
 
     ``render(scene, frame, W, H)`` renders a `Scene` with a `Frame` (default
     ``mode="full"``, see `render_frame` for the keyword arguments);
     ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid` with a grey
     eye-light (default ``mode="raycast"``; ``"full"`` on a `Mesh` adds ``lights``, by
-    default a `headlight`, and shadows).
+    default a `headlight`, and shadows). ``devices`` and ``tiles`` shard the traversals'
+    packets as in `jaxcgt.intersect`.
     """
     if isinstance(subject, Scene):
         if not isinstance(camera, Frame):
@@ -265,7 +272,8 @@ def render(subject, camera, width: int, height: int, *, mode: str | None = None,
         if lights is not None:
             raise ValueError("a Scene's lights are in its Frame: pass Frame(lights=...)")
         return render_frame(subject, camera, width, height, mode=mode or "full",
-                            method=method, packet_size=packet_size, grid=grid, **kwargs)
+                            method=method, packet_size=packet_size, grid=grid,
+                            devices=devices, tiles=tiles, **kwargs)
     mode = mode or "raycast"
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -273,7 +281,8 @@ def render(subject, camera, width: int, height: int, *, mode: str | None = None,
     if isinstance(subject, Mesh) and mode == "full":
         scene, frame = _mesh_frame(subject, camera, lights)
         return render_frame(scene, frame, width, height, mode=mode, method=method,
-                            packet_size=packet_size, grid=grid, **kwargs)
+                            packet_size=packet_size, grid=grid, devices=devices, tiles=tiles,
+                            **kwargs)
     if isinstance(subject, Grid):
         if mode == "full":
             raise ValueError("mode='full' needs a Mesh or a Scene (a Grid has no materials)")
@@ -284,7 +293,8 @@ def render(subject, camera, width: int, height: int, *, mode: str | None = None,
         raise TypeError(f"cannot render a {type(subject)}: pass a Scene, a Mesh or a Grid")
     o, d = _primary(camera, int(width), int(height), packet_size)
     from .query import intersect
-    hits = intersect(grid, o, d, method=method, packet_size=packet_size)
+    hits = intersect(grid, o, d, method=method, packet_size=packet_size, devices=devices,
+                     tiles=tiles)
     rgb = shade_eye_light(grid, d, hits)
     return _untile(rgb, int(width), int(height), packet_size)
 
