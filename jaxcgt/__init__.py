@@ -4,7 +4,9 @@ Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebu
 `camera` (primary rays in packet order), `cgt` / `dda` / `brute` (traversals), `triangle`
 (watertight ray/triangle test), `query` (the `intersect` / `occluded` API), `scene`
 (static structure vs per-frame data), `shading`, `render` (full frames), `animation`
-(keyframes, rigid motion, procedural scenes), `animate` (frames to GIF/MP4).
+(keyframes, rigid motion, procedural scenes), `animate` (frames to GIF/MP4), `devices`
+(tiles over devices), `distributed` (one frame over processes), `farm` (frames over Dask
+workers).
 """
 
 from ._src.devices import configure_host_devices as _configure_host_devices
@@ -16,6 +18,9 @@ from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_
                              interpolate_keyframes, load_animation, orbit_camera, view_camera)
 from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, CGTConfig, packet_frustum
+from ._src import distributed
+from ._src.devices import TILES, device_loads, tile_order
+from ._src.farm import FarmReport, farm, local_cluster
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
@@ -25,7 +30,7 @@ from ._src.render import MODES, headlight, render, render_buffers, render_frame,
 from ._src.scene import (Frame, Lights, Material, Materials, Scene, load_scene, make_scene,
                          point_lights)
 from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
-                          builtin_animation, builtin_scene, checker_texture, default_camera,
+                          animation_by_name, builtin_animation, builtin_scene, checker_texture, default_camera,
                           icosphere, shared_animation)
 from ._src.shading import Surface, shade, shadow_rays, surface, texture_lookup
 from ._src.triangle import intersect_triangles
@@ -47,6 +52,9 @@ __all__ = [
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
     "AnimationRenderer", "FrameTiming", "animate",
+    # scale-out
+    "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
+    "local_cluster", "animation_by_name",
     # built-in scenes
     "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",
     "builtin_animation", "shared_animation", "checker_texture", "default_camera",

@@ -1,4 +1,5 @@
-"""Command line: ``jaxcgt render SCENE -o out.png`` and ``jaxcgt animate SCENE -o out.gif``.
+"""Command line: ``jaxcgt render SCENE -o out.png``, ``jaxcgt animate SCENE -o out.gif`` and
+``jaxcgt farm SCENE --frames-dir DIR --workers N`` (Dask workers; the ``farm`` extra).
 
 SCENE is a built-in scene (``marbles``, ``toys``, ``hand``, ``icosphere``), a scene built from
 the shared meshes (``toasters``, ``fairy``, ``horse_poses``, ``brainstem``, ``fox``,
@@ -15,44 +16,50 @@ import time
 
 
 def _animation(name):
-    from ._src.animation import compose, load_animation
-    from ._src.scene import Material
-    from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
-                              builtin_scene, shared_animation)
+    from ._src.scenes import animation_by_name
 
-    if name in BUILTIN_ANIMATIONS:
-        return BUILTIN_ANIMATIONS[name]()
-    if name in BUILTIN_SCENES:
-        return compose([(builtin_scene(name), Material(specular=(0.3, 0.3, 0.3)), None)],
-                       name=name)
-    if os.path.exists(name):
-        return load_animation(name)
-    if name in SHARED_ANIMATIONS:
-        try:
-            return shared_animation(name)
-        except FileNotFoundError as err:
-            raise SystemExit(f"jaxcgt: {name!r} needs the shared scenes: {err}") from None
-    names = sorted(set(BUILTIN_ANIMATIONS) | set(BUILTIN_SCENES))
-    raise SystemExit(f"jaxcgt: {name!r} is neither a built-in scene ({', '.join(names)}), "
-                     f"a shared scene ({', '.join(SHARED_ANIMATIONS)}) nor a file")
+    try:
+        return animation_by_name(name)
+    except FileNotFoundError as err:
+        raise SystemExit(f"jaxcgt: {name!r} needs the shared scenes: {err}") from None
+    except ValueError as err:
+        raise SystemExit(f"jaxcgt: {err}") from None
 
 
 def _render(args):
     import jax
+    import numpy as np
 
+    from ._src import distributed
     from ._src.animate import AnimationRenderer
     from ._src.render import save_image
 
+    if args.num_processes > 1:
+        if not args.coordinator:
+            raise SystemExit("jaxcgt: --num-processes needs --coordinator HOST:PORT")
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                               local_devices=args.devices)
     anim = _animation(args.scene)
+    devices = None if args.num_processes > 1 else args.devices
     r = AnimationRenderer(anim, args.width, args.height, mode=args.mode, method=args.method,
-                          packet_size=args.packet)
+                          packet_size=args.packet, devices=devices)
     t0 = time.perf_counter()
     img, timing = r.render(args.time)
     jax.block_until_ready(img)
-    save_image(args.output, img)
-    print(f"{anim.name}: {anim.scene.num_triangles} triangles, grid {r.resolution}, "
-          f"{args.width}x{args.height} {args.mode}, "
-          f"{1e3 * (time.perf_counter() - t0):.0f} ms including compilation -> {args.output}")
+    ms = 1e3 * (time.perf_counter() - t0)
+    if jax.process_index() == 0:
+        if args.output.lower().endswith(".npy"):
+            np.save(args.output, np.asarray(img, np.float32))
+        else:
+            save_image(args.output, img)
+        n = jax.local_device_count()
+        where = (f"{jax.device_count()} devices in {jax.process_count()} processes"
+                 if jax.process_count() > 1 else f"{min(r.devices or n, n)} devices")
+        print(f"{anim.name}: {anim.scene.num_triangles} triangles, grid {r.resolution}, "
+              f"{args.width}x{args.height} {args.mode} on {where}, {ms:.0f} ms including "
+              f"compilation -> {args.output}")
+    if args.num_processes > 1:
+        distributed.shutdown()
 
 
 def _animate(args):
@@ -62,7 +69,7 @@ def _animate(args):
     stats = animate(anim, args.output, frames=args.frames, width=args.width,
                     height=args.height, mode=args.mode, method=args.method,
                     packet_size=args.packet, fps=args.fps, frames_dir=args.frames_dir,
-                    progress=not args.quiet)
+                    progress=not args.quiet, devices=args.devices)
     print(f"{anim.name}: {anim.scene.num_triangles} triangles, {len(stats)} frames "
           f"{args.width}x{args.height} {args.mode} -> {args.output}")
     print("frame   build ms  primary ms  shade ms  shadows ms  total ms     refs")
@@ -76,6 +83,26 @@ def _animate(args):
               f"frame 1 includes compilation")
 
 
+def _farm(args):
+    from ._src.farm import farm
+
+    if args.scheduler is None and args.workers < 1:
+        raise SystemExit(f"jaxcgt: --workers must be positive, got {args.workers}")
+    try:
+        report = farm(args.scene, args.frames_dir, frames=args.frames, width=args.width,
+                      height=args.height, mode=args.mode, method=args.method,
+                      packet_size=args.packet, workers=args.workers, scheduler=args.scheduler,
+                      devices_per_worker=args.devices or 1,
+                      output=args.output, fps=args.fps, progress=not args.quiet)
+    except ImportError as err:
+        raise SystemExit(f"jaxcgt: {err}") from None
+    print(f"{args.scene}: {report.frames} frames in {report.frames_dir}: rendered "
+          f"{len(report.rendered)}, already there {len(report.skipped)}, "
+          f"{report.workers} workers, {report.seconds:.1f} s "
+          f"({report.frames_per_minute:.1f} frames/min including start-up and compilation)"
+          + (f" -> {args.output}" if args.output else ""))
+
+
 def _common(p, default_mode):
     p.add_argument("scene", help="built-in or shared scene name, .npz bake or mesh path")
     p.add_argument("--width", type=int, default=512)
@@ -83,6 +110,9 @@ def _common(p, default_mode):
     p.add_argument("--mode", default=default_mode, choices=["raycast", "full"])
     p.add_argument("--method", default="cgt", choices=["cgt", "dda", "brute"])
     p.add_argument("--packet", type=int, default=8, choices=[4, 8, 16])
+    p.add_argument("--devices", type=int, default=None,
+                   help="XLA host devices to shard each frame's tiles over (default: one "
+                   "per core)")
 
 
 def main(argv=None):
@@ -90,8 +120,12 @@ def main(argv=None):
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("render", help="render one frame of a scene to an image")
     _common(r, "full")
-    r.add_argument("-o", "--output", default="out.png")
+    r.add_argument("-o", "--output", default="out.png", help=".png (or .npy: float32 radiance)")
     r.add_argument("--time", type=float, default=0.0, help="animation time in seconds")
+    r.add_argument("--coordinator", default=None,
+                   help="HOST:PORT of process 0, to render one frame over many processes")
+    r.add_argument("--num-processes", type=int, default=1)
+    r.add_argument("--process-id", type=int, default=0)
     a = sub.add_parser("animate", help="render an animation to a GIF or MP4")
     _common(a, "full")
     a.add_argument("-o", "--output", default="out.gif", help=".gif or .mp4")
@@ -99,6 +133,16 @@ def main(argv=None):
     a.add_argument("--fps", type=float, default=None)
     a.add_argument("--frames-dir", default=None, help="also write PNG frames here")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
+    f = sub.add_parser("farm", help="render an animation's frames on Dask workers (resumable)")
+    _common(f, "full")
+    f.add_argument("--frames-dir", required=True, help="frame_0000.png, ... go here")
+    f.add_argument("--workers", type=int, default=2, help="local worker processes")
+    f.add_argument("--scheduler", default=None,
+                   help="address of a running Dask scheduler (instead of local workers)")
+    f.add_argument("-o", "--output", default=None, help="also assemble a .gif or .mp4")
+    f.add_argument("--frames", type=int, default=None, help="default: duration x fps")
+    f.add_argument("--fps", type=float, default=None)
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("bench", help="run the benchmark suite (see python -m jaxcgt.bench -h)",
                    add_help=False)
     if argv is None:
@@ -107,14 +151,14 @@ def main(argv=None):
         from .bench import main as bench_main
         return bench_main(argv[1:])
     args = p.parse_args(argv)
-    for name in ("width", "height") + (("frames",) if args.cmd == "animate" else ()):
+    for name in ("width", "height", "devices") + (("frames",) if args.cmd != "render" else ()):
         val = getattr(args, name)
         if val is not None and val < 1:
             p.error(f"--{name} must be positive, got {val}")
-    if args.cmd == "render":
-        _render(args)
-    else:
-        _animate(args)
+    if args.devices is not None and args.cmd != "farm":
+        from ._src.devices import configure_host_devices
+        configure_host_devices(args.devices)       # effective unless JAX already started
+    {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
     return 0
 
 

@@ -435,3 +435,25 @@ def _first_texture(scene):
 
 
 SHARED_ANIMATIONS = ("toasters", "horse_poses", "brainstem", "fox", "horse_gallop", "fairy")
+
+
+def animation_by_name(name: str):
+    """The `Animation` a command line or a farm worker means by ``name``: a built-in
+    animation or scene, an ``.npz`` bake or mesh file, or a shared-mesh scene."""
+    import os
+
+    from .animation import compose, load_animation
+    from .scene import Material
+
+    if name in BUILTIN_ANIMATIONS:
+        return BUILTIN_ANIMATIONS[name]()
+    if name in BUILTIN_SCENES:
+        return compose([(builtin_scene(name), Material(specular=(0.3, 0.3, 0.3)), None)],
+                       name=name)
+    if os.path.exists(name):
+        return load_animation(name)
+    if name in SHARED_ANIMATIONS:
+        return shared_animation(name)
+    names = sorted(set(BUILTIN_ANIMATIONS) | set(BUILTIN_SCENES))
+    raise ValueError(f"{name!r} is neither a built-in scene ({', '.join(names)}), "
+                     f"a shared scene ({', '.join(SHARED_ANIMATIONS)}) nor a file")

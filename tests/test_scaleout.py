@@ -1,0 +1,122 @@
+"""Scale-out: one frame over many processes, an animation over many farm workers (loopback)."""
+
+import dataclasses
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import jaxcgt
+from jaxcgt._src.farm import JOURNAL, farm, frame_path, local_cluster
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env():
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    return env
+
+
+def test_two_processes_render_one_frame_together(tmp_path):
+    port = _free_port()
+    cmd = [sys.executable, "-m", "jaxcgt.cli", "render", "toys", "--width", "64", "--height",
+           "48", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(i), "-o", str(tmp_path / f"{i}.npy")],
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) for i in range(2)]
+    logs = [p.communicate(timeout=240)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs
+    assert "2 devices in 2 processes" in logs[0]
+    assert not (tmp_path / "1.npy").exists()                  # only the leader writes
+    together = np.load(tmp_path / "0.npy")
+    anim = jaxcgt.builtin_animation("toys")
+    alone, _ = jaxcgt.AnimationRenderer(anim, 64, 48, devices=1).render(0.0)
+    np.testing.assert_array_equal(together, np.asarray(alone))
+
+
+def test_cli_devices_flag_never_changes_the_image(tmp_path):
+    from jaxcgt.cli import main
+
+    for n in (1, 2):
+        main(["render", "toys", "--width", "40", "--height", "32", "--mode", "raycast",
+              "--devices", str(n), "-o", str(tmp_path / f"{n}.npy")])
+    np.testing.assert_array_equal(np.load(tmp_path / "1.npy"), np.load(tmp_path / "2.npy"))
+
+
+def _journal(d):
+    with open(os.path.join(d, JOURNAL)) as f:
+        return [int(line.split()[0]) for line in f]
+
+
+def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_path):
+    anim = jaxcgt.builtin_animation("marbles")
+    vertices = anim.vertices
+
+    def slow_vertices(t):        # slow frames, so that a worker dies in the middle of a run
+        time.sleep(0.4)
+        return vertices(t)
+    slow = dataclasses.replace(anim, vertices=slow_vertices)
+    frames, size = 10, dict(width=48, height=40, mode="raycast")
+    cluster = local_cluster(2)
+    from distributed import Client
+    client = Client(cluster)
+    try:
+        pids = client.run(os.getpid)
+        out, killed = [], []
+        run = threading.Thread(target=lambda: out.append(
+            farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)))
+        run.start()
+        deadline = time.time() + 180
+        while not os.path.exists(frame_path(tmp_path, 0)) and time.time() < deadline:
+            time.sleep(0.02)
+        busy = [w for w, keys in client.processing().items() if keys and w in pids]
+        assert busy, "no worker was busy after the first frame"
+        os.kill(pids[busy[0]], signal.SIGKILL)              # mid-frame
+        killed.append(busy[0])
+        run.join(timeout=300)
+        assert not run.is_alive() and out, "the farm did not finish"
+        report = out[0]
+        assert sorted(report.rendered + report.skipped) == list(range(frames))
+        # every frame is on disk, written exactly once, and equals a one-process render
+        names = sorted(f for f in os.listdir(tmp_path) if f.endswith(".png"))
+        assert names == [f"frame_{k:04d}.png" for k in range(frames)]
+        assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+        assert sorted(_journal(tmp_path)) == list(range(frames))
+        ref = jaxcgt.AnimationRenderer(anim, devices=1, **size)
+        for k, t in enumerate(anim.times(frames)):
+            img, _ = ref.render(t)
+            np.testing.assert_array_equal(np.asarray(Image.open(frame_path(tmp_path, k))),
+                                          jaxcgt._src.render.to_uint8(img))
+        # a re-run renders nothing; after losing two frames it renders exactly those
+        stamp = {k: os.stat(frame_path(tmp_path, k)).st_mtime_ns for k in range(frames)}
+        again = farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)
+        assert again.rendered == [] and again.skipped == list(range(frames))
+        assert stamp == {k: os.stat(frame_path(tmp_path, k)).st_mtime_ns
+                         for k in range(frames)}
+        for k in (3, 7):
+            os.unlink(frame_path(tmp_path, k))
+        resumed = farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)
+        assert resumed.rendered == [3, 7]
+        assert sorted(_journal(tmp_path)) == sorted(list(range(frames)) + [3, 7])
+    finally:
+        client.close()
+        cluster.close()
+
+
+def test_farm_rejects_what_it_cannot_render(tmp_path):
+    with pytest.raises(TypeError, match="Animation"):
+        farm(object(), tmp_path)
+    with pytest.raises(ValueError, match="built-in"):
+        farm("no-such-scene", tmp_path)
