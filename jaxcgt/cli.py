@@ -10,7 +10,6 @@ mesh file (OBJ/PLY/GLB/glTF: seen by an orbiting camera).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
