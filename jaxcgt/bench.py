@@ -467,6 +467,125 @@ def markdown(result):
     return "\n".join(lines)
 
 
+def bench_scale(names, width, height, runs, farm_frames=24, farm_size=(512, 512),
+                farm_scene="marbles"):
+    """Scale-out: one frame on 1 vs all local devices (both modes, bit-identity checked),
+    2-device time per tile assignment, the iteration-count imbalance each assignment would
+    have on 2..64 devices, and farm frames per minute with 1 vs 2 workers."""
+    import tempfile
+
+    from ._src.animate import AnimationRenderer
+    from ._src.devices import TILES, device_loads
+    from ._src.farm import farm
+
+    ndev = len(jax.local_devices())
+    out = {"frames": [], "tiles": [], "imbalance": [], "farm": []}
+    for name in names:
+        anim = _animation(name)
+        if anim is None:
+            continue
+        fr = anim.frame(0.0)
+        for mode in ("raycast", "full"):
+            row = {"scene": name, "mode": mode, "width": width, "height": height,
+                   "mismatches": 0}
+            ref = None
+            for dev in sorted({1, ndev}):
+                r = AnimationRenderer(anim, width, height, mode=mode, devices=dev)
+                first, med = _time(lambda: r.render(0.0)[0], runs)
+                img, timing = r.render(0.0)
+                if ref is None:
+                    ref = np.asarray(img)
+                elif not np.array_equal(ref, np.asarray(img)):
+                    row["mismatches"] += 1
+                row[f"ms_{dev}"] = 1e3 * med
+                row[f"compile_s_{dev}"] = first - med
+                row[f"stages_{dev}"] = {k: 1e3 * getattr(timing, k)
+                                        for k in ("build", "primary", "shade", "shadows")}
+            row["devices"] = ndev
+            row["speedup"] = row["ms_1"] / row[f"ms_{ndev}"]
+            out["frames"].append(row)
+        grid = build_grid(fr.vertices, anim.scene.faces)
+        o, d = fr.camera.rays(width, height, 8)
+        trow = {"scene": name, "devices": ndev}
+        for tiles in TILES:
+            _, trow[tiles] = _time(lambda: intersect(grid, o, d, tiles=tiles).t, runs)
+            trow[tiles] *= 1e3
+        _, one = _time(lambda: intersect(grid, o, d, devices=1).t, runs)
+        trow["one_device_ms"] = 1e3 * one
+        npk = o.shape[0] // 64
+        trow["packets"] = npk
+        trow["ms_per_packet"] = 1e3 * one / npk
+        out["tiles"].append(trow)
+        _, st = intersect(grid, o, d, stats=True, devices=1)
+        iters = np.asarray(st["iterations"])
+        for dv in (2, 4, 8, 16, 32, 64):
+            loads = {t: device_loads(iters, dv, t) for t in TILES}
+            out["imbalance"].append({"scene": name, "devices": dv, **{
+                t: float(x.max() / x.mean()) for t, x in loads.items()}})
+    if farm_frames:
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as tmp:
+                rep = farm(farm_scene, tmp, frames=farm_frames, width=farm_size[0],
+                           height=farm_size[1], mode="full", workers=workers, progress=False)
+            out["farm"].append({"scene": farm_scene, "workers": workers,
+                                "frames": farm_frames, "width": farm_size[0],
+                                "height": farm_size[1], "seconds": rep.seconds,
+                                "fpm": rep.frames_per_minute,
+                                "steady_fpm": rep.steady_frames_per_minute})
+    return out
+
+
+def markdown_scale(res):
+    lines = ["| scene | mode | 1 device ms | {0} devices ms | speed-up | 1-device stages "
+             "build / primary / shade / shadows ms | identical |".format(
+                 res["frames"][0]["devices"] if res["frames"] else 2),
+             "|---|---|---|---|---|---|---|"]
+    for r in res["frames"]:
+        nd = r["devices"]
+        st = r["stages_1"]
+        lines.append(f"| {r['scene']} | {r['mode']} | {r['ms_1']:.0f} | {r[f'ms_{nd}']:.0f} | "
+                     f"{r['speedup']:.2f}x | {st['build']:.0f} / {st['primary']:.0f} / "
+                     f"{st['shade']:.0f} / {st['shadows']:.0f} | "
+                     f"{'yes' if not r['mismatches'] else 'NO'} |")
+    lines += ["", "Primary rays on all local devices, by tile assignment (ms), and one "
+              "device's cost per 8x8 tile:", "",
+              "| scene | interleaved | strided | contiguous | 1 device | ms per tile |",
+              "|---|---|---|---|---|---|"]
+    for r in res["tiles"]:
+        lines.append(f"| {r['scene']} | {r['interleaved']:.0f} | {r['strided']:.0f} | "
+                     f"{r['contiguous']:.0f} | {r['one_device_ms']:.0f} | "
+                     f"{r['ms_per_packet']:.4f} |")
+    lines += ["", "Load imbalance (max / mean of per-device loop iterations) on D devices:", "",
+              "| scene | D | interleaved | strided | contiguous |", "|---|---|---|---|---|"]
+    for r in res["imbalance"]:
+        lines.append(f"| {r['scene']} | {r['devices']} | {r['interleaved']:.3f} | "
+                     f"{r['strided']:.3f} | {r['contiguous']:.3f} |")
+    if res["farm"]:
+        lines += ["", "| farm scene | workers | frames | size | wall s (incl. start-up, "
+                  "compile) | frames/min | steady frames/min |", "|---|---|---|---|---|---|---|"]
+        for r in res["farm"]:
+            lines.append(f"| {r['scene']} | {r['workers']} | {r['frames']} | {r['width']}x"
+                         f"{r['height']} | {r['seconds']:.1f} | {r['fpm']:.1f} | "
+                         f"{r['steady_fpm']:.1f} |")
+    return "\n".join(lines)
+
+
+def _main_scale(a):
+    names = a.scale.split(",") if a.scale != "default" else (
+        ["marbles"] if a.quick else ["marbles", "toys", "hand"])
+    w = a.width or (64 if a.quick else 1024)
+    h = a.height or (64 if a.quick else 1024)
+    runs = a.runs or (1 if a.quick else 3)
+    frames = a.frames if a.frames is not None else (0 if a.quick else 24)
+    res = bench_scale(names, w, h, runs, farm_frames=frames)
+    res["machine"] = _machine()
+    m = res["machine"]
+    print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+          f"{len(jax.local_devices())} XLA devices; {w}x{h}\n")
+    print(markdown_scale(res))
+    return _save_and_check(res, a.json, res["frames"])
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="jaxcgt bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes, for CI (a smoke test)")
@@ -486,7 +605,12 @@ def main(argv=None):
     p.add_argument("--frames", type=int, help="frames per animated scene")
     p.add_argument("--peers", action="store_true",
                    help="Embree (embreex), trimesh and Mitsuba 3 on the same rays, if installed")
+    p.add_argument("--scale", nargs="?", const="default",
+                   help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
+                        "workers (comma-separated animated scenes; --frames: farm frames)")
     a = p.parse_args(argv)
+    if a.scale:
+        return _main_scale(a)
     if a.animated:
         return _main_animated(a)
     scenes = (a.scenes.split(",") if a.scenes else

@@ -17,3 +17,12 @@ def test_peers_agree_on_the_same_rays_or_are_skipped():
             assert r["jaxcgt_over_peer"] > 0
     table = bench.markdown_peers([res])
     assert table.count("\n") == len(rows) + 1
+
+
+def test_scale_benchmark_checks_bit_identity_and_reports_imbalance():
+    res = bench.bench_scale(["marbles"], 32, 32, runs=1, farm_frames=0)
+    assert [r["mode"] for r in res["frames"]] == ["raycast", "full"]
+    assert all(r["mismatches"] == 0 and r["ms_1"] > 0 for r in res["frames"])
+    assert [r["devices"] for r in res["imbalance"]] == [2, 4, 8, 16, 32, 64]
+    assert all(r["interleaved"] >= 1.0 for r in res["imbalance"])
+    assert "steady frames/min" not in bench.markdown_scale(res)

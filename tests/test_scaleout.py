@@ -120,3 +120,16 @@ def test_farm_rejects_what_it_cannot_render(tmp_path):
         farm(object(), tmp_path)
     with pytest.raises(ValueError, match="built-in"):
         farm("no-such-scene", tmp_path)
+
+
+def test_farm_command_line_renders_and_assembles_a_gif(tmp_path, capsys):
+    from jaxcgt.cli import main
+
+    args = ["farm", "marbles", "--frames-dir", str(tmp_path / "f"), "--workers", "1",
+            "--frames", "3", "--width", "24", "--height", "16", "--mode", "raycast", "--quiet",
+            "-o", str(tmp_path / "m.gif")]
+    main(args)
+    assert "rendered 3, already there 0" in capsys.readouterr().out
+    assert (tmp_path / "m.gif").stat().st_size > 0
+    main(args[:-2])
+    assert "rendered 0, already there 3" in capsys.readouterr().out

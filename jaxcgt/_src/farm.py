@@ -37,7 +37,9 @@ def frame_path(frames_dir, k: int) -> str:
 
 @dataclasses.dataclass
 class FarmReport:
-    """What one `farm` run did: frames it rendered, frames it found on disk, wall time."""
+    """What one `farm` run did: frames it rendered, frames it found on disk, wall time
+    (including cluster start-up and compilation), and ``timeline``: ``(frame, seconds since
+    the start)`` as each rendered frame came back."""
 
     frames: int
     rendered: list
@@ -45,6 +47,16 @@ class FarmReport:
     seconds: float
     workers: int
     frames_dir: str
+    timeline: list = dataclasses.field(default_factory=list)
+
+    @property
+    def steady_frames_per_minute(self) -> float:
+        """Throughput once every worker has finished its first (compiling) frame."""
+        done = sorted(s for _, s in self.timeline)
+        w = max(1, self.workers)
+        if len(done) <= w:
+            return 0.0
+        return 60.0 * (len(done) - w) / max(done[-1] - done[w - 1], 1e-9)
 
     @property
     def frames_per_minute(self) -> float:
@@ -190,7 +202,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     todo = [k for k in range(len(times)) if not os.path.exists(frame_path(frames_dir, k))]
     skipped = sorted(set(range(len(times))) - set(todo))
     start = time.perf_counter()
-    rendered = []
+    rendered, timeline = [], []
     cluster = client = None
     nworkers = int(workers)
     try:
@@ -214,6 +226,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
                 for fut in as_completed(futures):
                     k, wrote, _ = fut.result()
                     (rendered if wrote else skipped).append(k)
+                    if wrote:
+                        timeline.append((k, time.perf_counter() - start))
                     bar.update()
     finally:
         if client is not None and client is not scheduler:
@@ -222,7 +236,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
             cluster.close()
     report = FarmReport(frames=len(times), rendered=sorted(rendered), skipped=sorted(skipped),
                         seconds=time.perf_counter() - start,
-                        workers=nworkers, frames_dir=frames_dir)
+                        workers=nworkers, frames_dir=frames_dir, timeline=timeline)
     if output is not None:
         import imageio.v2 as imageio
 

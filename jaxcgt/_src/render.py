@@ -17,14 +17,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.sharding import NamedSharding, PartitionSpec
+
 from .camera import Camera, untile
+from .devices import device_mesh
 from .errors import ERRORS, ResultCode, raise_in_jit, result_code
 from .grid import Grid, build_grid
 from .mesh import Mesh
 from .numerics import safe_normalize
 from .query import METHODS, PACKET_SIZES, _trace
 from .scene import Frame, Material, Scene, make_scene, point_lights
-from .shading import shade, shade_eye_light_scene, shadow_rays, surface
+from .shading import shade, shade_eye_light_scene, shadow_rays, surface, vertex_normals
 
 __all__ = ["render", "render_frame", "render_buffers", "save_image", "shade_eye_light", "MODES",
            "headlight"]
@@ -83,22 +86,94 @@ def _primary(camera, width, height, packet_size):
     return camera.rays(width, height, packet_size)
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
-def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode):
-    surf = surface(scene, frame.vertices, o, d, prim)
+def _surface_body(scene, frame, grid, o, d, prim, mode, normals=None):
+    surf = surface(scene, frame.vertices, o, d, prim, normals)
     if mode != "full":
         return surf, None
     extent = jnp.max(grid.hi - grid.lo)
     return surf, shadow_rays(surf, frame.lights, extent)
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
-def _shade(scene, frame, surf, d, occluded, mode):
+def _shade_body(scene, frame, surf, d, vis, mode):
     if mode == "raycast":
         return shade_eye_light_scene(scene, surf, d)
+    return shade(scene, surf, d, frame.lights, vis)
+
+
+#: rows per chunk of the per-pixel stages (at most; a power of two dividing the ray count)
+PIXEL_CHUNK = 4096
+
+
+def pixel_plan(n: int, mesh):
+    """``(chunk, mesh)`` for the per-pixel stages of ``n`` rays.
+
+    Surface and shading run as a loop over chunks of ``chunk`` rows, the same compiled
+    chunk on any number of devices: XLA compiles a whole-array stage differently for
+    different row counts (measured: 1-ulp differences between 1 and 2 devices), a fixed
+    chunk keeps the image bit-identical. The chunks are split over ``mesh`` when they
+    divide evenly (else the stage runs on one device)."""
+    chunk = PIXEL_CHUNK
+    while chunk > 8 and (n % chunk or n // chunk < 16):
+        chunk //= 2
+    if n % chunk:
+        return None, None
+    ok = mesh is not None and (n // chunk) % mesh.size == 0
+    return chunk, (mesh if ok else None)
+
+
+def _rows(fn, chunk, *arrays):
+    """``fn`` over consecutive ``chunk``-row slices of per-pixel arrays (a `lax.map`)."""
+    n = jax.tree.leaves(arrays)[0].shape[0]
+    split = jax.tree.map(lambda a: a.reshape((n // chunk, chunk) + a.shape[1:]), arrays)
+    out = jax.lax.map(lambda xs: fn(*xs), split)
+    return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
+
+
+def _by_pixel(fn, chunk, mesh, replicated, pixels):
+    """``fn(*replicated, *pixels)`` chunk by chunk, on each device's rows of ``pixels``."""
+    def run(*args):
+        rep, pix = args[:len(replicated)], args[len(replicated):]
+        return _rows(lambda *xs: fn(*rep, *xs), chunk, *pix)
+    if mesh is None:
+        return run(*replicated, *pixels)
+    P = PartitionSpec
+    return jax.shard_map(run, mesh=mesh, in_specs=(P(),) * len(replicated) + (P("rays"),)
+                         * len(pixels), out_specs=P("rays"), check_vma=False)(
+                             *replicated, *pixels)
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "chunk", "mesh"))
+def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, chunk=None, mesh=None):
+    """Surface record, and shadow rays ``(L * N, ...)`` in light-major order."""
+    if chunk is None:
+        return _surface_body(scene, frame, grid, o, d, prim, mode)
+    normals = vertex_normals(frame.vertices, scene.faces)
+
+    def body(scene, frame, grid, normals, o, d, prim):
+        surf, sr = _surface_body(scene, frame, grid, o, d, prim, mode, normals)
+        if sr is None:
+            return surf, None
+        n, nl = o.shape[0], frame.lights.count      # per pixel: (n, L, ...)
+        rays = tuple(x.reshape((nl, n) + x.shape[1:]).swapaxes(0, 1) for x in sr[:4])
+        return surf, rays + (sr[4].T,)
+    surf, sr = _by_pixel(body, chunk, mesh, (scene, frame, grid, normals), (o, d, prim))
+    if sr is None:
+        return surf, None
+    sr = tuple(x.swapaxes(0, 1) for x in sr)
+    return surf, tuple(x.reshape((-1,) + x.shape[2:]) for x in sr[:4]) + (sr[4],)
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "chunk", "mesh"))
+def _shade(scene, frame, surf, d, occluded, mode, chunk=None, mesh=None):
     n = surf.t.shape[0]
     vis = None if occluded is None else 1.0 - occluded.reshape(-1, n).astype(jnp.float32)
-    return shade(scene, surf, d, frame.lights, vis)
+    if chunk is None:
+        return _shade_body(scene, frame, surf, d, vis, mode)
+    if vis is None:
+        return _by_pixel(lambda sc, fr, su, dd: _shade_body(sc, fr, su, dd, None, mode),
+                         chunk, mesh, (scene, frame), (surf, d))
+    return _by_pixel(lambda sc, fr, su, dd, v: _shade_body(sc, fr, su, dd, v.T, mode),
+                     chunk, mesh, (scene, frame), (surf, d, vis.T))
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
@@ -147,6 +222,17 @@ def _frame_code(grid, frame):
     return code | jnp.where(bad_cam | bad_lights, ResultCode.NONFINITE_RAYS, 0)
 
 
+def _pixel_plan(o, grid, tree, devices):
+    """`pixel_plan` for a frame, or ``(None, None)`` (whole-array stages on one device)
+    under an outer trace (``tree``: any pytree whose tracers rule it out). With several
+    processes each shades the whole frame."""
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((o, grid, tree)))
+    if traced:
+        return None, None
+    mesh = device_mesh(devices) if jax.process_count() == 1 else None
+    return pixel_plan(o.shape[0], mesh)
+
+
 def _render_core(scene, frame, width, height, mode, grid, method, packet_size, shadows,
                  timings, grid_kwargs, errors="raise", devices=None, tiles="interleaved"):
     """Tiled ``(rgb (N, 3), Surface, origins, directions, occluded, code)`` of a frame."""
@@ -168,17 +254,22 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
     f32 = lambda x: jax.lax.stop_gradient(x).astype(jnp.float32)      # noqa: E731
     o, d = _primary(frame.camera, int(width), int(height), packet_size)
     n = o.shape[0]
+    chunk, mesh = _pixel_plan(o, grid, (scene, frame), devices)
+    if mesh is not None:
+        rows = NamedSharding(mesh, PartitionSpec("rays"))
+        o, d = jax.device_put(o, rows), jax.device_put(d, rows)
     hits, _ = _trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), method,
                      packet_size, False, False, True, True, devices, tiles)
     prim = lap("primary", hits.prim)
-    surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode)
+    surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, chunk,
+                                           mesh)
     occ = None
     if mode == "full" and shadows and frame.lights.count > 0:
         lap("shade", srays)
         so, sd, t0, t1, _ = (f32(x) for x in srays)
         occ = lap("shadows", _trace(grid, so, sd, t0, t1, method, packet_size, True, False,
                                     True, True, devices, tiles)[0].prim >= 0)
-    rgb = _shade(scene, frame, surf, d, occ, mode)
+    rgb = _shade(scene, frame, surf, d, occ, mode, chunk, mesh)
     code = None
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))
     if traced or errors == "return":

@@ -65,7 +65,7 @@ def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
-def surface(scene, vertices, origins, directions, prim) -> Surface:
+def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface:
     """Differentiable re-intersection of triangle ``prim (N,)`` (``-1``: miss) by the rays.
 
     Misses get finite placeholder values (face 0's) and ``hit = False``: every output is
@@ -90,7 +90,7 @@ def surface(scene, vertices, origins, directions, prim) -> Surface:
     ng = safe_normalize(jnp.cross(e1, e2))
     side = jnp.where(_dot(ng, d) > 0, -1.0, 1.0)[:, None]     # face the viewer
     ng = ng * side
-    vn = vertex_normals(vertices, scene.faces)
+    vn = vertex_normals(vertices, scene.faces) if normals is None else normals
     ns_raw = b0[:, None] * vn[f[:, 0]] + b1[:, None] * vn[f[:, 1]] + b2[:, None] * vn[f[:, 2]]
     ns = safe_normalize(ns_raw) * side
     m = scene.face_material[p]
