@@ -507,9 +507,15 @@ def bench_scale(names, width, height, runs, farm_frames=24, farm_size=(512, 512)
         grid = build_grid(fr.vertices, anim.scene.faces)
         o, d = fr.camera.rays(width, height, 8)
         trow = {"scene": name, "devices": ndev}
-        for tiles in TILES:
-            _, trow[tiles] = _time(lambda: intersect(grid, o, d, tiles=tiles).t, runs)
-            trow[tiles] *= 1e3
+        laps = {t: [] for t in TILES}          # alternate the assignments: the machine drifts
+        for t in TILES:
+            jax.block_until_ready(intersect(grid, o, d, tiles=t).t)
+        for _ in range(max(runs, 3)):
+            for t in TILES:
+                t0 = time.perf_counter()
+                jax.block_until_ready(intersect(grid, o, d, tiles=t).t)
+                laps[t].append(time.perf_counter() - t0)
+        trow.update({t: 1e3 * statistics.median(v) for t, v in laps.items()})
         _, one = _time(lambda: intersect(grid, o, d, devices=1).t, runs)
         trow["one_device_ms"] = 1e3 * one
         npk = o.shape[0] // 64
@@ -547,8 +553,8 @@ def markdown_scale(res):
                      f"{r['speedup']:.2f}x | {st['build']:.0f} / {st['primary']:.0f} / "
                      f"{st['shade']:.0f} / {st['shadows']:.0f} | "
                      f"{'yes' if not r['mismatches'] else 'NO'} |")
-    lines += ["", "Primary rays on all local devices, by tile assignment (ms), and one "
-              "device's cost per 8x8 tile:", "",
+    lines += ["", "Primary rays on all local devices, by tile assignment (ms, median of "
+              "alternated runs), and one device's cost per 8x8 tile:", "",
               "| scene | interleaved | strided | contiguous | 1 device | ms per tile |",
               "|---|---|---|---|---|---|"]
     for r in res["tiles"]:

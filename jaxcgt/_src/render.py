@@ -16,7 +16,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, untile
@@ -301,8 +300,9 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *, mode: s
       errors: ``"raise"``: bad values raise (on the host, or when a jitted computation
         runs); ``"return"``: return ``(image, code)`` (a `ResultCode`; the image is NaN
         when the code fails).
-      devices, tiles: where the traversals shard their packets (screen tiles), as in
-        `jaxcgt.intersect`; the image does not depend on them. After
+      devices, tiles: the devices a frame's tiles run on, as in `jaxcgt.intersect` (the
+        traversals shard their packets, surface and shading their rows); the image does
+        not depend on them. After
         `jax.distributed.initialize` every process must call this alike (see
         `jaxcgt.distributed`).
     """
