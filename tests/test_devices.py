@@ -71,3 +71,14 @@ def test_interleaved_tiles_balance_a_screen_with_a_busy_region(ndev):
     assert imbalance["interleaved"] < 1.1
     assert imbalance["contiguous"] > 1.3
     assert imbalance["interleaved"] <= imbalance["strided"] + 1e-9
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, "two", 1.5])
+def test_bad_device_counts_and_tile_assignments_are_refused(bad):
+    mesh = jaxcgt.builtin_scene("icosphere")
+    grid = jaxcgt.build_grid(mesh)
+    o, d = jaxcgt.default_camera(mesh).rays(16, 16, 8)
+    with pytest.raises(ValueError, match="devices"):
+        jaxcgt.intersect(grid, o, d, devices=bad)
+    with pytest.raises(ValueError, match="tiles"):
+        jaxcgt.intersect(grid, o, d, tiles="diagonal", method="brute")

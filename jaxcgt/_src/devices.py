@@ -77,11 +77,12 @@ def device_mesh(devices=None, traced: bool = False) -> Mesh | None:
     if devices is None and traced:
         return None
     if devices is None or devices == "all":
-        if jax.process_count() > 1:
+        if jax.process_count() > 1 and not traced:     # traced values are process-local
             return Mesh(np.array(jax.devices()), ("rays",))
         ndev = len(jax.local_devices())
-    elif isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
-        ndev = max(1, min(int(devices), len(jax.local_devices())))
+    elif (isinstance(devices, (int, np.integer)) and not isinstance(devices, bool)
+          and devices >= 1):
+        ndev = min(int(devices), len(jax.local_devices()))
     else:
         raise ValueError(f"devices must be None, 'all' or a positive int, got {devices!r}")
     return _local_mesh(ndev) if ndev > 1 else None
