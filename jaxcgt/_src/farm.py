@@ -179,7 +179,9 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
       output: also assemble ``frame_*.png`` into a ``.gif`` / ``.mp4``.
     Returns:
       a `FarmReport`. Frames already in ``frames_dir`` are skipped; a frame whose worker
-      dies is re-run on another one, and is written exactly once.
+      dies is re-run on another one, and is written exactly once. A frame that kills
+      workers repeatedly fails the run (Dask's ``allowed-failures``); what was written
+      stays, and a re-run renders the rest.
     """
     try:
         from distributed import Client, as_completed
@@ -193,6 +195,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
         anim = scene
     else:
         raise TypeError(f"scene must be a name or a jaxcgt.Animation, got {type(scene)}")
+    if scheduler is None and int(workers) < 1:
+        raise ValueError(f"workers must be positive, got {workers}")
     times = [float(t) for t in anim.times(frames)]
     frames_dir = os.path.abspath(os.fspath(frames_dir))
     os.makedirs(frames_dir, exist_ok=True)
@@ -234,6 +238,12 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
             client.close()
         if cluster is not None:
             cluster.close()
+    for name in os.listdir(frames_dir):        # what killed workers left half-written
+        if name.startswith(".frame_") and name.endswith(".tmp"):
+            try:
+                os.unlink(os.path.join(frames_dir, name))
+            except FileNotFoundError:
+                pass
     report = FarmReport(frames=len(times), rendered=sorted(rendered), skipped=sorted(skipped),
                         seconds=time.perf_counter() - start,
                         workers=nworkers, frames_dir=frames_dir, timeline=timeline)
