@@ -81,7 +81,10 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
         deadline = time.time() + 180
         while not os.path.exists(frame_path(tmp_path, 0)) and time.time() < deadline:
             time.sleep(0.02)
-        busy = [w for w, keys in client.processing().items() if keys and w in pids]
+        busy = []
+        while not busy and time.time() < deadline:
+            busy = [w for w, keys in client.processing().items() if keys and w in pids]
+            time.sleep(0.01)
         assert busy, "no worker was busy after the first frame"
         os.kill(pids[busy[0]], signal.SIGKILL)              # mid-frame
         killed.append(busy[0])
