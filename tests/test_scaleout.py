@@ -53,6 +53,14 @@ def test_cli_devices_flag_never_changes_the_image(tmp_path):
         main(["render", "toys", "--width", "40", "--height", "32", "--mode", "raycast",
               "--devices", str(n), "-o", str(tmp_path / f"{n}.npy")])
     np.testing.assert_array_equal(np.load(tmp_path / "1.npy"), np.load(tmp_path / "2.npy"))
+    for n in (1, 2):
+        main(["animate", "toys", "--width", "24", "--height", "16", "--mode", "raycast",
+              "--frames", "2", "--quiet", "--devices", str(n), "--frames-dir",
+              str(tmp_path / f"a{n}"), "-o", str(tmp_path / f"a{n}.gif")])
+    for k in range(2):
+        one, two = (np.asarray(Image.open(tmp_path / f"a{n}" / f"frame_{k:04d}.png"))
+                    for n in (1, 2))
+        np.testing.assert_array_equal(one, two)
 
 
 def _journal(d):
