@@ -133,6 +133,8 @@ def test_farm_rejects_what_it_cannot_render(tmp_path):
         farm("no-such-scene", tmp_path)
     with pytest.raises(ValueError, match="workers"):
         farm("marbles", tmp_path, workers=0)
+    with pytest.raises(ValueError, match="gif"):
+        farm("marbles", tmp_path, output=tmp_path / "x.avi")
 
 
 def test_farm_command_line_renders_and_assembles_a_gif(tmp_path, capsys):

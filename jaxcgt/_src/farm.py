@@ -197,6 +197,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
         raise TypeError(f"scene must be a name or a jaxcgt.Animation, got {type(scene)}")
     if scheduler is None and int(workers) < 1:
         raise ValueError(f"workers must be positive, got {workers}")
+    if output is not None and not os.fspath(output).lower().endswith((".gif", ".mp4")):
+        raise ValueError(f"output must end in .gif or .mp4, got {output!r}")
     times = [float(t) for t in anim.times(frames)]
     frames_dir = os.path.abspath(os.fspath(frames_dir))
     os.makedirs(frames_dir, exist_ok=True)
