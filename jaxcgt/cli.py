@@ -53,7 +53,7 @@ def _render(args):
             save_image(args.output, img)
         n = jax.local_device_count()
         where = (f"{jax.device_count()} devices in {jax.process_count()} processes"
-                 if jax.process_count() > 1 else f"{min(r.devices or n, n)} devices")
+                 if jax.process_count() > 1 else f"{min(r.devices or n, n)} device(s)")
         print(f"{anim.name}: {anim.scene.num_triangles} triangles, grid {r.resolution}, "
               f"{args.width}x{args.height} {args.mode} on {where}, {ms:.0f} ms including "
               f"compilation -> {args.output}")

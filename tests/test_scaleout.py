@@ -46,6 +46,27 @@ def test_two_processes_render_one_frame_together(tmp_path):
     np.testing.assert_array_equal(together, np.asarray(alone))
 
 
+@pytest.mark.parametrize("ndev, width, height", [
+    (3, 56, 40),     # 35 packets: padded; 35 shading chunks: not divisible, one device shades
+    (4, 64, 48),     # 48 packets; 24 shading chunks, 6 per device
+])
+def test_odd_and_even_forced_host_device_counts_give_the_same_image(tmp_path, ndev, width,
+                                                                     height):
+    from jaxcgt._src.render import pixel_plan
+
+    out = tmp_path / "img.npy"
+    run = subprocess.run([sys.executable, "-m", "jaxcgt.cli", "render", "toys", "--width",
+                          str(width), "--height", str(height), "--devices", str(ndev), "-o",
+                          str(out)], env=_env(), capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert f"on {ndev} device(s)" in run.stdout
+    chunk, _ = pixel_plan(width * height, None)
+    assert ((width * height // chunk) % ndev == 0) == (ndev == 4)
+    anim = jaxcgt.builtin_animation("toys")
+    alone, _ = jaxcgt.AnimationRenderer(anim, width, height, devices=1).render(0.0)
+    np.testing.assert_array_equal(np.load(out), np.asarray(alone))
+
+
 def test_cli_devices_flag_never_changes_the_image(tmp_path):
     from jaxcgt.cli import main
 
