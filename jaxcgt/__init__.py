@@ -20,8 +20,8 @@ from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, CGTConfig, packet_frustum
 from ._src import distributed
 from ._src.devices import TILES, device_loads, tile_order
-from ._src.farm import FarmReport, farm, local_cluster
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
+from ._src.farm import FarmReport, farm, local_cluster
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
@@ -30,8 +30,8 @@ from ._src.render import MODES, headlight, render, render_buffers, render_frame,
 from ._src.scene import (Frame, Lights, Material, Materials, Scene, load_scene, make_scene,
                          point_lights)
 from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
-                          animation_by_name, builtin_animation, builtin_scene, checker_texture, default_camera,
-                          icosphere, shared_animation)
+                          animation_by_name, builtin_animation, builtin_scene, checker_texture,
+                          default_camera, icosphere, shared_animation)
 from ._src.shading import Surface, shade, shadow_rays, surface, texture_lookup
 from ._src.triangle import intersect_triangles
 

@@ -156,8 +156,10 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
         collective call) and one device inside a caller's jit/vmap/grad; ``"all"`` is
         every device there too; an int is that many local devices (1: no sharding). The
         hits do not depend on it. Under a trace, more than one needs ``errors="return"``.
-      tiles: ``"interleaved"`` (packets dealt round-robin to devices: balanced) or
-        ``"contiguous"`` (one block of packets per device); never changes a hit.
+      tiles: how packets are dealt to devices: ``"interleaved"`` (a Kronecker order, so
+        every device gets an even sample of the screen; see `jaxcgt.tile_order`),
+        ``"strided"`` (round-robin) or ``"contiguous"`` (one block each). It never
+        changes a hit.
       errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
         the host for concrete inputs; under an outer jit when the computation runs);
         ``"return"``: return a `ResultCode` int as the last output instead (then a failed
