@@ -36,7 +36,11 @@ def test_two_processes_render_one_frame_together(tmp_path):
     procs = [subprocess.Popen(cmd + ["--process-id", str(i), "-o", str(tmp_path / f"{i}.npy")],
                               env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True) for i in range(2)]
-    logs = [p.communicate(timeout=240)[0] for p in procs]
+    try:
+        logs = [p.communicate(timeout=240)[0] for p in procs]
+    finally:                                  # a failed peer would leave the other waiting
+        for p in procs:
+            p.kill()
     assert [p.returncode for p in procs] == [0, 0], logs
     assert "2 devices in 2 processes" in logs[0]
     assert not (tmp_path / "1.npy").exists()                  # only the leader writes
