@@ -104,8 +104,7 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
                           packet_size=packet_size, **renderer_kw)
     times = animation.times(frames)
     fps = float(fps or animation.fps)
-    if output is not None and not os.fspath(output).lower().endswith((".gif", ".mp4")):
-        raise ValueError(f"output must end in .gif or .mp4, got {output!r}")
+    check_video_path(output)
     if frames_dir is not None:
         os.makedirs(frames_dir, exist_ok=True)
     from tqdm.auto import tqdm
@@ -119,6 +118,12 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
     if output is not None:
         write_video(output, images, fps)
     return stats
+
+
+def check_video_path(path) -> None:
+    """Raise unless ``path`` is None or names a ``.gif`` / ``.mp4`` (before any rendering)."""
+    if path is not None and not os.fspath(path).lower().endswith((".gif", ".mp4")):
+        raise ValueError(f"output must end in .gif or .mp4, got {path!r}")
 
 
 def write_video(path, images, fps: float) -> None:

@@ -21,6 +21,7 @@ import os
 import time
 import uuid
 
+from .animate import AnimationRenderer, check_video_path, write_video
 from .animation import Animation
 from .render import to_uint8
 
@@ -78,7 +79,6 @@ _RENDERERS: dict = {}      # per worker process: job token -> AnimationRenderer
 def _renderer(job: _Job, scene):
     r = _RENDERERS.get(job.token)
     if r is None:
-        from .animate import AnimationRenderer
         from .scenes import animation_by_name
 
         anim = animation_by_name(scene) if isinstance(scene, str) else scene
@@ -197,8 +197,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
         raise TypeError(f"scene must be a name or a jaxcgt.Animation, got {type(scene)}")
     if scheduler is None and int(workers) < 1:
         raise ValueError(f"workers must be positive, got {workers}")
-    if output is not None and not os.fspath(output).lower().endswith((".gif", ".mp4")):
-        raise ValueError(f"output must end in .gif or .mp4, got {output!r}")
+    check_video_path(output)
     times = [float(t) for t in anim.times(frames)]
     frames_dir = os.path.abspath(os.fspath(frames_dir))
     os.makedirs(frames_dir, exist_ok=True)
@@ -252,7 +251,6 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     if output is not None:
         import imageio.v2 as imageio
 
-        from .animate import write_video
         write_video(output, [imageio.imread(frame_path(frames_dir, k))
                              for k in range(len(times))], float(fps or anim.fps))
     return report
