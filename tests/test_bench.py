@@ -24,5 +24,6 @@ def test_scale_benchmark_checks_bit_identity_and_reports_imbalance():
     assert [r["mode"] for r in res["frames"]] == ["raycast", "full"]
     assert all(r["mismatches"] == 0 and r["ms_1"] > 0 for r in res["frames"])
     assert [r["devices"] for r in res["imbalance"]] == [2, 4, 8, 16, 32, 64]
-    assert all(r["interleaved"] >= 1.0 for r in res["imbalance"])
+    assert res["tiles"][0]["packets"] == 16                  # 32x32 rays in 8x8 packets
+    assert res["tiles"][0]["ms_per_packet"] > 0
     assert "steady frames/min" not in bench.markdown_scale(res)

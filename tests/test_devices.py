@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import jaxcgt
-from jaxcgt._src.devices import TILES, device_loads, tile_order
+from jaxcgt._src.devices import TILES, device_loads, tile_order, without_device_count
 
 
 def test_two_host_devices_are_configured():
@@ -82,3 +82,9 @@ def test_bad_device_counts_and_tile_assignments_are_refused(bad):
         jaxcgt.intersect(grid, o, d, devices=bad)
     with pytest.raises(ValueError, match="tiles"):
         jaxcgt.intersect(grid, o, d, tiles="diagonal", method="brute")
+
+
+def test_a_child_process_can_drop_the_forced_device_count():
+    flags = "--xla_cpu_x=1 --xla_force_host_platform_device_count=8 --xla_cpu_y=2"
+    assert without_device_count(flags) == "--xla_cpu_x=1 --xla_cpu_y=2"
+    assert without_device_count("") == ""

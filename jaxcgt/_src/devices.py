@@ -43,6 +43,17 @@ def _backends_started() -> bool | None:
         return None
 
 
+def without_device_count(flags: str) -> str:
+    """``XLA_FLAGS`` minus any forced host device count (for a child process that sets
+    its own)."""
+    return " ".join(re.sub(_FLAG + r"=\S*", "", flags).split())
+
+
+def check_tiles(tiles: str) -> None:
+    if tiles not in TILES:
+        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
+
+
 def configure_host_devices(count: int | None = None) -> bool:
     """Request ``count`` XLA CPU devices (default: ``$JAXCGT_HOST_DEVICES`` or one per
     core), if JAX's backend has not started yet. An explicit ``count`` replaces a count
@@ -55,7 +66,7 @@ def configure_host_devices(count: int | None = None) -> bool:
         if want == "0" or _FLAG in flags:
             return True
         count = int(want) if want.isdigit() else (os.cpu_count() or 1)
-    flags = re.sub(_FLAG + r"=\S*", "", flags).strip()
+    flags = without_device_count(flags)
     if count > 1:
         flags = f"{flags} {_FLAG}={int(count)}".strip()
     os.environ["XLA_FLAGS"] = flags
@@ -99,8 +110,7 @@ def tile_order(num_packets: int, num_devices: int, tiles: str = "interleaved") -
     with the image when ``D`` divides the tiles per row; ``"contiguous"`` gives each device
     one block.
     """
-    if tiles not in TILES:
-        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
+    check_tiles(tiles)
     per = -(-num_packets // num_devices)
     i = np.arange(per * num_devices)
     if tiles == "contiguous":
@@ -138,8 +148,7 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     and a failing result-code check on one of them would leave the others waiting forever.
     Pass ``devices`` explicitly to shard there anyway.
     """
-    if tiles not in TILES:
-        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
+    check_tiles(tiles)
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, rays)))
     mesh = device_mesh(devices, traced)
     n = rays[0].shape[0]

@@ -23,6 +23,7 @@ import uuid
 
 from .animate import AnimationRenderer, check_video_path, write_video
 from .animation import Animation
+from .devices import without_device_count
 from .render import to_uint8
 
 __all__ = ["farm", "FarmReport", "local_cluster", "frame_path", "JOURNAL"]
@@ -96,7 +97,8 @@ def _write_once(path: str, image) -> bool:
     tmp = os.path.join(d, f".{name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb") as f:
-            Image.fromarray(image).save(f, format="PNG")
+            # level 1: 2.7x faster than Pillow's default 6 at 1024^2, 20% larger
+            Image.fromarray(image).save(f, format="PNG", compress_level=1)
             f.flush()
             os.fsync(f.fileno())
         try:
@@ -153,8 +155,7 @@ def local_cluster(workers: int = 2, devices_per_worker: int = 1):
     except ImportError as err:
         raise ImportError("the farm needs Dask: pip install 'jaxcgt[farm]'") from err
     env = {"JAXCGT_HOST_DEVICES": str(int(devices_per_worker)),
-           "XLA_FLAGS": " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                                 if "host_platform_device_count" not in f)}
+           "XLA_FLAGS": without_device_count(os.environ.get("XLA_FLAGS", ""))}
     return LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
                         dashboard_address=None, env=env)
 

@@ -15,7 +15,7 @@ import numpy as np
 from .brute import trace_brute
 from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
-from .devices import TILES, shard_rays
+from .devices import check_tiles, shard_rays
 from .errors import ERRORS, raise_in_jit, result_code
 from .grid import Grid
 
@@ -102,8 +102,7 @@ def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cul
     """The discrete search, always in 32 bits: under ``jax_enable_x64`` (e.g. a float64
     gradient check) the traversals are still traced with 32-bit defaults, so their loop
     carries keep one dtype; hits come back as float32 / int32."""
-    if tiles not in TILES:
-        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
+    check_tiles(tiles)              # here too: brute force never reaches the sharding
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
     with jax.enable_x64(False):
         return _trace32(grid, f32(o), f32(d), f32(t0), f32(t1), method, packet_size,
