@@ -1,15 +1,17 @@
 """Random scenes and ray batches for property tests, including the nasty cases: rays from
 inside the grid, axis-parallel rays (zero direction components), grazing rays in a
-triangle's plane, rays aimed exactly at vertices, incoherent packets with mixed signs, and
-shadow rays towards a point light."""
+triangle's plane, rays aimed exactly at vertices, incoherent packets with mixed signs,
+rays from anywhere in any direction, direction lengths from 1e-30 to 1e30, and shadow rays
+towards a point light; scenes include a furnished room with coordinates in the 1000s."""
 
 from __future__ import annotations
 
 import numpy as np
 
 SCENE_KINDS = ("soup", "degenerate", "coplanar", "coincident", "slivers", "stadium", "far",
-               "tiny", "spanning")
-RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow", "surface")
+               "tiny", "spanning", "room")
+RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow", "surface",
+             "incoherent", "magnitudes")
 
 
 def make_scene(seed: int, kind: str, n_tris: int = 64):
@@ -44,6 +46,26 @@ def make_scene(seed: int, kind: str, n_tris: int = 64):
         b = a.copy()
         a[np.arange(k), axis], b[np.arange(k), axis] = -1.5, 1.5
         tris[:k] = np.stack([a, b, b + rng.normal(size=(k, 3)) * 0.02], 1)
+    elif kind == "room":                                     # a furnished room, ~1000s
+        size = np.array([2000.0, 800.0, 1500.0])
+        corner = rng.uniform(-1500, 500, 3)
+        walls = []
+        for ax in range(3):
+            for side in (0.0, 1.0):
+                a, b = (ax + 1) % 3, (ax + 2) % 3
+                q = np.zeros((4, 3))
+                q[:, ax] = side * size[ax]
+                q[[1, 2], a] = size[a]
+                q[[2, 3], b] = size[b]
+                walls += [q[[0, 1, 2]], q[[0, 2, 3]]]
+        k = n_tris - 12
+        c = rng.uniform(0.05, 0.95, (k, 1, 3)) * size
+        furniture = c + rng.normal(size=(k, 3, 3)) * rng.uniform(1, 60, (k, 1, 1))
+        s = k // 3                                           # slivers: long and 0.01 thin
+        a, b = furniture[:s, 0], furniture[:s, 1]
+        furniture[:s, 2] = a + (b - a) * rng.uniform(0, 1, (s, 1)) + rng.normal(
+            size=(s, 3)) * 0.01
+        tris = np.concatenate([np.asarray(walls), furniture]) + corner
     tris = tris.astype(np.float32)
     return tris.reshape(-1, 3), np.arange(3 * n_tris, dtype=np.int32).reshape(-1, 3)
 
@@ -88,6 +110,14 @@ def make_rays(seed: int, kind: str, verts, faces, n: int = 256):
         d = rng.normal(size=(n, 3))
         d[rng.random((n, 3)) < 0.15] = 0.0
         d[np.all(d == 0, axis=1), 0] = 1.0
+    elif kind == "incoherent":                           # anywhere in and around, any way
+        o = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), (n, 3))
+        d = rng.normal(size=(n, 3))
+    elif kind == "magnitudes":                           # direction lengths 1e-30 .. 1e30
+        eye = c + rng.normal(size=3) * r
+        o = np.broadcast_to(eye, (n, 3)) + rng.normal(size=(n, 3)) * 1e-2 * r
+        d = rng.uniform(lo, hi, (n, 3)) - o
+        d = d / np.linalg.norm(d, axis=1, keepdims=True) * 10.0 ** rng.uniform(-30, 30, (n, 1))
     elif kind == "surface":                              # starting exactly on a triangle
         i = rng.integers(0, len(tris), n)
         w = rng.dirichlet([1, 1, 1], n)

@@ -19,7 +19,7 @@ from .animation import Animation
 from .grid import build_grid, count_references, grid_resolution
 from .mesh import triangle_valid
 from .numerics import next_pow2
-from .render import render_frame, save_image, to_uint8
+from .render import check_image_size, render_frame, save_image, to_uint8
 
 __all__ = ["AnimationRenderer", "animate", "FrameTiming"]
 
@@ -53,7 +53,7 @@ class AnimationRenderer:
         if not isinstance(animation, Animation):
             raise TypeError(f"expected a jaxcgt.Animation, got {type(animation)}")
         self.animation = animation
-        self.width, self.height = int(width), int(height)
+        self.width, self.height = check_image_size(width, height, mode)
         self.mode, self.method, self.packet_size = mode, method, packet_size
         self.tighten = tighten
         self.devices, self.tiles = devices, tiles

@@ -15,13 +15,14 @@ reuses the same compiled build, traversal and shading. Sources:
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Callable
 
 import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
-from .mesh import Mesh
+from .mesh import Mesh, read_trimesh
 from .scene import Frame, Lights, Material, Scene, make_scene
 
 __all__ = ["Animation", "Keyframes", "RigidMotion", "compose", "interpolate_keyframes",
@@ -257,6 +258,42 @@ def flying_objects(mesh: Mesh, material: Material | None = None, seed: int = 0,
                    duration=duration, fps=fps, name=name)
 
 
+def _read_bake(path: str, fps: float):
+    """``keys (K, V, 3) float32, faces (F, 3) int32, times (K,)`` of an ``.npz`` bake, each
+    checked, with errors naming the file."""
+    if os.path.isdir(path) or not os.path.exists(path):
+        raise (ValueError if os.path.isdir(path) else FileNotFoundError)(
+            f"{path}: {'is a directory' if os.path.isdir(path) else 'no such file'}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k]) for k in z.files}
+    except Exception as err:       # noqa: BLE001 -- zipfile, pickle and format errors
+        raise ValueError(f"{path}: not a readable .npz ({type(err).__name__}: {err})") from None
+    if "vertices" not in arrays or "faces" not in arrays:
+        raise ValueError(f"{path}: an animation bake needs 'vertices' and 'faces'")
+    keys, faces = arrays["vertices"], arrays["faces"]
+    if keys.ndim == 2:
+        keys = keys[None]
+    if keys.ndim != 3 or keys.shape[-1] != 3 or not np.issubdtype(keys.dtype, np.floating):
+        raise ValueError(f"{path}: 'vertices' must be float (frames, V, 3), got {keys.dtype} "
+                         f"{keys.shape}")
+    if keys.shape[0] == 0:
+        raise ValueError(f"{path}: the bake has no frames")
+    if np.issubdtype(faces.dtype, np.floating):
+        if not np.all(np.isfinite(faces)) or np.any(faces != np.round(faces)):
+            raise ValueError(f"{path}: 'faces' holds non-integer indices")
+    elif not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{path}: 'faces' must be integer indices, got {faces.dtype}")
+    if "times" in arrays:
+        times = np.asarray(arrays["times"], np.float32).reshape(-1)
+        if len(times) != len(keys) or not np.all(np.isfinite(times)) or np.any(
+                np.diff(times) <= 0):
+            raise ValueError(f"{path}: 'times' must be {len(keys)} increasing finite values")
+    else:
+        times = np.arange(len(keys), dtype=np.float32) / fps
+    return keys.astype(np.float32), faces.astype(np.int32), times
+
+
 def load_animation(path, material: Material | None = None, fps: float = 24.0,
                    texture_from=None) -> Animation:
     """An `Animation` from a file.
@@ -268,27 +305,22 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
     - any mesh file (OBJ/PLY/GLB/glTF, textures where trimesh finds them): static geometry
       seen by a camera orbiting it.
     """
-    import os
-
     from .scene import _trimesh_parts
 
     path = os.fspath(path)
     material = material or Material(specular=(0.2, 0.2, 0.2))
     if path.endswith(".npz"):
-        z = np.load(path)
-        if "vertices" not in z or "faces" not in z:
-            raise ValueError(f"{path}: an animation bake needs 'vertices' and 'faces'")
-        keys = np.asarray(z["vertices"], np.float32)
-        if keys.ndim == 2:
-            keys = keys[None]
-        times = (np.asarray(z["times"], np.float32) if "times" in z
-                 else np.arange(len(keys), dtype=np.float32) / fps)
+        keys, faces, times = _read_bake(path, fps)
         kf = Keyframes(times - times[0], keys)
-        mesh = Mesh(vertices=keys[0], faces=np.asarray(z["faces"], np.int32))
+        try:
+            mesh = Mesh(vertices=keys[0], faces=faces)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
         uv = None
         if texture_from is not None:
-            import trimesh
-            tm = trimesh.load(texture_from, force="mesh", process=False)
+            tm = read_trimesh(os.fspath(texture_from))
+            if isinstance(tm, tuple):
+                raise ValueError(f"{texture_from}: no UVs or texture found")
             _, material, uv = _trimesh_parts(tm, material)
             if uv is not None and len(uv) != len(keys[0]):
                 raise ValueError(f"{texture_from}: {len(uv)} UVs for {len(keys[0])} vertices")

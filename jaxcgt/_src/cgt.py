@@ -13,8 +13,13 @@ against all rays of the packet at once. The cursor only advances past references
 packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
 or the cursor leaves the packet's slice range.
 
-Rays whose direction along ``K`` is zero, opposite to the packet's, or too shallow for a
-finite frustum are traced by the single-ray DDA instead (counted as fallback rays).
+``K`` and its sign are the commonest dominant axis and sign of the packet's rays. Every ray
+is tested in its own shear frame (its dominant axis, like the single-ray methods), so CGT
+runs exactly the ray/triangle test the DDA and brute force run. Rays whose dominant axis or
+sign differs from the packet's, or too shallow for a finite frustum, are traced by the
+single-ray DDA instead (counted as fallback rays), and so are all rays of an incoherent
+packet, whose frustum would cover more cells than its rays pass through one by one
+(`INCOHERENT`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,10 @@ __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 
 #: rays whose |du/dk| or |dv/dk| exceeds this (in cells per slice) go to the DDA fallback
 SLOPE_MAX = 64.0
+
+#: a packet whose frustum covers more than this many times the cells its rays pass through
+#: (summed ray by ray) is incoherent: its rays are traced by the DDA instead
+INCOHERENT = 1.0
 
 STAT_NAMES = ("iterations", "slices", "cells", "refs", "culled", "mailboxed", "tested",
               "ray_tests", "fallback_rays")
@@ -94,17 +103,23 @@ def _setup(grid, o, d, tmin, tmax, active):
     og = (o - grid.lo) * grid.inv_cell
     dg = d * grid.inv_cell
     tin, tout, inside = clip_to_grid(og, dg, tmin, tmax, res)
-    # major axis: dominant component of the packet's mean grid-space direction
-    unit = dg / jnp.linalg.norm(dg, axis=-1, keepdims=True)
-    mean = jnp.sum(jnp.where(active[:, None], unit, 0.0), axis=0)
-    K = jnp.argmax(jnp.abs(mean))
-    sgn = jnp.where(mean[K] < 0, -1.0, 1.0)
+    # major axis and sign: the commonest (dominant world axis, sign) of the packet's rays.
+    # A ray is tested in its own shear frame (kz = its dominant axis, as in the single-ray
+    # methods) or not at all: in another frame the shear magnifies the edge functions'
+    # rounding by |d| / |d_K| and grazing or sliver triangles give false hits.
+    kz = ray_frame(d).perm[:, 2]
+    neg_d = jnp.take_along_axis(d, kz[:, None], axis=-1)[:, 0] < 0
+    bin_ = kz * 2 + neg_d.astype(jnp.int32)
+    votes = jnp.sum((bin_[:, None] == jnp.arange(6)[None]) & active[:, None], axis=0)
+    best_bin = jnp.argmax(votes)
+    K = best_bin // 2
+    sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
     U = jnp.where(K == 0, 1, 0)
     V = jnp.where(K == 2, 1, 2)
     dk = dg[:, K] * sgn
     su = dg[:, U] / jnp.where(dk > 0, dk, 1.0)
     sv = dg[:, V] / jnp.where(dk > 0, dk, 1.0)
-    ok = (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX)
+    ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
     live = active & inside & ok
     fallback = active & inside & ~ok
     nK = res[K]
@@ -128,6 +143,20 @@ def _setup(grid, o, d, tmin, tmax, active):
                       lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
                       lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
                       lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
+    # an incoherent packet (rays spread over many directions) has a frustum that covers far
+    # more cells than its rays pass through: trace its rays one by one instead
+    span = jnp.maximum(j_last - j_first + 1.0, 0.0)
+    mid = 0.5 * jnp.maximum(span - 1.0, 0.0)
+    width = lambda lo_, hi_, slo, shi, flo, fhi, m: jnp.clip(          # noqa: E731
+        jnp.minimum(fhi, hi_ + mid * shi) - jnp.maximum(flo, lo_ + mid * slo) + 2.0, 1.0, m)
+    frustum_cells = span * width(box[0], box[1], box[2], box[3], foot[0], foot[1], res[U]) \
+        * width(box[4], box[5], box[6], box[7], foot[2], foot[3], res[V])
+    ray_cells = jnp.sum(jnp.where(live, (jnp.abs(kout - kin) + 1.0)
+                                  * (1.0 + jnp.abs(su) + jnp.abs(sv)), 0.0))
+    coherent = frustum_cells <= INCOHERENT * ray_cells
+    fallback = fallback | (live & ~coherent)
+    live = live & coherent
+    j_last = jnp.where(coherent, j_last, -1.0)
     fr = ray_frame(d, kz=K)
     o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
     # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU

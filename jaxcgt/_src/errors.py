@@ -15,11 +15,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 __all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit",
-           "MemoryBudgetError", "memory_budget"]
+           "MemoryBudgetError", "memory_budget", "COORD_MAX", "tiny_directions"]
 
 ERRORS = ("raise", "return")
+
+#: largest |coordinate| of a vertex or ray origin: the intersection test multiplies two
+#: coordinate differences, which must stay inside float32's range (3.4e38)
+COORD_MAX = 1e18
 
 
 class ResultCode:
@@ -31,6 +36,10 @@ class ResultCode:
     ZERO_DIRECTION = 4          # a direction of length zero
     BAD_INTERVAL = 8            # tmin > tmax, or NaN in them
     NONFINITE_VERTICES = 16     # NaN / inf in a frame's vertices
+    COORD_RANGE = 32            # a vertex or origin coordinate beyond +-COORD_MAX
+    TINY_DIRECTION = 64         # a direction whose largest component is denormal
+    T_RANGE = 128               # a hit's t does not fit float32 in the caller's units
+    BAD_FRAME = 256             # NaN / inf in the camera or lights, or negative intensity
 
     MESSAGES = {
         GRID_OVERFLOW: "the grid overflowed its reference capacity (rebuild it with "
@@ -39,6 +48,14 @@ class ResultCode:
         ZERO_DIRECTION: "directions contain zero-length vectors",
         BAD_INTERVAL: "tmin > tmax (or NaN) for some rays",
         NONFINITE_VERTICES: "vertices contain NaN or inf",
+        COORD_RANGE: f"coordinates beyond +-{COORD_MAX:.0e} (the intersection test's float32 "
+                     "products would overflow; move the scene nearer the origin or rescale it)",
+        TINY_DIRECTION: "directions shorter than 1.2e-38 (denormal: XLA flushes them to "
+                        "zero; scale them up)",
+        BAD_FRAME: "the camera or lights contain NaN or inf, or a light intensity is "
+                   "negative",
+        T_RANGE: "a hit's t overflows or underflows float32 in the units of its direction "
+                 "(scale the directions towards unit length)",
     }
 
 
@@ -56,6 +73,14 @@ def check(code) -> None:
         raise ValueError(f"jaxcgt: {describe(code)}")
 
 
+def tiny_directions(directions):
+    """``(N,) bool``: directions whose largest component is denormal (not zero), found with
+    integer arithmetic because XLA:CPU flushes denormal floats to zero."""
+    bits = lax.bitcast_convert_type(jnp.asarray(directions, jnp.float32), jnp.int32)
+    mag = jnp.max(bits & 0x7FFFFFFF, axis=-1)
+    return (mag > 0) & (mag < 0x00800000)
+
+
 def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
                 vertices=None):
     """``() int32`` code of the given arrays, computed with jax.numpy (works under jit)."""
@@ -68,12 +93,17 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
     if origins is not None:
         bad = ~jnp.all(jnp.isfinite(origins)) | ~jnp.all(jnp.isfinite(directions))
         code |= flag(bad, ResultCode.NONFINITE_RAYS)
-        code |= flag(jnp.any(jnp.all(directions == 0, axis=-1)), ResultCode.ZERO_DIRECTION)
+        tiny = tiny_directions(directions)
+        code |= flag(jnp.any(jnp.all(directions == 0, axis=-1) & ~tiny),
+                     ResultCode.ZERO_DIRECTION)
+        code |= flag(jnp.any(tiny), ResultCode.TINY_DIRECTION)
+        code |= flag(jnp.any(jnp.abs(origins) > COORD_MAX), ResultCode.COORD_RANGE)
     if tmin is not None:
         bad = jnp.any(jnp.isnan(tmin)) | jnp.any(jnp.isnan(tmax)) | jnp.any(tmin > tmax)
         code |= flag(bad, ResultCode.BAD_INTERVAL)
     if vertices is not None:
         code |= flag(~jnp.all(jnp.isfinite(vertices)), ResultCode.NONFINITE_VERTICES)
+        code |= flag(jnp.any(jnp.abs(vertices) > COORD_MAX), ResultCode.COORD_RANGE)
     return code
 
 

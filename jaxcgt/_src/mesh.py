@@ -9,13 +9,17 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
+import io
 import os
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Mesh", "load_mesh", "validate_mesh_arrays", "triangle_valid"]
+from .errors import COORD_MAX
+
+__all__ = ["Mesh", "load_mesh", "read_trimesh", "validate_mesh_arrays", "triangle_valid"]
 
 
 def validate_mesh_arrays(vertices, faces) -> None:
@@ -37,6 +41,10 @@ def validate_mesh_arrays(vertices, faces) -> None:
     if not np.all(np.isfinite(v)):
         bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
         raise ValueError(f"vertices contain NaN or inf ({bad} vertices)")
+    if np.max(np.abs(v)) > COORD_MAX:
+        raise ValueError(f"vertices have coordinates beyond +-{COORD_MAX:.0e} (largest "
+                         f"{float(np.max(np.abs(v))):.3g}), where the float32 intersection test "
+                         "overflows; move the scene nearer the origin or rescale it")
     if f.min() < 0 or f.max() >= v.shape[0]:
         raise ValueError(
             f"face indices out of range [0, {v.shape[0]}): min {f.min()}, max {f.max()}")
@@ -107,33 +115,81 @@ def _read_obj_lenient(text: str):
             idx = []
             for p in parts[1:]:
                 i = int(p.split("/")[0])
+                if i == 0:
+                    raise ValueError("OBJ face index 0 (indices start at 1)")
                 idx.append(i - 1 if i > 0 else len(verts) + i)
             faces += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    if not verts or not faces:
+        raise ValueError("no vertices or faces")
     return np.asarray(verts, np.float32), np.asarray(faces, np.int32).reshape(-1, 3)
+
+
+def _check_path(path: str) -> None:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a directory, not a mesh file")
+
+
+_OBJ_ZERO_INDEX = re.compile(rb"^\s*fo?\s.*?(?<![\d.eE+-])0(?:/|\s|$)", re.MULTILINE)
+
+
+def _check_obj_indices(data: bytes, path: str) -> None:
+    """OBJ indices start at 1 (negative: relative); a 0 is a broken file, which trimesh
+    would silently wrap to the last vertex."""
+    m = _OBJ_ZERO_INDEX.search(data)
+    if m is not None:
+        line = data[:m.start()].count(b"\n") + 1
+        raise ValueError(f"{path}: line {line}: OBJ face index 0 (indices start at 1)")
+
+
+def read_trimesh(path: str, ftype: str | None = None):
+    """``trimesh.load(..., force="mesh")`` of a file, with every failure turned into a
+    ValueError naming the file (trimesh raises many kinds, some from optional modules)."""
+    import trimesh
+
+    _check_path(path)
+    gz = path.endswith(".gz")
+    if ftype is None:
+        ftype = os.path.splitext(path[:-3] if gz else path)[1].lstrip(".").lower()
+    opener = gzip.open if gz else open
+    data = None
+    if gz or ftype == "obj":
+        try:
+            with opener(path, "rb") as fh:
+                data = fh.read()
+        except OSError as err:
+            raise ValueError(f"{path}: cannot read ({err})") from err
+    if ftype == "obj":
+        _check_obj_indices(data, path)
+    try:                 # from the path where possible: glTF finds its buffers beside it
+        src = io.BytesIO(data) if gz else path
+        tm = trimesh.load(src, file_type=ftype, force="mesh", process=False)
+    except Exception as err:       # noqa: BLE001 -- trimesh's errors are of every kind
+        if ftype == "obj":
+            try:
+                return _read_obj_lenient(data.decode("utf-8", "replace"))
+            except (ValueError, IndexError):
+                pass
+        raise ValueError(f"{path}: cannot read as {(ftype or 'mesh').upper()} "
+                         f"({type(err).__name__}: {err})") from None
+    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
+        raise ValueError(f"{path}: no triangle geometry found")
+    return tm
 
 
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Load OBJ/PLY/STL/GLB (optionally ``.gz``) with trimesh; scenes are flattened, quads
-    triangulated. Returns a validated `Mesh`."""
-    import trimesh
-
+    triangulated. Returns a validated `Mesh`; a file that is missing, a directory or not a
+    readable mesh raises naming it."""
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(path)
-    gz = path.endswith(".gz")
-    ftype = os.path.splitext(path[:-3] if gz else path)[1].lstrip(".").lower()
-    opener = gzip.open if gz else open
+    tm = read_trimesh(path)
+    if isinstance(tm, tuple):                  # the lenient OBJ reader's (v, f)
+        v, f = tm
+    else:
+        v = np.asarray(tm.vertices, np.float32)
+        f = np.asarray(tm.faces, np.int32)
     try:
-        with opener(path, "rb") as fh:
-            tm = trimesh.load(fh, file_type=ftype, force="mesh", process=False)
-    except (ValueError, IndexError) as err:
-        if ftype != "obj":
-            raise ValueError(f"{path}: cannot read mesh ({err})") from err
-        with opener(path, "rt") as fh:
-            v, f = _read_obj_lenient(fh.read())
         return Mesh(vertices=v, faces=f)
-    if not isinstance(tm, trimesh.Trimesh):
-        raise ValueError(f"{path}: no triangle geometry found")
-    v = np.asarray(tm.vertices, np.float32)
-    f = np.asarray(tm.faces, np.int32)
-    return Mesh(vertices=v, faces=f)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None

@@ -8,16 +8,20 @@ device as a `ResultCode` (see `errors`), raised when the computation runs or ret
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from .brute import trace_brute
 from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
 from .devices import check_tiles, shard_rays
-from .errors import ERRORS, raise_in_jit, result_code
+from .errors import COORD_MAX, ERRORS, ResultCode, raise_in_jit, result_code
 from .grid import Grid
+from .hits import Hits
 
 __all__ = ["intersect", "occluded", "METHODS", "PACKET_SIZES"]
 
@@ -71,6 +75,13 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors=
     if np.any(np.all(dn == 0, axis=1)):
         raise ValueError(f"directions contain {int(np.sum(np.all(dn == 0, axis=1)))} "
                          "zero-length vectors")
+    tiny = (np.max(np.abs(dn), axis=1) < np.finfo(np.float32).tiny) & np.any(dn != 0, axis=1)
+    if np.any(tiny):
+        raise ValueError(f"{int(tiny.sum())} directions are shorter than 1.2e-38 (denormal: "
+                         "XLA flushes them to zero); scale them up")
+    if np.any(np.abs(on) > COORD_MAX):
+        raise ValueError(f"origins have coordinates beyond +-{COORD_MAX:.0e}, where the "
+                         "float32 intersection test overflows; move the scene nearer 0")
     if np.any(np.isnan(t0n)) or np.any(np.isnan(t1n)):
         raise ValueError("tmin/tmax contain NaN")
     if np.any(t0n > t1n):
@@ -88,6 +99,15 @@ def _check_devices(code, errors, devices):
                          "that raises on one device would leave the others waiting")
 
 
+def _t_range(code, bad_t):
+    """Fold the post-trace ``t`` range check into the code (host: raise now)."""
+    if code is None:
+        if bool(bad_t):
+            raise ValueError(f"jaxcgt: {ResultCode.MESSAGES[ResultCode.T_RANGE]}")
+        return None
+    return code | jnp.where(bad_t, ResultCode.T_RANGE, 0).astype(code.dtype)
+
+
 def _finish(code, errors, *out):
     """Attach the result code: raise when the computation runs, or return it."""
     if code is not None and errors == "raise":
@@ -97,16 +117,50 @@ def _finish(code, errors, *out):
     return out[0] if len(out) == 1 else out
 
 
+def _pow2(k):
+    """``2.0 ** k`` for int32 ``k`` in [-252, 254], exactly, as a product of two normal
+    floats (one float covers only [-126, 127])."""
+    k1 = k // 2
+    f = lambda e: lax.bitcast_convert_type((e + 127) << 23, jnp.float32)   # noqa: E731
+    return f(k1), f(k - k1)
+
+
+def direction_scale(d):
+    """Powers of two ``(a, b)`` per ray with ``max|d * a * b|`` in ``[1, 2)``.
+
+    Multiplying a direction by a power of two is exact, and every traversal is equivariant
+    under it (``t`` scales by the inverse), so the search runs on directions of about unit
+    length whatever the caller's magnitude (1e-30 or 1e30 would otherwise overflow or
+    flush inside the test) and ``t`` is scaled back. Found with integer arithmetic on the
+    bits, which no denormal flushing touches; directions whose largest component is
+    denormal get scale 1 (they are refused, see `errors.tiny_directions`)."""
+    bits = lax.bitcast_convert_type(d, jnp.int32) & 0x7FFFFFFF
+    e = jnp.max(bits, axis=-1) >> 23                      # biased exponent of max |d_c|
+    k = jnp.where(e > 0, 127 - e, 0)
+    return _pow2(k), _pow2(-k)
+
+
 def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
            devices=None, tiles="interleaved"):
     """The discrete search, always in 32 bits: under ``jax_enable_x64`` (e.g. a float64
     gradient check) the traversals are still traced with 32-bit defaults, so their loop
-    carries keep one dtype; hits come back as float32 / int32."""
+    carries keep one dtype; hits come back as float32 / int32.
+
+    Directions are scaled to about unit length first (`direction_scale`) and ``t`` is
+    scaled back; a hit whose ``t`` then leaves float32's normal range is flagged in the
+    returned ``bad_t`` (``ResultCode.T_RANGE``) instead of coming back as inf or 0."""
     check_tiles(tiles)              # here too: brute force never reaches the sharding
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
     with jax.enable_x64(False):
-        return _trace32(grid, f32(o), f32(d), f32(t0), f32(t1), method, packet_size,
-                        any_hit, stats, mailbox, cull, devices, tiles)
+        d = f32(d)
+        (a, b), (ia, ib) = jax.tree.map(lax.stop_gradient, direction_scale(d))
+        ds = d * a[:, None] * b[:, None]
+        hits, st = _trace32(grid, f32(o), ds, f32(t0) * ia * ib, f32(t1) * ia * ib, method,
+                            packet_size, any_hit, stats, mailbox, cull, devices, tiles)
+        t = hits.t * a * b
+        bad_t = hits.hit & ((t == jnp.inf) | (t < jnp.finfo(jnp.float32).tiny) & (hits.t > 0))
+        hits = dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf))
+    return hits, st, jnp.any(bad_t)
 
 
 def _trace32(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
@@ -170,8 +224,12 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
     o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
                                   errors)
     _check_devices(code, errors, devices)
-    hits, st = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox, cull,
-                      devices, tiles)
+    hits, st, bad_t = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox,
+                             cull, devices, tiles)
+    code = _t_range(code, bad_t)
+    if code is not None:                   # a failed batch is all misses
+        hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
+                    u=jnp.where(bad_t, 0.0, hits.u), v=jnp.where(bad_t, 0.0, hits.v))
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 
@@ -188,6 +246,6 @@ def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
     o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
                                   errors)
     _check_devices(code, errors, devices)
-    hits, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
-                     devices, tiles)
+    hits, _, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
+                        devices, tiles)
     return _finish(code, errors, hits.prim >= 0)

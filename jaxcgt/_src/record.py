@@ -23,9 +23,9 @@ def frame_tris(tris, perm):
 def finish_hits(grid, origins, directions, t, prim) -> Hits:
     """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss).
 
-    ``t`` is recomputed too, in the ray's own shear frame (its largest direction axis):
-    CGT tests a packet in the packet's frame, where a ray with a small component along the
-    packet's axis gets ``t`` with its rounding error magnified by ``|d| / |d_K|``."""
+    ``t`` is recomputed for the winner in the ray's own shear frame, the frame every method
+    tests it in, so it equals the traversal's ``t`` and carries derivatives without the
+    traversal's loop."""
     fr = ray_frame(directions)
     hit = prim >= 0
     p = jnp.maximum(prim, 0)

@@ -20,7 +20,8 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, untile
 from .devices import device_mesh
-from .errors import ERRORS, ResultCode, raise_in_jit, result_code
+from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
+                     result_code)
 from .grid import Grid, build_grid
 from .mesh import Mesh
 from .numerics import safe_normalize
@@ -78,6 +79,32 @@ def _check_lights(lights):
     if not (np.all(np.isfinite(np.asarray(lights.position)))
             and np.all(np.isfinite(np.asarray(lights.intensity)))):
         raise ValueError("lights contain NaN or inf")
+    if np.any(np.asarray(lights.intensity) < 0):
+        raise ValueError("light intensities must be non-negative")
+
+
+#: bytes a frame holds per pixel at its peak (rays, hits, surface records, shadow rays and
+#: shading temporaries; measured on Marbles at 1024^2 with margin), by mode
+FRAME_BYTES_PER_PIXEL = {"raycast": 400, "full": 1200}
+
+
+def check_image_size(width, height, mode="full", budget=None):
+    """Integer, positive and within the memory budget (`errors.memory_budget`), checked
+    before anything is allocated; returns ``(width, height)`` as ints."""
+    for name, x in (("width", width), ("height", height)):
+        if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {x!r}")
+    width, height = int(width), int(height)
+    if width < 1 or height < 1:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    need = width * height * FRAME_BYTES_PER_PIXEL.get(mode, FRAME_BYTES_PER_PIXEL["full"])
+    have = memory_budget(budget)
+    if need > have:
+        raise MemoryBudgetError(
+            f"a {width}x{height} {mode} frame needs about {need / 2**30:.1f} GiB, over the "
+            f"memory budget of {have / 2**30:.1f} GiB (render it in tiles, or set "
+            "JAXCGT_MEMORY_BUDGET)")
+    return width, height
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
@@ -198,8 +225,7 @@ def _check_frame(scene, frame, width, height, mode, method, packet_size):
         raise ValueError(f"packet_size must be one of {PACKET_SIZES}, got {packet_size!r}")
     if not isinstance(scene, Scene) or not isinstance(frame, Frame):
         raise TypeError("render_frame needs a jaxcgt.Scene and a jaxcgt.Frame")
-    if int(width) < 1 or int(height) < 1:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
+    check_image_size(width, height, mode)
     if tuple(frame.vertices.shape) != (scene.num_vertices, 3):
         raise ValueError(f"frame.vertices must have shape ({scene.num_vertices}, 3), got "
                          f"{tuple(frame.vertices.shape)}")
@@ -216,9 +242,10 @@ def _frame_code(grid, frame):
     bad_cam = ~(jnp.all(jnp.isfinite(cam.eye)) & jnp.all(jnp.isfinite(cam.target))
                 & jnp.all(jnp.isfinite(cam.up)) & jnp.isfinite(cam.fov))
     bad_lights = ~(jnp.all(jnp.isfinite(frame.lights.position))
-                   & jnp.all(jnp.isfinite(frame.lights.intensity)))
+                   & jnp.all(jnp.isfinite(frame.lights.intensity))
+                   & jnp.all(frame.lights.intensity >= 0))
     code = result_code(grid, vertices=frame.vertices)
-    return code | jnp.where(bad_cam | bad_lights, ResultCode.NONFINITE_RAYS, 0)
+    return code | jnp.where(bad_cam | bad_lights, ResultCode.BAD_FRAME, 0)
 
 
 def _pixel_plan(o, grid, tree, devices):
@@ -257,8 +284,8 @@ def _render_core(scene, frame, width, height, mode, grid, method, packet_size, s
     if mesh is not None:
         rows = NamedSharding(mesh, PartitionSpec("rays"))
         o, d = jax.device_put(o, rows), jax.device_put(d, rows)
-    hits, _ = _trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), method,
-                     packet_size, False, False, True, True, devices, tiles)
+    hits, _, _ = _trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), method,
+                        packet_size, False, False, True, True, devices, tiles)
     prim = lap("primary", hits.prim)
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, chunk,
                                            mesh)
@@ -368,6 +395,7 @@ def render(subject, camera, width: int, height: int, *, mode: str | None = None,
     mode = mode or "raycast"
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    check_image_size(width, height, mode)
     _check_camera(camera)
     if isinstance(subject, Mesh) and mode == "full":
         scene, frame = _mesh_frame(subject, camera, lights)
@@ -403,7 +431,10 @@ def to_uint8(img, gamma: bool = True) -> np.ndarray:
     a = np.asarray(img, np.float32)
     if a.ndim != 3 or a.shape[-1] not in (3, 4):
         raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
-    a = np.clip(np.nan_to_num(a), 0.0, 1.0)
+    if np.isnan(a).any():
+        raise ValueError(f"image has {int(np.isnan(a).any(axis=-1).sum())} NaN pixels (a "
+                         "failed render is NaN on purpose: check its result code)")
+    a = np.clip(a, 0.0, 1.0)
     if gamma:
         a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055)
     return (a * 255 + 0.5).astype(np.uint8)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
-from .mesh import Mesh, validate_mesh_arrays
+from .mesh import Mesh, load_mesh, read_trimesh, validate_mesh_arrays
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
            "point_lights"]
@@ -86,6 +86,8 @@ def point_lights(positions, intensities=1.0) -> Lights:
     except ValueError:
         raise ValueError(f"light intensities of shape {i.shape} do not fit {p.shape[0]} "
                          "lights (scalar, (3,), (L, 1) or (L, 3))") from None
+    if not isinstance(i, jax.core.Tracer) and bool(jnp.any(i < 0)):
+        raise ValueError("light intensities must be non-negative")
     return Lights(position=p, intensity=i)
 
 
@@ -243,16 +245,11 @@ def _trimesh_parts(tm, default: Material):
 def load_scene(path, material: Material | None = None, **scene_kwargs):
     """Load a mesh file (OBJ/PLY/GLB/glTF, textures and UVs where trimesh finds them) as a
     one-part `Scene`. Returns ``(scene, vertices)``."""
-    import trimesh
-
-    from .mesh import load_mesh
-
     path = os.fspath(path)
     material = material or Material()
     if path.endswith(".gz") or not path.lower().endswith((".obj", ".glb", ".gltf")):
         return make_scene([(load_mesh(path), material)], **scene_kwargs)
-    try:
-        tm = trimesh.load(path, force="mesh", process=False)
-    except (ValueError, IndexError):
+    tm = read_trimesh(path)
+    if isinstance(tm, tuple):                  # the lenient OBJ reader's (v, f)
         return make_scene([(load_mesh(path), material)], **scene_kwargs)
     return make_scene([_trimesh_parts(tm, material)], **scene_kwargs)

@@ -10,6 +10,14 @@ edge functions are always evaluated as ``e(Vi, Vj)`` with ``i < j``: two triangl
 edge compute it from the same two points in the same order, so their signs are exact opposites
 whatever FMA contraction XLA applies, and a ray through a shared edge hits at least one of
 its triangles. The vertex order is ray-independent, so the test needs no per-pair selects.
+
+Which triangle a ray hits is decided by the edge functions; the distance ``t`` is taken
+along the triangle's unit normal ``n`` (computed once per build from the two edges at the
+largest angle, `unit_normals`): ``t = n.(p - o) / n.d`` for the hit point ``p``. The edge
+functions' own ``t = sum(w_i z_i) / det`` projects ``p`` on the shear axis, so the
+barycentrics' rounding (large on a sliver, whose projected area is small) moves it along
+the triangle and into ``t``; along the normal that motion cancels. The error left is about
+``eps * max|v_i - o| / (|d| cos)`` for the angle between the ray and the normal.
 """
 
 from __future__ import annotations
@@ -20,8 +28,8 @@ import jax.numpy as jnp
 
 __all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
-           "split_xyz", "split_tris", "tri_normals", "world_normals", "frame_normals", "ray_dir",
-           "EDGE_ON"]
+           "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
+           "ray_dir", "EDGE_ON"]
 
 
 #: |cos| between a ray and a triangle's plane normal below which the triangle is seen
@@ -62,20 +70,22 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
       tmin, tmax: inclusive ray interval.
       tri_p: 3 x 3 nested arrays ``tri_p[vertex][coord]`` of canonical triangles
         (`canonical_triangles`), coordinates permuted like the origin.
-      d_p: ``(dx, dy, dz, |d|)`` of the ray, permuted; n_p: ``(nx, ny, nz, |n|)`` triangle
-        normals in the same frame (`ray_dir`, `tri_normals`), for the edge-on test.
+      d_p: ``(dx, dy, dz, |d|)`` of the ray, permuted; n_p: ``(nx, ny, nz)`` unit triangle
+        normals in the same frame (`ray_dir`, `frame_normals`), for the edge-on test and
+        the plane's ``t``.
       Everything broadcasts (e.g. rays ``(R, 1)`` against triangles ``(1, T)``); keeping the
       big dimension innermost and coordinates apart lets XLA:CPU vectorise (about 2x faster
       than ``(..., 3)`` layouts).
     Returns:
       ``t, b1, b2``: ``t = inf`` on a miss; ``b1, b2`` weights of canonical vertices 1, 2.
     """
-    x, y, z = [], [], []
+    x, y = [], []
     for i in range(3):
         ax, ay, az = tri_p[i][0] - o_p[0], tri_p[i][1] - o_p[1], tri_p[i][2] - o_p[2]
+        if i == 0:
+            a0 = (ax, ay, az)
         x.append(ax - s[0] * az)
         y.append(ay - s[1] * az)
-        z.append(s[2] * az)
     e01 = x[0] * y[1] - y[0] * x[1]
     e02 = x[0] * y[2] - y[0] * x[2]
     e12 = x[1] * y[2] - y[1] * x[2]
@@ -86,21 +96,31 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
     # a ray (nearly) in the triangle's plane sees it edge-on: its edge functions are then
     # rounding noise, so the (well-conditioned) world-space n.d decides
     ndot = n_p[0] * d_p[0] + n_p[1] * d_p[1] + n_p[2] * d_p[2]
-    ok = ~(neg & pos) & (det != 0) & (jnp.abs(ndot) > EDGE_ON * (n_p[3] * d_p[3]))
+    ok = ~(neg & pos) & (det != 0) & (jnp.abs(ndot) > EDGE_ON * d_p[3])
     inv = 1.0 / jnp.where(ok, det, 1.0)
-    t = (w0 * z[0] + w1 * z[1] + w2 * z[2]) * inv
+    b1, b2 = w1 * inv, w2 * inv
+    # t = n.(p - o) / n.d for the hit point p = v0 + b1 e1 + b2 e2: n.e1 and n.e2 vanish in
+    # exact arithmetic, but keeping them cancels the rounding of n along the triangle (on a
+    # sliver, eps times its aspect ratio), which n.(v0 - o) alone would carry into t
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]       # noqa: E731
+    e1 = [tri_p[1][c] - tri_p[0][c] for c in range(3)]
+    e2 = [tri_p[2][c] - tri_p[0][c] for c in range(3)]
+    num = dot(n_p, a0) + b1 * dot(n_p, e1) + b2 * dot(n_p, e2)
+    t = num / jnp.where(ok, ndot, 1.0)
     hit = ok & (t >= tmin) & (t <= tmax)
-    return jnp.where(hit, t, jnp.inf), w1 * inv, w2 * inv
+    return jnp.where(hit, t, jnp.inf), b1, b2
 
 
-def tri_normals(tri_p):
-    """Unnormalised normals of ``[vertex][coord]`` triangles: ``(nx, ny, nz, |n|)``.
+def unit_normals(tri_p):
+    """Unit normals ``(nx, ny, nz)`` of ``[vertex][coord]`` triangles (zero if degenerate).
 
     The cross product is taken of the two edges at the triangle's largest angle (those
     beside its longest edge): its rounding error relative to ``|n|`` is about
     ``eps / sin(angle)``, so a sliver's normal stays accurate and the edge-on test
-    (``n.d`` near 0) still recognises a ray lying in its plane. The shear permutations are
-    rotations, so normals of permuted triangles are permuted normals."""
+    (``n.d`` near 0) still recognises a ray lying in its plane. It is scaled by its largest
+    component before it is squared, so neither huge (``|n|^2`` past 3e38) nor tiny
+    triangles lose it. The shear permutations are rotations, so normals of permuted
+    triangles are permuted normals."""
     v0, v1, v2 = tri_p
     e01 = [v1[c] - v0[c] for c in range(3)]
     e02 = [v2[c] - v0[c] for c in range(3)]
@@ -118,20 +138,23 @@ def tri_normals(tri_p):
     at1 = ~at0 & (l02 >= l01)                      # longest edge 0-2: the angle at vertex 1
     n0, n1, n2 = cross(e01, e02), cross(e01, e12), cross(e02, e12)
     n = [jnp.where(at0, a, jnp.where(at1, b, c)) for a, b, c in zip(n0, n1, n2)]
-    return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
+    m = jnp.maximum(jnp.maximum(jnp.abs(n[0]), jnp.abs(n[1])), jnp.abs(n[2]))
+    m = jnp.where(m > 0, m, 1.0)
+    n = [c / m for c in n]
+    inv = 1.0 / jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    inv = jnp.where(jnp.isfinite(inv), inv, 0.0)
+    return [c * inv for c in n]
 
 
 def world_normals(tris):
-    """``(F, 3)`` unnormalised normals of ``(F, 3, 3)`` triangles (see `tri_normals`),
-    computed once per grid build."""
-    n = tri_normals(split_tris(tris))
-    return jnp.stack(n[:3], axis=-1)
+    """``(F, 3)`` unit normals of ``(F, 3, 3)`` triangles (see `unit_normals`), computed
+    once per grid build."""
+    return jnp.stack(unit_normals(split_tris(tris)), axis=-1)
 
 
 def frame_normals(normals, perm):
-    """World normals ``(..., 3)`` permuted to a ray frame ``perm``: ``(nx, ny, nz, |n|)``."""
-    n = split_xyz(permute_xyz(normals, perm))
-    return n + [jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])]
+    """World normals ``(..., 3)`` permuted to a ray frame ``perm``: ``(nx, ny, nz)``."""
+    return split_xyz(permute_xyz(normals, perm))
 
 
 def ray_dir(d_p):
@@ -199,6 +222,6 @@ def intersect_triangles(origins, directions, tris, tmin=0.0, tmax=jnp.inf):
     tri_s = split_tris(tri_p)
     d_p = jnp.take_along_axis(jnp.asarray(directions, jnp.float32), fr.perm, axis=-1)
     t, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), tmin, tmax, tri_s,
-                                    ray_dir(split_xyz(d_p)), tri_normals(tri_s))
+                                    ray_dir(split_xyz(d_p)), unit_normals(tri_s))
     u, v = original_barycentrics(order, b1, b2)
     return t, u, v
