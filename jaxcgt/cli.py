@@ -15,12 +15,14 @@ import time
 
 
 def _animation(name):
-    from ._src.scenes import animation_by_name
+    from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
 
     try:
         return animation_by_name(name)
     except FileNotFoundError as err:
-        raise SystemExit(f"jaxcgt: {name!r} needs the shared scenes: {err}") from None
+        if name in SHARED_ANIMATIONS:
+            raise SystemExit(f"jaxcgt: {name!r} needs the shared scenes: {err}") from None
+        raise SystemExit(f"jaxcgt: {err}") from None
     except ValueError as err:
         raise SystemExit(f"jaxcgt: {err}") from None
 
@@ -157,7 +159,11 @@ def main(argv=None):
     if args.devices is not None and args.cmd != "farm":
         from ._src.devices import configure_host_devices
         configure_host_devices(args.devices)       # effective unless JAX already started
-    {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
+    try:
+        {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
+    except (ValueError, TypeError, OSError, MemoryError, ImportError) as err:
+        # bad input (files, sizes, values) and missing extras: one clear line, no traceback
+        raise SystemExit(f"jaxcgt: {err}") from None
     return 0
 
 

@@ -32,6 +32,9 @@ def triangle_valid64(tris):
     tris = np.asarray(tris, np.float32)
     e1 = tris[:, 1] - tris[:, 0]
     e2 = tris[:, 2] - tris[:, 0]
+    m = np.maximum(np.abs(e1).max(-1), np.abs(e2).max(-1))
+    m = np.where(m > 0, m, np.float32(1))[:, None]
+    e1, e2 = e1 / m, e2 / m
     n = np.cross(e1, e2)
     return np.sum(n * n, -1) > 1e-12 * np.sum(e1 * e1, -1) * np.sum(e2 * e2, -1)
 

@@ -124,7 +124,8 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
         run.join(timeout=300)
         assert not run.is_alive() and out, "the farm did not finish"
         report = out[0]
-        assert sorted(report.rendered + report.skipped) == list(range(frames))
+        # this run rendered every frame: the killed worker's too, if it had written it
+        assert report.rendered == list(range(frames)) and report.skipped == []
         # every frame is on disk, written exactly once, and equals a one-process render
         names = sorted(f for f in os.listdir(tmp_path) if f.endswith(".png"))
         assert names == [f"frame_{k:04d}.png" for k in range(frames)]
@@ -160,6 +161,15 @@ def test_farm_rejects_what_it_cannot_render(tmp_path):
         farm("marbles", tmp_path, workers=0)
     with pytest.raises(ValueError, match="gif"):
         farm("marbles", tmp_path, output=tmp_path / "x.avi")
+
+
+def test_farm_checks_the_video_writer_before_rendering(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)      # not installed
+    with pytest.raises(ImportError, match="imageio-ffmpeg"):
+        farm("marbles", tmp_path / "frames", frames=2, output=tmp_path / "out.mp4")
+    assert not (tmp_path / "frames").exists()                       # nothing was rendered
+    with pytest.raises(ImportError, match="imageio-ffmpeg"):
+        jaxcgt.animate(jaxcgt.builtin_animation("marbles"), tmp_path / "a.mp4", frames=2)
 
 
 def test_farm_command_line_renders_and_assembles_a_gif(tmp_path, capsys):

@@ -1,5 +1,7 @@
 """Bad input gives a clear ValueError that names the problem; degenerate input is fine."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -88,3 +90,164 @@ def test_missing_file_and_unknown_scene():
         jaxcgt.load_mesh("/nonexistent/mesh.obj")
     with pytest.raises(ValueError, match="unknown built-in scene"):
         jaxcgt.builtin_scene("nope")
+
+
+# ---- issue 14: files, sizes, magnitudes and values that used to be accepted or crash --------
+
+def _write(path, data):
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("name, data, match", [
+    ("junk.obj", bytes(range(256)) * 8, "junk.obj: no triangle geometry"),
+    ("junk.stl", bytes(range(255, -1, -1)) * 8, "junk.stl: "),
+    ("junk.glb", b"glTF" + bytes(200), "junk.glb: cannot read as GLB"),
+    ("junk.ply", b"not a ply at all", "junk.ply: cannot read as PLY"),
+    ("zero.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "line 4: OBJ face index 0"),
+    ("empty.obj", b"# nothing\n", "empty.obj: "),
+])
+def test_bad_mesh_files_raise_naming_the_file(tmp_path, name, data, match):
+    path = _write(tmp_path / name, data)
+    with pytest.raises(ValueError, match=match):
+        jaxcgt.load_mesh(path)
+    with pytest.raises(ValueError, match=match):
+        jaxcgt.load_scene(path)
+    with pytest.raises(ValueError, match=match):
+        jaxcgt.load_animation(path)
+
+
+def test_a_directory_is_not_a_mesh(tmp_path):
+    for load in (jaxcgt.load_mesh, jaxcgt.load_scene, jaxcgt.load_animation):
+        with pytest.raises(ValueError, match="is a directory"):
+            load(tmp_path)
+
+
+@pytest.mark.parametrize("arrays, match", [
+    (dict(faces=np.zeros((0, 3), np.int32), vertices=np.zeros((0, 4, 3), np.float32)),
+     "no frames"),
+    (dict(faces=np.array([[0, 1, 2.5]]), vertices=np.zeros((2, 3, 3), np.float32)),
+     "non-integer"),
+    (dict(faces=np.array([[0, 1, 2]]), vertices=np.zeros((2, 3, 3), np.float32),
+          times=np.array([0.0, 0.0])), "increasing"),
+    (dict(faces=np.array([[0, 1, 2]])), "needs 'vertices'"),
+])
+def test_bad_bakes_raise_naming_the_file(tmp_path, arrays, match):
+    path = tmp_path / "bake.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=f"bake.npz: .*{match}"):
+        jaxcgt.load_animation(path)
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        jaxcgt.load_animation(_write(tmp_path / "junk.npz", b"PK\x03\x04" + bytes(100)))
+
+
+def test_float_faces_with_integer_values_still_load(tmp_path):
+    path = tmp_path / "bake.npz"
+    np.savez(path, faces=np.array([[0.0, 1.0, 2.0]]),
+             vertices=np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]] * 2, np.float32))
+    assert jaxcgt.load_animation(path).scene.num_triangles == 1
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["render", "{junk}"], "junk.stl: "),
+    (["render", "{dir}"], "is a directory"),
+    (["render", "marbles", "--width", "100000", "--height", "100000"], "memory budget"),
+])
+def test_cli_reports_bad_input_in_one_line(tmp_path, argv, match):
+    from jaxcgt.cli import main
+    junk = _write(tmp_path / "junk.stl", bytes(range(256)) * 4)
+    argv = [a.format(junk=junk, dir=tmp_path) for a in argv] + ["-o", str(tmp_path / "o.png")]
+    with pytest.raises(SystemExit, match=f"^jaxcgt: .*{match}"):
+        main(argv)
+
+
+def test_sizes_are_checked_before_allocating(grid):
+    cam = jaxcgt.default_camera(jaxcgt.Mesh(V, F))
+    with pytest.raises(jaxcgt.MemoryBudgetError, match="100000x100000"):
+        jaxcgt.render(grid, cam, 100000, 100000)
+    with pytest.raises(TypeError, match="width must be an int"):
+        jaxcgt.render(grid, cam, 2.5, 8)
+    with pytest.raises(TypeError, match="height must be an int"):
+        jaxcgt.render(grid, cam, 8, 8.0)
+    big = jax.ShapeDtypeStruct((1 << 36, 3), np.float32)          # 2^36 rays: never made
+    with pytest.raises(jaxcgt.MemoryBudgetError, match="rays need"):
+        jax.eval_shape(lambda o: jaxcgt.intersect(grid, o, o, errors="return"), big)
+
+
+def test_nan_images_and_negative_lights_raise(tmp_path):
+    img = np.zeros((4, 4, 3), np.float32)
+    img[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="1 NaN pixels"):
+        jaxcgt.save_image(tmp_path / "x.png", img)
+    assert not (tmp_path / "x.png").exists()
+    with pytest.raises(ValueError, match="non-negative"):
+        jaxcgt.point_lights([0.0, 2.0, 0.0], -1.0)
+    scene, v = jaxcgt.make_scene([(jaxcgt.Mesh(V, F), jaxcgt.Material())])
+    cam = jaxcgt.Camera(eye=(0.5, 0.5, 2.0), target=(0.5, 0.5, 0.0), fov=40.0)
+    lights = jaxcgt.Lights(position=jnp.ones((1, 3)), intensity=-jnp.ones((1, 3)))
+    with pytest.raises(ValueError, match="non-negative"):
+        jaxcgt.render_frame(scene, jaxcgt.Frame(v, cam, lights), 8, 8)
+    g = jaxcgt.build_grid(v, scene.faces)
+    img, code = jax.jit(lambda f: jaxcgt.render_frame(scene, f, 8, 8, grid=g,
+                                                      errors="return"))(
+        jaxcgt.Frame(v, cam, lights))
+    assert int(code) & jaxcgt.ResultCode.BAD_FRAME and np.isnan(np.asarray(img)).all()
+
+
+# ---- extreme magnitudes: handled, or a clear error; never a silent miss ----------------------
+
+QUAD_Z5 = (np.array([[-1, -1, 5], [1, -1, 5], [-1, 1, 5], [1, 1, 5]], np.float32), F)
+
+
+@pytest.mark.parametrize("method", ["cgt", "dda", "brute"])
+@pytest.mark.parametrize("length", [1e-30, 1e-12, 1.0, 1e20, 1e30, 3e38])
+def test_direction_length_never_changes_the_hits(method, length):
+    g = jaxcgt.build_grid(*QUAD_Z5)
+    rng = np.random.default_rng(0)
+    o = np.zeros((64, 3), np.float32)
+    d = np.concatenate([rng.uniform(-0.15, 0.15, (64, 2)), np.ones((64, 1))], 1)
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    unit = jaxcgt.intersect(g, o, d, method=method)
+    assert np.all(np.asarray(unit.hit))
+    h = jaxcgt.intersect(g, o, (d * np.float32(length)).astype(np.float32), method=method)
+    np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(unit.prim))
+    np.testing.assert_allclose(np.asarray(h.t, np.float64) * length,
+                               np.asarray(unit.t, np.float64), rtol=1e-6)
+    assert np.all(np.asarray(jaxcgt.occluded(g, o, d * np.float32(length), method=method)))
+
+
+def test_denormal_directions_and_unrepresentable_t_are_errors():
+    g = jaxcgt.build_grid(*QUAD_Z5)
+    o = np.zeros((4, 3), np.float32)
+    tiny = np.array([[0, 0, 1e-40]] * 4, np.float32)            # XLA flushes it to zero
+    with pytest.raises(ValueError, match="denormal"):
+        jaxcgt.intersect(g, o, tiny)
+    _, code = jax.jit(lambda o, d: jaxcgt.intersect(g, o, d, errors="return"))(o, tiny)
+    assert int(code) == jaxcgt.ResultCode.TINY_DIRECTION
+    far = np.array([[0, 0, 1e-37]] * 4, np.float32)              # t = 5e37: fits float32
+    assert np.allclose(np.asarray(jaxcgt.intersect(g, o, far).t), 5e37, rtol=1e-6)
+    over = np.array([[0, 0, 1e-38 * 1.2]] * 4, np.float32)       # t = 4e38: does not
+    with pytest.raises(ValueError, match="t overflows"):
+        jaxcgt.intersect(g, o, over)
+    h, code = jax.jit(lambda o, d: jaxcgt.intersect(g, o, d, errors="return"))(o, over)
+    assert int(code) & jaxcgt.ResultCode.T_RANGE and np.all(np.asarray(h.prim) == -1)
+
+
+def test_coordinates_beyond_1e18_are_errors(grid):
+    huge = np.array([[0, 0, 0], [1e38, 0, 0], [0, 1e38, 0]], np.float32)
+    with pytest.raises(ValueError, match="beyond"):
+        jaxcgt.build_grid(huge, np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="beyond"):
+        jaxcgt.intersect(grid, np.array([[0, 0, 2e18]], np.float32),
+                         np.array([[0, 0, -1]], np.float32))
+    _, code = jax.jit(lambda o, d: jaxcgt.intersect(grid, o, d, errors="return"))(
+        np.array([[0, 0, 2e18]], np.float32), np.array([[0, 0, -1]], np.float32))
+    assert int(code) & jaxcgt.ResultCode.COORD_RANGE
+    # 1e17 is still fine: a far-away scene hit from far away
+    far = (V * 1e15 + 1e17).astype(np.float32)
+    g = jaxcgt.build_grid(far, F)
+    h = jaxcgt.intersect(g, np.array([[1.005e17, 1.005e17, 2e17]], np.float32),
+                         np.array([[0, 0, -1]], np.float32))
+    assert int(h.prim[0]) >= 0 and np.isclose(float(h.t[0]), 1e17, rtol=1e-5)
+    with pytest.raises(ValueError, match="spans only"):
+        jaxcgt.build_grid(V * np.float32(1e-17), F)           # products would underflow

@@ -121,9 +121,19 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
 
 
 def check_video_path(path) -> None:
-    """Raise unless ``path`` is None or names a ``.gif`` / ``.mp4`` (before any rendering)."""
-    if path is not None and not os.fspath(path).lower().endswith((".gif", ".mp4")):
+    """Raise unless ``path`` is None or names a ``.gif`` / ``.mp4`` whose writer is
+    installed (checked before any rendering, so no run ends in a missing encoder)."""
+    if path is None:
+        return
+    if not os.fspath(path).lower().endswith((".gif", ".mp4")):
         raise ValueError(f"output must end in .gif or .mp4, got {path!r}")
+    if os.fspath(path).lower().endswith(".mp4"):
+        try:
+            import imageio_ffmpeg
+            imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError) as err:
+            raise ImportError("writing MP4 needs imageio-ffmpeg: pip install "
+                              "'jaxcgt[video]' (or write a .gif)") from err
 
 
 def write_video(path, images, fps: float) -> None:

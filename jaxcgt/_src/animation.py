@@ -265,7 +265,7 @@ def _read_bake(path: str, fps: float):
         raise (ValueError if os.path.isdir(path) else FileNotFoundError)(
             f"{path}: {'is a directory' if os.path.isdir(path) else 'no such file'}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
     except Exception as err:       # noqa: BLE001 -- zipfile, pickle and format errors
         raise ValueError(f"{path}: not a readable .npz ({type(err).__name__}: {err})") from None

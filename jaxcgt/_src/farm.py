@@ -208,7 +208,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     todo = [k for k in range(len(times)) if not os.path.exists(frame_path(frames_dir, k))]
     skipped = sorted(set(range(len(times))) - set(todo))
     start = time.perf_counter()
-    rendered, timeline = [], []
+    timeline = []
     cluster = client = None
     nworkers = int(workers)
     try:
@@ -231,7 +231,6 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
                       disable=not progress) as bar:
                 for fut in as_completed(futures):
                     k, wrote, _ = fut.result()
-                    (rendered if wrote else skipped).append(k)
                     if wrote:
                         timeline.append((k, time.perf_counter() - start))
                     bar.update()
@@ -240,6 +239,9 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
             client.close()
         if cluster is not None:
             cluster.close()
+    # what this run did: every frame it found missing and leaves on disk (a worker killed
+    # after writing its frame wrote it for this run, though the retry found it there)
+    rendered = [k for k in todo if os.path.exists(frame_path(frames_dir, k))]
     for name in os.listdir(frames_dir):        # what killed workers left half-written
         if name.startswith(".frame_") and name.endswith(".tmp"):
             try:

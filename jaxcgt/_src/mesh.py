@@ -19,6 +19,10 @@ import numpy as np
 
 from .errors import COORD_MAX
 
+#: smallest extent of a mesh: products of two coordinate differences must stay normal
+#: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
+EXTENT_MIN = 1e-15
+
 __all__ = ["Mesh", "load_mesh", "read_trimesh", "validate_mesh_arrays", "triangle_valid"]
 
 
@@ -48,17 +52,27 @@ def validate_mesh_arrays(vertices, faces) -> None:
     if f.min() < 0 or f.max() >= v.shape[0]:
         raise ValueError(
             f"face indices out of range [0, {v.shape[0]}): min {f.min()}, max {f.max()}")
+    ext = float(np.max(np.ptp(v[np.unique(f)], axis=0)))
+    if 0 < ext < EXTENT_MIN:
+        raise ValueError(f"the mesh spans only {ext:.3g}: below {EXTENT_MIN:.0e} the "
+                         "intersection test's float32 products underflow; scale it up")
 
 
 def triangle_valid(tris):
     """``(F,) bool``: True for triangles with non-zero area.
 
-    A triangle whose squared cross product is tiny relative to its squared edge lengths is
-    numerically degenerate (collinear or repeated vertices): it is kept in the mesh but never
+    A triangle whose squared cross product is tiny relative to its squared edge lengths
+    (``sin^2`` of its angle at vertex 0 below 1e-12, whatever its size) is numerically
+    degenerate (collinear or repeated vertices): it is kept in the mesh but never
     referenced by the grid and never hit.
     """
     e1 = tris[..., 1, :] - tris[..., 0, :]
     e2 = tris[..., 2, :] - tris[..., 0, :]
+    # scaled to a largest component of 1 first: the test is scale-free, and |e|^4 would
+    # overflow float32 for edges past 1e9 (and flush to zero below 1e-10)
+    m = jnp.maximum(jnp.max(jnp.abs(e1), axis=-1), jnp.max(jnp.abs(e2), axis=-1))
+    m = jnp.where(m > 0, m, 1.0)[..., None]
+    e1, e2 = e1 / m, e2 / m
     n = jnp.cross(e1, e2)
     n2 = jnp.sum(n * n, axis=-1)
     scale = jnp.sum(e1 * e1, axis=-1) * jnp.sum(e2 * e2, axis=-1)

@@ -19,7 +19,8 @@ from .brute import trace_brute
 from .cgt import STAT_NAMES, CGTConfig, trace_cgt
 from .dda import trace_dda
 from .devices import check_tiles, shard_rays
-from .errors import COORD_MAX, ERRORS, ResultCode, raise_in_jit, result_code
+from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, memory_budget,
+                     raise_in_jit, result_code)
 from .grid import Grid
 from .hits import Hits
 
@@ -31,6 +32,19 @@ PACKET_SIZES = (4, 8, 16)
 
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
+
+
+#: peak bytes per ray of a query (rays, packet-ordered copies, hits, fallback buffers): a
+#: CGT query's peak RSS grew by 310 bytes per ray from 1M to 4M camera rays; 2x margin
+BYTES_PER_RAY = 600
+
+
+def _check_ray_budget(n: int) -> None:
+    need, have = n * BYTES_PER_RAY, memory_budget()
+    if need > have:
+        raise MemoryBudgetError(f"{n} rays need about {need / 2**30:.1f} GiB, over the memory "
+                                f"budget of {have / 2**30:.1f} GiB (trace them in batches, or "
+                                "raise JAXCGT_MEMORY_BUDGET)")
 
 
 def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors="raise"):
@@ -56,6 +70,7 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors=
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ in shape")
     n = o.shape[0]
+    _check_ray_budget(n)
     o = o.astype(jnp.float32)
     d = d.astype(jnp.float32)
     t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))

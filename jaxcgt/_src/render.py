@@ -84,8 +84,9 @@ def _check_lights(lights):
 
 
 #: bytes a frame holds per pixel at its peak (rays, hits, surface records, shadow rays and
-#: shading temporaries; measured on Marbles at 1024^2 with margin), by mode
-FRAME_BYTES_PER_PIXEL = {"raycast": 400, "full": 1200}
+#: shading temporaries), by mode: a full Marbles frame's peak RSS grew by 350 bytes per
+#: pixel from 1024^2 to 2048^2; these leave about 2x of margin
+FRAME_BYTES_PER_PIXEL = {"raycast": 400, "full": 800}
 
 
 def check_image_size(width, height, mode="full", budget=None):
@@ -102,7 +103,7 @@ def check_image_size(width, height, mode="full", budget=None):
     if need > have:
         raise MemoryBudgetError(
             f"a {width}x{height} {mode} frame needs about {need / 2**30:.1f} GiB, over the "
-            f"memory budget of {have / 2**30:.1f} GiB (render it in tiles, or set "
+            f"memory budget of {have / 2**30:.1f} GiB (lower the resolution, or raise "
             "JAXCGT_MEMORY_BUDGET)")
     return width, height
 
