@@ -611,10 +611,19 @@ def main(argv=None):
     p.add_argument("--frames", type=int, help="frames per animated scene")
     p.add_argument("--peers", action="store_true",
                    help="Embree (embreex), trimesh and Mitsuba 3 on the same rays, if installed")
+    p.add_argument("--watertight", nargs="?", type=int, const=1_000_000,
+                   help="only the watertightness run: N rays (default 1M) from inside a "
+                        "closed icosphere; --quick runs 20K of them after the scenes")
     p.add_argument("--scale", nargs="?", const="default",
                    help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
                         "workers (comma-separated animated scenes; --frames: farm frames)")
     a = p.parse_args(argv)
+    if a.watertight:
+        rows = bench_watertight(a.watertight, a.runs or 2)
+        print(f"Machine: {_machine()['cpu']}, {os.cpu_count()} cores; "
+              f"{len(jax.local_devices())} XLA devices\n")
+        print(markdown_watertight(rows))
+        return _save_and_check({"machine": _machine(), "watertight": rows}, a.json, rows)
     if a.scale:
         return _main_scale(a)
     if a.animated:
@@ -641,11 +650,55 @@ def main(argv=None):
         result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs)
     if a.peers:
         result["peers"] = [r for r in (bench_peers(n, w, h, runs) for n in scenes) if r]
+    if a.quick:
+        result["watertight"] = bench_watertight(20_000, runs)
     print(markdown(result))
+    if result.get("watertight"):
+        print("\nWatertightness, rays from inside a closed mesh:\n")
+        print(markdown_watertight(result["watertight"]))
     if result.get("peers"):
         print("\nPeers, same rays, same run:\n")
         print(markdown_peers(result["peers"]))
-    return _save_and_check(result, a.json, result["scenes"])
+    return _save_and_check(result, a.json, result["scenes"] + result.get("watertight", []))
+
+
+def bench_watertight(n, runs, subdivisions=6, packet=8):
+    """Watertightness at scale: ``n`` rays from random points inside a closed icosphere
+    (``20 * 4**subdivisions`` triangles) in random directions must all hit. Random rays
+    make no coherent packet, so CGT hands them to the DDA (see `cgt.INCOHERENT`)."""
+    from ._src.scenes import icosphere
+
+    v, f = icosphere(subdivisions)
+    grid = build_grid(v, f)
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(n, 3))
+    p *= (0.9 * rng.random((n, 1)) ** (1 / 3)) / np.linalg.norm(p, axis=1, keepdims=True)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    o = p.astype(np.float32)
+    rows = []
+    for method in ("cgt", "dda"):
+        out = {}
+
+        def run():
+            out["hits"] = intersect(grid, o, d, method=method, packet_size=packet)
+            return out["hits"].t
+        first, med = _time(run, runs)
+        misses = int(np.sum(~np.asarray(out["hits"].hit)))
+        rows.append({"scene": f"icosphere({subdivisions})", "triangles": int(len(f)),
+                     "method": method, "rays": n, "first_s": first, "run_s": med,
+                     "compile_s": max(first - med, 0.0), "mrays_s": n / med / 1e6,
+                     "misses": misses, "mismatches": misses})
+    return rows
+
+
+def markdown_watertight(rows):
+    out = ["| scene | tris | method | rays | misses | run s | Mrays/s | compile s |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['scene']} | {r['triangles']} | {r['method']} | {r['rays']} | "
+                   f"{r['misses']} | {r['run_s']:.2f} | {r['mrays_s']:.2f} | "
+                   f"{r['compile_s']:.1f} |")
+    return "\n".join(out)
 
 
 def _save_and_check(result, path, rows):

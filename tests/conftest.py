@@ -166,3 +166,34 @@ def _fresh_compile_caches():
     jax.clear_caches()
     yield
     jax.clear_caches()
+
+
+def _memory_maps() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as fh:
+            return sum(1 for _ in fh)
+    except OSError:
+        return 0
+
+
+def _max_map_count() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as fh:
+            return int(fh.read())
+    except (OSError, ValueError):
+        return 0
+
+
+MAX_MAPS = _max_map_count()
+
+
+@pytest.fixture(autouse=True)
+def _memory_map_guard():
+    """Why long sessions crashed inside XLA compilation: every loaded XLA:CPU executable
+    holds about 19 memory mappings (measured: 300 small jitted functions took 425 -> 5959
+    maps, 527 after `jax.clear_caches`), and Linux refuses mmap past ``vm.max_map_count``
+    (65530 by default), which LLVM's JIT answers with an abort. Within a module, clear the
+    caches whenever half the limit is in use, so no module can reach it."""
+    yield
+    if MAX_MAPS and _memory_maps() > MAX_MAPS // 2:
+        jax.clear_caches()

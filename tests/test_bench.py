@@ -27,3 +27,10 @@ def test_scale_benchmark_checks_bit_identity_and_reports_imbalance():
     assert res["tiles"][0]["packets"] == 16                  # 32x32 rays in 8x8 packets
     assert res["tiles"][0]["ms_per_packet"] > 0
     assert "steady frames/min" not in bench.markdown_scale(res)
+
+
+def test_watertight_benchmark_counts_misses():
+    rows = bench.bench_watertight(2048, runs=1, subdivisions=3)
+    assert [r["method"] for r in rows] == ["cgt", "dda"]
+    assert all(r["rays"] == 2048 and r["misses"] == 0 and r["run_s"] > 0 for r in rows)
+    assert bench.markdown_watertight(rows).count("\n") == 3

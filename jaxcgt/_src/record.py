@@ -23,9 +23,9 @@ def frame_tris(tris, perm):
 def finish_hits(grid, origins, directions, t, prim) -> Hits:
     """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss).
 
-    ``t`` is recomputed for the winner in the ray's own shear frame, the frame every method
-    tests it in, so it equals the traversal's ``t`` and carries derivatives without the
-    traversal's loop."""
+    ``t`` is recomputed for the winner in the ray's own shear frame (the frame every method
+    tests it in), precisely (`triangle.intersect_canonical`), and carries derivatives
+    without the traversal's loop."""
     fr = ray_frame(directions)
     hit = prim >= 0
     p = jnp.maximum(prim, 0)
@@ -35,7 +35,8 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
     d_p[3] = jnp.zeros_like(d_p[3])
     t_own, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
-                                        tri_p, d_p, frame_normals(grid.normals[p], fr.perm))
+                                        tri_p, d_p, frame_normals(grid.normals[p], fr.perm),
+                                        precise=True)
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),

@@ -62,7 +62,7 @@ def permute_xyz(x, perm):
     return jnp.where(perm == 0, x0, jnp.where(perm == 1, x1, x2))
 
 
-def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
+def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False):
     """Core test in ray-frame coordinates, structure of arrays.
 
     Args:
@@ -73,6 +73,7 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
       d_p: ``(dx, dy, dz, |d|)`` of the ray, permuted; n_p: ``(nx, ny, nz)`` unit triangle
         normals in the same frame (`ray_dir`, `frame_normals`), for the edge-on test and
         the plane's ``t``.
+      precise: refine ``t`` with the barycentrics (see below; for one pair per ray).
       Everything broadcasts (e.g. rays ``(R, 1)`` against triangles ``(1, T)``); keeping the
       big dimension innermost and coordinates apart lets XLA:CPU vectorise (about 2x faster
       than ``(..., 3)`` layouts).
@@ -97,15 +98,19 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p):
     # rounding noise, so the (well-conditioned) world-space n.d decides
     ndot = n_p[0] * d_p[0] + n_p[1] * d_p[1] + n_p[2] * d_p[2]
     ok = ~(neg & pos) & (det != 0) & (jnp.abs(ndot) > EDGE_ON * d_p[3])
+    # t = n.(p - o) / n.d, measured along the normal. The traversals take p = v0; with
+    # ``precise`` (the winner's record, `intersect_triangles`) p = v0 + b1 e1 + b2 e2, whose
+    # n.e1 and n.e2 vanish in exact arithmetic but cancel the rounding of n along the
+    # triangle (on a sliver, eps times its aspect ratio). That costs a third of the DDA's
+    # speed when paid for every pair, so the loops order hits by the cheaper t.
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]       # noqa: E731
     inv = 1.0 / jnp.where(ok, det, 1.0)
     b1, b2 = w1 * inv, w2 * inv
-    # t = n.(p - o) / n.d for the hit point p = v0 + b1 e1 + b2 e2: n.e1 and n.e2 vanish in
-    # exact arithmetic, but keeping them cancels the rounding of n along the triangle (on a
-    # sliver, eps times its aspect ratio), which n.(v0 - o) alone would carry into t
-    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]       # noqa: E731
-    e1 = [tri_p[1][c] - tri_p[0][c] for c in range(3)]
-    e2 = [tri_p[2][c] - tri_p[0][c] for c in range(3)]
-    num = dot(n_p, a0) + b1 * dot(n_p, e1) + b2 * dot(n_p, e2)
+    num = dot(n_p, a0)
+    if precise:
+        e1 = [tri_p[1][c] - tri_p[0][c] for c in range(3)]
+        e2 = [tri_p[2][c] - tri_p[0][c] for c in range(3)]
+        num = num + b1 * dot(n_p, e1) + b2 * dot(n_p, e2)
     t = num / jnp.where(ok, ndot, 1.0)
     hit = ok & (t >= tmin) & (t <= tmax)
     return jnp.where(hit, t, jnp.inf), b1, b2
@@ -222,6 +227,6 @@ def intersect_triangles(origins, directions, tris, tmin=0.0, tmax=jnp.inf):
     tri_s = split_tris(tri_p)
     d_p = jnp.take_along_axis(jnp.asarray(directions, jnp.float32), fr.perm, axis=-1)
     t, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), tmin, tmax, tri_s,
-                                    ray_dir(split_xyz(d_p)), unit_normals(tri_s))
+                                    ray_dir(split_xyz(d_p)), unit_normals(tri_s), precise=True)
     u, v = original_barycentrics(order, b1, b2)
     return t, u, v
