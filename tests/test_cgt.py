@@ -68,7 +68,14 @@ def test_statistics_are_consistent(teapot):
     it = np.asarray(st["iterations"])
     assert it.max() > 0
     assert np.all(np.asarray(st["ray_tests"]) <= 64 * np.asarray(st["tested"]))
-    assert int(np.sum(st["fallback_rays"])) == 0          # coherent primary rays never fall back
+    # coherent primary rays fall back only where a packet straddles a change of dominant
+    # axis: then its minority rays, whose own shear frame differs, go to the DDA
+    dn = np.asarray(d).reshape(npk, 64, 3)
+    ax = np.argmax(np.abs(dn), axis=-1)
+    bins = ax * 2 + (np.take_along_axis(dn, ax[..., None], -1)[..., 0] < 0)
+    minority = 64 - np.max([(bins == b).sum(1) for b in range(6)], axis=0)
+    fb = np.asarray(st["fallback_rays"])
+    assert np.all(fb <= minority) and fb.sum() <= 0.01 * len(o)
 
 
 def test_incoherent_packets_fall_back_and_stay_exact():

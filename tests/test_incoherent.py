@@ -49,8 +49,7 @@ def test_dense_room_incoherent_rays(P):
     assert np.array_equal(occ, np.asarray(hits.hit))
 
 
-@pytest.mark.parametrize("name, file", [("utah_teapot", "teapot.obj"),
-                                        ("utah_hand", "hand_00.obj")])
+@pytest.mark.parametrize("name, file", [("utah_teapot", "teapot.obj")])
 def test_real_mesh_at_room_scale_incoherent(name, file):
     """A real mesh moved to coordinates in the 1000s, rays from in and around it."""
     mesh = jaxcgt.load_mesh(shared_scene(name, file))

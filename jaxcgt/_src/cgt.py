@@ -45,8 +45,11 @@ __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 SLOPE_MAX = 64.0
 
 #: a packet whose frustum covers more than this many times the cells its rays pass through
-#: (summed ray by ray) is incoherent: its rays are traced by the DDA instead
-INCOHERENT = 1.0
+#: (summed ray by ray) is incoherent: its rays are traced by the DDA instead. A CGT cell
+#: visit serves the whole packet, so some waste still pays: at 1.0, camera packets entering
+#: the teapot's grid through a side face were handed over too; at 4.0 none are, while random
+#: rays in a room still go to the DDA
+INCOHERENT = 4.0
 
 STAT_NAMES = ("iterations", "slices", "cells", "refs", "culled", "mailboxed", "tested",
               "ray_tests", "fallback_rays")
@@ -105,8 +108,9 @@ def _setup(grid, o, d, tmin, tmax, active):
     tin, tout, inside = clip_to_grid(og, dg, tmin, tmax, res)
     # major axis and sign: the commonest (dominant world axis, sign) of the packet's rays.
     # A ray is tested in its own shear frame (kz = its dominant axis, as in the single-ray
-    # methods) or not at all: in another frame the shear magnifies the edge functions'
-    # rounding by |d| / |d_K| and grazing or sliver triangles give false hits.
+    # methods) or not at all: in another frame the shear (up to SLOPE_MAX) magnifies the
+    # edge functions' rounding along some edges by |d| / |d_K|, which the edge-on rule and
+    # the tests' tolerances are not made for.
     kz = ray_frame(d).perm[:, 2]
     neg_d = jnp.take_along_axis(d, kz[:, None], axis=-1)[:, 0] < 0
     bin_ = kz * 2 + neg_d.astype(jnp.int32)

@@ -167,15 +167,29 @@ def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cul
     check_tiles(tiles)              # here too: brute force never reaches the sharding
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
     with jax.enable_x64(False):
-        d = f32(d)
-        (a, b), (ia, ib) = jax.tree.map(lax.stop_gradient, direction_scale(d))
-        ds = d * a[:, None] * b[:, None]
-        hits, st = _trace32(grid, f32(o), ds, f32(t0) * ia * ib, f32(t1) * ia * ib, method,
-                            packet_size, any_hit, stats, mailbox, cull, devices, tiles)
-        t = hits.t * a * b
-        bad_t = hits.hit & ((t == jnp.inf) | (t < jnp.finfo(jnp.float32).tiny) & (hits.t > 0))
-        hits = dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf))
-    return hits, st, jnp.any(bad_t)
+        ds, t0, t1, scale = _scale_rays(f32(d), f32(t0), f32(t1))
+        hits, st = _trace32(grid, f32(o), ds, t0, t1, method, packet_size, any_hit, stats,
+                            mailbox, cull, devices, tiles)
+        hits, bad_t = _unscale_hits(hits, scale)
+    return hits, st, bad_t
+
+
+@jax.jit
+def _scale_rays(d, t0, t1):
+    """Directions scaled to about unit length and the interval to match (one compiled
+    call, not a dozen eager ops per batch shape)."""
+    (a, b), (ia, ib) = jax.tree.map(lax.stop_gradient, direction_scale(d))
+    return d * a[:, None] * b[:, None], t0 * ia * ib, t1 * ia * ib, (a, b)
+
+
+@jax.jit
+def _unscale_hits(hits, scale):
+    """``t`` back in the caller's units, and whether any hit left float32's normal range."""
+    a, b = scale
+    t = hits.t * a * b
+    under = (t < jnp.finfo(jnp.float32).tiny) & (hits.t > 0)
+    bad_t = hits.hit & ((t == jnp.inf) | under)
+    return dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf)), jnp.any(bad_t)
 
 
 def _trace32(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,

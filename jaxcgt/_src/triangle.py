@@ -16,8 +16,10 @@ along the triangle's unit normal ``n`` (computed once per build from the two edg
 largest angle, `unit_normals`): ``t = n.(p - o) / n.d`` for the hit point ``p``. The edge
 functions' own ``t = sum(w_i z_i) / det`` projects ``p`` on the shear axis, so the
 barycentrics' rounding (large on a sliver, whose projected area is small) moves it along
-the triangle and into ``t``; along the normal that motion cancels. The error left is about
-``eps * max|v_i - o| / (|d| cos)`` for the angle between the ray and the normal.
+the triangle and into ``t``; along the normal that motion cancels. The winner's ``t`` (see
+``precise``) is within about ``eps * max|v_i - o| / (|d| cos)`` for the angle between the
+ray and the normal; the traversals compare candidates by ``n.(v0 - o) / n.d``, which on a
+sliver can be off by its aspect ratio times that.
 """
 
 from __future__ import annotations
