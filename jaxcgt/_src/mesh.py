@@ -52,7 +52,7 @@ def validate_mesh_arrays(vertices, faces) -> None:
     if f.min() < 0 or f.max() >= v.shape[0]:
         raise ValueError(
             f"face indices out of range [0, {v.shape[0]}): min {f.min()}, max {f.max()}")
-    ext = float(np.max(np.ptp(v[np.unique(f)], axis=0)))
+    ext = float(np.max(np.ptp(v, axis=0)))          # O(V): this runs once per frame too
     if 0 < ext < EXTENT_MIN:
         raise ValueError(f"the mesh spans only {ext:.3g}: below {EXTENT_MIN:.0e} the "
                          "intersection test's float32 products underflow; scale it up")
