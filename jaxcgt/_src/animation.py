@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
-from .mesh import Mesh, read_trimesh
+from .mesh import Mesh, check_file, read_trimesh
 from .scene import Frame, Lights, Material, Scene, make_scene
 
 __all__ = ["Animation", "Keyframes", "RigidMotion", "compose", "interpolate_keyframes",
@@ -261,9 +261,7 @@ def flying_objects(mesh: Mesh, material: Material | None = None, seed: int = 0,
 def _read_bake(path: str, fps: float):
     """``keys (K, V, 3) float32, faces (F, 3) int32, times (K,)`` of an ``.npz`` bake, each
     checked, with errors naming the file."""
-    if os.path.isdir(path) or not os.path.exists(path):
-        raise (ValueError if os.path.isdir(path) else FileNotFoundError)(
-            f"{path}: {'is a directory' if os.path.isdir(path) else 'no such file'}")
+    check_file(path, "an .npz bake")
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}

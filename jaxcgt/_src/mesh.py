@@ -23,7 +23,7 @@ from .errors import COORD_MAX
 #: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
 EXTENT_MIN = 1e-15
 
-__all__ = ["Mesh", "load_mesh", "read_trimesh", "validate_mesh_arrays", "triangle_valid"]
+__all__ = ["Mesh", "load_mesh", "read_trimesh", "check_file", "validate_mesh_arrays", "triangle_valid"]
 
 
 def validate_mesh_arrays(vertices, faces) -> None:
@@ -138,11 +138,12 @@ def _read_obj_lenient(text: str):
     return np.asarray(verts, np.float32), np.asarray(faces, np.int32).reshape(-1, 3)
 
 
-def _check_path(path: str) -> None:
+def check_file(path: str, what: str = "a mesh file") -> None:
+    """FileNotFoundError / ValueError naming ``path`` unless it is an existing file."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such file")
     if os.path.isdir(path):
-        raise ValueError(f"{path}: is a directory, not a mesh file")
+        raise ValueError(f"{path}: is a directory, not {what}")
 
 
 _OBJ_ZERO_INDEX = re.compile(rb"^\s*fo?\s.*?(?<![\d.eE+-])0(?:/|\s|$)", re.MULTILINE)
@@ -162,7 +163,7 @@ def read_trimesh(path: str, ftype: str | None = None):
     ValueError naming the file (trimesh raises many kinds, some from optional modules)."""
     import trimesh
 
-    _check_path(path)
+    check_file(path)
     gz = path.endswith(".gz")
     if ftype is None:
         ftype = os.path.splitext(path[:-3] if gz else path)[1].lstrip(".").lower()

@@ -250,6 +250,6 @@ def load_scene(path, material: Material | None = None, **scene_kwargs):
     if path.endswith(".gz") or not path.lower().endswith((".obj", ".glb", ".gltf")):
         return make_scene([(load_mesh(path), material)], **scene_kwargs)
     tm = read_trimesh(path)
-    if isinstance(tm, tuple):                  # the lenient OBJ reader's (v, f)
-        return make_scene([(load_mesh(path), material)], **scene_kwargs)
+    if isinstance(tm, tuple):                  # the lenient OBJ reader's (v, f): no UVs
+        return make_scene([(Mesh(vertices=tm[0], faces=tm[1]), material)], **scene_kwargs)
     return make_scene([_trimesh_parts(tm, material)], **scene_kwargs)
