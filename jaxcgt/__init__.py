@@ -2,33 +2,36 @@
 
 Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebuild),
 `camera` (primary rays in packet order), `cgt` / `dda` / `brute` (traversals), `triangle`
-(watertight ray/triangle test), `query` (the `intersect` / `occluded` API), `scene`
-(static structure vs per-frame data), `shading`, `render` (full frames), `animation`
-(keyframes, rigid motion, procedural scenes), `animate` (frames to GIF/MP4), `devices`
-(tiles over devices), `distributed` (one frame over processes), `farm` (frames over Dask
-workers).
+(watertight ray/triangle test), `config` (what a query or frame is asked to do), `query`
+(the `intersect` / `occluded` API), `scene` (static structure vs per-frame data, lights),
+`shading`, `render` (full frames), `image` (PNG, GIF, MP4 out), `animation` (keyframes,
+rigid motion), `scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
+(tiles and pixels over devices), `distributed` (one frame over processes), `farm` (frames
+over Dask workers).
+
+Importing jaxcgt changes no global state. On a multi-core CPU call
+`jaxcgt.configure_host_devices()` first, before any JAX computation: one XLA device per
+core runs the traversal 1.6-2.6x faster than XLA's own threads (see `devices`).
 """
 
-from ._src.devices import configure_host_devices as _configure_host_devices
-
-_configure_host_devices()      # one XLA CPU device per core (see jaxcgt/_src/devices.py)
-
-from ._src.animate import AnimationRenderer, FrameTiming, animate  # noqa: E402
+from ._src.animate import AnimationRenderer, FrameTiming, animate
 from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_objects,
                              interpolate_keyframes, load_animation, orbit_camera, view_camera)
 from ._src.camera import Camera, untile
-from ._src.cgt import STAT_NAMES, CGTConfig, packet_frustum
+from ._src.cgt import STAT_NAMES, packet_frustum
+from ._src.config import CGTConfig, RenderConfig, TraceConfig
 from ._src import distributed
-from ._src.devices import TILES, device_loads, tile_order
+from ._src.devices import TILES, configure_host_devices, device_loads, tile_order
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.farm import FarmReport, farm, local_cluster
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
 from ._src.query import METHODS, PACKET_SIZES, intersect, occluded
-from ._src.render import MODES, headlight, render, render_buffers, render_frame, save_image
-from ._src.scene import (Frame, Lights, Material, Materials, Scene, load_scene, make_scene,
-                         point_lights)
+from ._src.image import save_image
+from ._src.render import MODES, render, render_buffers, render_frame
+from ._src.scene import (Frame, Lights, Material, Materials, Scene, headlight, load_scene,
+                         make_scene, point_lights)
 from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
                           animation_by_name, builtin_animation, builtin_scene, checker_texture,
                           default_camera, icosphere, shared_animation)
@@ -41,7 +44,7 @@ __all__ = [
     # meshes, grids, queries
     "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
     "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
-    "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
+    "TraceConfig", "RenderConfig", "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
     "MemoryBudgetError",
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
@@ -53,7 +56,7 @@ __all__ = [
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
     "AnimationRenderer", "FrameTiming", "animate",
     # scale-out
-    "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
+    "configure_host_devices", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
     "local_cluster", "animation_by_name",
     # built-in scenes
     "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",

@@ -13,10 +13,27 @@ import argparse
 import sys
 import time
 
+import jax
+import numpy as np
+
+from ._src import distributed
+from ._src.animate import AnimationRenderer, animate
+from ._src.config import METHODS, MODES, PACKET_SIZES, TILES, RenderConfig
+from ._src.devices import configure_host_devices
+from ._src.farm import farm
+from ._src.image import save_image
+from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
+
+
+def _config(args) -> RenderConfig:
+    """The one configuration a command runs with (validated here, passed whole)."""
+    devices = None if args.cmd == "farm" or getattr(args, "num_processes", 1) > 1 \
+        else args.devices
+    return RenderConfig(mode=args.mode, method=args.method, packet_size=args.packet,
+                        shadows=not args.no_shadows, devices=devices, tiles=args.tiles)
+
 
 def _animation(name):
-    from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
-
     try:
         return animation_by_name(name)
     except FileNotFoundError as err:
@@ -28,22 +45,13 @@ def _animation(name):
 
 
 def _render(args):
-    import jax
-    import numpy as np
-
-    from ._src import distributed
-    from ._src.animate import AnimationRenderer
-    from ._src.render import save_image
-
     if args.num_processes > 1:
         if not args.coordinator:
             raise SystemExit("jaxcgt: --num-processes needs --coordinator HOST:PORT")
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                local_devices=args.devices)
     anim = _animation(args.scene)
-    devices = None if args.num_processes > 1 else args.devices
-    r = AnimationRenderer(anim, args.width, args.height, mode=args.mode, method=args.method,
-                          packet_size=args.packet, devices=devices)
+    r = AnimationRenderer(anim, args.width, args.height, config=_config(args))
     t0 = time.perf_counter()
     img, timing = r.render(args.time)
     jax.block_until_ready(img)
@@ -64,13 +72,10 @@ def _render(args):
 
 
 def _animate(args):
-    from ._src.animate import animate
-
     anim = _animation(args.scene)
     stats = animate(anim, args.output, frames=args.frames, width=args.width,
-                    height=args.height, mode=args.mode, method=args.method,
-                    packet_size=args.packet, fps=args.fps, frames_dir=args.frames_dir,
-                    progress=not args.quiet, devices=args.devices)
+                    height=args.height, config=_config(args), fps=args.fps,
+                    frames_dir=args.frames_dir, progress=not args.quiet)
     print(f"{anim.name}: {anim.scene.num_triangles} triangles, {len(stats)} frames "
           f"{args.width}x{args.height} {args.mode} -> {args.output}")
     print("frame   build ms  primary ms  shade ms  shadows ms  total ms     refs")
@@ -85,14 +90,12 @@ def _animate(args):
 
 
 def _farm(args):
-    from ._src.farm import farm
-
     if args.scheduler is None and args.workers < 1:
         raise SystemExit(f"jaxcgt: --workers must be positive, got {args.workers}")
     try:
         report = farm(args.scene, args.frames_dir, frames=args.frames, width=args.width,
-                      height=args.height, mode=args.mode, method=args.method,
-                      packet_size=args.packet, workers=args.workers, scheduler=args.scheduler,
+                      height=args.height, config=_config(args), workers=args.workers,
+                      scheduler=args.scheduler,
                       devices_per_worker=args.devices or 1,
                       output=args.output, fps=args.fps, progress=not args.quiet)
     except ImportError as err:
@@ -108,12 +111,16 @@ def _common(p, default_mode):
     p.add_argument("scene", help="built-in or shared scene name, .npz bake or mesh path")
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--height", type=int, default=512)
-    p.add_argument("--mode", default=default_mode, choices=["raycast", "full"])
-    p.add_argument("--method", default="cgt", choices=["cgt", "dda", "brute"])
-    p.add_argument("--packet", type=int, default=8, choices=[4, 8, 16])
+    d = RenderConfig()
+    p.add_argument("--mode", default=default_mode, choices=MODES)
+    p.add_argument("--method", default=d.method, choices=METHODS)
+    p.add_argument("--packet", type=int, default=d.packet_size, choices=PACKET_SIZES)
+    p.add_argument("--tiles", default=d.tiles, choices=TILES,
+                   help="how each frame's tiles are dealt to devices")
+    p.add_argument("--no-shadows", action="store_true", help="full mode without shadow rays")
     p.add_argument("--devices", type=int, default=None,
                    help="XLA host devices to shard each frame's tiles over (default: one "
-                   "per core)")
+                   "per core; farm: per worker)")
 
 
 def main(argv=None):
@@ -156,10 +163,9 @@ def main(argv=None):
         val = getattr(args, name)
         if val is not None and val < 1:
             p.error(f"--{name} must be positive, got {val}")
-    if args.devices is not None and args.cmd != "farm":
-        from ._src.devices import configure_host_devices
-        configure_host_devices(args.devices)       # effective unless JAX already started
     try:
+        if args.cmd != "farm":         # farm workers get their count from the farm
+            configure_host_devices(args.devices)
         {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
     except (ValueError, TypeError, OSError, MemoryError, ImportError) as err:
         # bad input (files, sizes, values) and missing extras: one clear line, no traceback

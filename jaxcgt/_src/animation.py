@@ -23,7 +23,8 @@ import numpy as np
 
 from .camera import Camera
 from .mesh import Mesh, check_file, read_trimesh
-from .scene import Frame, Lights, Material, Scene, make_scene
+from .scene import (Frame, Lights, Material, Scene, headlight, load_scene, make_scene,
+                    trimesh_parts)
 
 __all__ = ["Animation", "Keyframes", "RigidMotion", "compose", "interpolate_keyframes",
            "load_animation", "connected_components", "flying_objects", "orbit_camera"]
@@ -84,7 +85,7 @@ class Keyframes:
         return interpolate_keyframes(self.times, self.keys, t, self.loop)
 
 
-def _rotation(axis, angle):
+def rotation(axis, angle):
     """``(n, 3, 3)`` rotations about unit ``axis (n, 3)`` by ``angle (n,)`` (Rodrigues)."""
     axis = np.asarray(axis, np.float64)
     axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
@@ -198,7 +199,6 @@ def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="sc
         if camera is None:
             anim.camera = cam
         if lights is None:
-            from .render import headlight
             anim.lights = headlight(cam, float(np.linalg.norm(hi - lo)))
     return anim
 
@@ -249,7 +249,7 @@ def flying_objects(mesh: Mesh, material: Material | None = None, seed: int = 0,
     w = 2 * np.pi / duration
 
     def pose(t):
-        R = _rotation(axes, rates * t)
+        R = rotation(axes, rates * t)
         T = vel * (np.sin(w * t + phase) - np.sin(phase))[:, None] / w
         return R, T
     motion = RigidMotion(rest=v, labels=labels, pose=pose)
@@ -303,7 +303,6 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
     - any mesh file (OBJ/PLY/GLB/glTF, textures where trimesh finds them): static geometry
       seen by a camera orbiting it.
     """
-    from .scene import _trimesh_parts
 
     path = os.fspath(path)
     material = material or Material(specular=(0.2, 0.2, 0.2))
@@ -319,20 +318,18 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
             tm = read_trimesh(os.fspath(texture_from))
             if isinstance(tm, tuple):
                 raise ValueError(f"{texture_from}: no UVs or texture found")
-            _, material, uv = _trimesh_parts(tm, material)
+            _, material, uv = trimesh_parts(tm, material)
             if uv is not None and len(uv) != len(keys[0]):
                 raise ValueError(f"{texture_from}: {len(uv)} UVs for {len(keys[0])} vertices")
         duration = kf.duration + (float(times[1] - times[0]) if len(times) > 1 else 1.0)
         part = (mesh, material, kf) + ((uv,) if uv is not None else ())
         return compose([part], duration=duration, fps=fps,
                        name=os.path.splitext(os.path.basename(path))[0])
-    from .scene import load_scene
     scene, v = load_scene(path, material)
     lo, hi = np.asarray(v).min(0), np.asarray(v).max(0)
     cam = orbit_camera(lo, hi)
 
     def lights(t):
-        from .render import headlight
         return headlight(cam(t), float(np.linalg.norm(hi - lo)))
     return Animation(scene=scene, vertices=lambda t: v, camera=cam, lights=lights,
                      duration=4.0, fps=fps, name=os.path.splitext(os.path.basename(path))[0])

@@ -7,13 +7,15 @@ so that each packet is a ``P x P`` screen tile (the coherent case the paper is b
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .numerics import safe_normalize
 
-__all__ = ["Camera", "tile_order", "untile"]
+__all__ = ["Camera", "check_camera", "pixel_order", "untile"]
 
 
 @jax.tree_util.register_dataclass
@@ -54,7 +56,7 @@ class Camera:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         P = packet_size
         hp, wp = -(-height // P) * P, -(-width // P) * P
-        yy, xx = tile_order(hp, wp, P)
+        yy, xx = pixel_order(hp, wp, P)
         aspect = self.aspect if self.aspect is not None else width / height
         tan_half = jnp.tan(jnp.deg2rad(self.fov) * 0.5)
         sx = ((xx + 0.5) / width * 2.0 - 1.0) * tan_half * aspect
@@ -65,7 +67,27 @@ class Camera:
         return o, d
 
 
-def tile_order(hp: int, wp: int, P: int):
+def check_camera(camera) -> None:
+    """Raise unless ``camera`` is a `Camera` with finite values that define a view
+    (values under a trace are checked on the device, see `errors.result_code`)."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a jaxcgt.Camera, got {type(camera)}")
+    leaves = [camera.eye, camera.target, camera.up, camera.fov]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    eye, tgt, up, fov = (np.asarray(x, np.float64) for x in leaves)
+    for name, a in (("eye", eye), ("target", tgt), ("up", up), ("fov", fov)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"camera.{name} contains NaN or inf")
+    if np.linalg.norm(tgt - eye) == 0:
+        raise ValueError("camera.eye and camera.target coincide")
+    if np.linalg.norm(np.cross(tgt - eye, up)) <= 1e-12 * np.linalg.norm(tgt - eye):
+        raise ValueError("camera.up is parallel to the view direction")
+    if not 0 < float(fov) < 180:
+        raise ValueError(f"camera.fov must be in (0, 180) degrees, got {float(fov)}")
+
+
+def pixel_order(hp: int, wp: int, P: int):
     """Pixel ``(y, x)`` of each ray index when rays go tile by tile, row-major inside."""
     i = jnp.arange(hp * wp)
     tile, inner = i // (P * P), i % (P * P)
@@ -75,8 +97,10 @@ def tile_order(hp: int, wp: int, P: int):
     return y.astype(jnp.float32), x.astype(jnp.float32)
 
 
+@functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
 def untile(values, width: int, height: int, packet_size: int = 8):
-    """Inverse of the tile order: ``(Hp * Wp, ...)`` per-ray values -> ``(H, W, ...)``."""
+    """Inverse of the tile order: ``(Hp * Wp, ...)`` per-ray values -> ``(H, W, ...)``
+    (one compiled call per image size)."""
     P = packet_size
     hp, wp = -(-height // P) * P, -(-width // P) * P
     rest = values.shape[1:]

@@ -30,8 +30,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
+from .config import CGTConfig
 from .dda import clip_to_grid, dda_tp
 from .grid import CELL_EPS
 from .hits import closest, merge
@@ -53,25 +55,6 @@ INCOHERENT = 4.0
 
 STAT_NAMES = ("iterations", "slices", "cells", "refs", "culled", "mailboxed", "tested",
               "ray_tests", "fallback_rays")
-
-
-@dataclasses.dataclass(frozen=True)
-class CGTConfig:
-    """Static configuration of the packet traversal (hashable: a jit static argument)."""
-
-    packet_size: int = 8      # P: packets are P x P rays
-    fetch: int = 64           # references fetched per iteration
-    test: int = 16            # triangles tested against the packet per iteration
-    window: int = 16          # cell runs (segments) visible to one fetch
-    lookahead: int = 4        # slices visible to one fetch
-    mailbox_size: int = 64    # per-packet mailbox: ids of the last tested triangles
-    mailbox: bool = True
-    cull: bool = True
-    any_hit: bool = False
-    stats: bool = False
-    batch: int = 32           # packet slots (persistent) or packets per vmapped while-loop
-    dda_batch: int = 256      # rays per fallback DDA chunk
-    persistent: bool = True   # refill a finished packet's slot with the next packet
 
 
 class _Setup(NamedTuple):
@@ -455,8 +438,6 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     ``(K, U, V)``, and per slice walked, in walking order, ``k`` (the grid index along K)
     and the inclusive cell box ``u0, u1, v0, v1`` that CGT visits there.
     """
-    import numpy as np
-
     o = jnp.asarray(origins, jnp.float32)
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]

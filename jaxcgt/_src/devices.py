@@ -2,10 +2,10 @@
 
 On this project's 2-core CPU machines XLA's own threading slows a vmapped while-loop tracer,
 while one host device per core, each running its own loop on its share of the packets, was
-measured 2.6x faster (BENCHMARKS.md). `jaxcgt` therefore asks XLA for one CPU device per core
-when it is imported before JAX's backend starts (opt out with ``JAXCGT_HOST_DEVICES=0``, or set
-``--xla_force_host_platform_device_count`` yourself). Results do not depend on the number of
-devices: every packet is traced the same way wherever it runs.
+measured 1.6-2.6x faster (BENCHMARKS.md). JAX starts with one CPU device, so a program asks
+for more with `configure_host_devices` before its first JAX computation (the CLI, the farm's
+workers and the benchmark do; importing jaxcgt changes nothing). Results do not depend on
+the number of devices: every packet is traced the same way wherever it runs.
 
 Tiles are interleaved over devices (``tiles="interleaved"``, see `tile_order`) because
 neighbouring tiles cost alike: a contiguous split hands one device the sky and another the
@@ -13,64 +13,61 @@ geometry (BENCHMARKS.md measures the imbalance of each assignment). The grid is
 replicated. After `jax.distributed.initialize` the default mesh is every device of every
 process: each process then must make the same call with the same arguments (JAX's
 multi-controller model), and each gets the whole result.
+
+The per-pixel stages of a frame (surface records, shading) run over the same devices in
+fixed-size row chunks (`pixel_plan`, `by_pixel`).
 """
 
 from __future__ import annotations
 
 import functools
 import os
-import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .config import TILES, check_devices, one_of
+
 __all__ = ["configure_host_devices", "shard_rays", "device_mesh", "device_loads", "tile_order",
-           "TILES"]
+           "pixel_plan", "by_pixel", "TILES"]
 
-#: tile-to-device assignments (see `tile_order`)
-TILES = ("interleaved", "strided", "contiguous")
-
-_FLAG = "--xla_force_host_platform_device_count"
+#: the environment variable JAX reads its CPU device count from (children inherit it)
+DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
 
 
-def _backends_started() -> bool | None:
-    try:
-        from jax._src import xla_bridge
-        return bool(xla_bridge.backends_are_initialized())
-    except Exception:      # private API moved: assume started, leave XLA as it is
-        return None
+def configure_host_devices(count: int | None = None) -> int | None:
+    """Ask XLA for ``count`` CPU devices: one per core by default (or
+    ``$JAXCGT_HOST_DEVICES``; ``0`` there opts out, and so does a count already given in
+    ``$JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS``). Returns the count asked for, or None when
+    left to the environment.
 
-
-def without_device_count(flags: str) -> str:
-    """``XLA_FLAGS`` minus any forced host device count (for a child process that sets
-    its own)."""
-    return " ".join(re.sub(_FLAG + r"=\S*", "", flags).split())
-
-
-def check_tiles(tiles: str) -> None:
-    if tiles not in TILES:
-        raise ValueError(f"tiles must be one of {TILES}, got {tiles!r}")
-
-
-def configure_host_devices(count: int | None = None) -> bool:
-    """Request ``count`` XLA CPU devices (default: ``$JAXCGT_HOST_DEVICES`` or one per
-    core), if JAX's backend has not started yet. An explicit ``count`` replaces a count
-    already in ``XLA_FLAGS``. Returns whether the request can still take effect."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _backends_started() is not False:
-        return False
+    Call it once, right after ``import jaxcgt`` and before any JAX computation: JAX fixes
+    its devices when its backend starts. Called later with a different count it raises
+    RuntimeError (a notebook: restart the kernel and make it the first cell, or set
+    ``JAX_NUM_CPU_DEVICES`` before starting Jupyter). It only changes the CPU platform.
+    """
     if count is None:
         want = os.environ.get("JAXCGT_HOST_DEVICES", "")
-        if want == "0" or _FLAG in flags:
-            return True
+        if (want == "0" or os.environ.get(DEVICE_COUNT_ENV)
+                or "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")):
+            return None
         count = int(want) if want.isdigit() else (os.cpu_count() or 1)
-    flags = without_device_count(flags)
-    if count > 1:
-        flags = f"{flags} {_FLAG}={int(count)}".strip()
-    os.environ["XLA_FLAGS"] = flags
-    return True
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count must be a positive int, got {count!r}")
+    count = int(count)
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        have = len(jax.devices("cpu"))
+        if have != count:
+            raise RuntimeError(
+                f"jaxcgt.configure_host_devices({count}): JAX has already started with "
+                f"{have} CPU device(s). Call it right after importing jaxcgt, before any JAX "
+                "computation (in a notebook: restart the kernel and make it the first cell), "
+                f"or set {DEVICE_COUNT_ENV}={count} in the environment") from None
+    return count
 
 
 @functools.lru_cache(maxsize=None)
@@ -85,17 +82,15 @@ def device_mesh(devices=None, traced: bool = False) -> Mesh | None:
     `jax.distributed.initialize`; one device inside a caller's trace), ``"all"`` for the
     same outside a trace too, or an int: the first ``devices`` local devices.
     """
+    check_devices(devices)
     if devices is None and traced:
         return None
     if devices is None or devices == "all":
         if jax.process_count() > 1 and not traced:     # traced values are process-local
             return Mesh(np.array(jax.devices()), ("rays",))
         ndev = len(jax.local_devices())
-    elif (isinstance(devices, (int, np.integer)) and not isinstance(devices, bool)
-          and devices >= 1):
-        ndev = min(int(devices), len(jax.local_devices()))
     else:
-        raise ValueError(f"devices must be None, 'all' or a positive int, got {devices!r}")
+        ndev = min(int(devices), len(jax.local_devices()))
     return _local_mesh(ndev) if ndev > 1 else None
 
 
@@ -110,7 +105,7 @@ def tile_order(num_packets: int, num_devices: int, tiles: str = "interleaved") -
     with the image when ``D`` divides the tiles per row; ``"contiguous"`` gives each device
     one block.
     """
-    check_tiles(tiles)
+    one_of("tiles", tiles, TILES)
     per = -(-num_packets // num_devices)
     i = np.arange(per * num_devices)
     if tiles == "contiguous":
@@ -148,7 +143,7 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     and a failing result-code check on one of them would leave the others waiting forever.
     Pass ``devices`` explicitly to shard there anyway.
     """
-    check_tiles(tiles)
+    one_of("tiles", tiles, TILES)
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, rays)))
     mesh = device_mesh(devices, traced)
     n = rays[0].shape[0]
@@ -208,3 +203,47 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
             a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec()))
         return a
     return jax.tree.map(trim, out)
+
+
+#: rows per chunk of the per-pixel stages (at most; a power of two dividing the ray count)
+PIXEL_CHUNK = 4096
+
+
+def pixel_plan(n: int, mesh):
+    """``(chunk, mesh)`` for the per-pixel stages of ``n`` rays over the device ``mesh``.
+
+    Surface and shading run as a loop over chunks of ``chunk`` rows, the same compiled
+    chunk on any number of devices: XLA compiles a whole-array stage differently for
+    different row counts (measured: 1-ulp differences between 1 and 2 devices), a fixed
+    chunk keeps the image bit-identical. The chunks are split over ``mesh`` when they
+    divide evenly (else the stage runs on one device); ``(None, None)`` when no chunk
+    divides ``n`` (whole-array stages)."""
+    chunk = PIXEL_CHUNK
+    while chunk > 8 and (n % chunk or n // chunk < 16):
+        chunk //= 2
+    if n % chunk:
+        return None, None
+    ok = mesh is not None and (n // chunk) % mesh.size == 0
+    return chunk, (mesh if ok else None)
+
+
+def _rows(fn, chunk, *arrays):
+    """``fn`` over consecutive ``chunk``-row slices of per-pixel arrays (a `lax.map`)."""
+    n = jax.tree.leaves(arrays)[0].shape[0]
+    split = jax.tree.map(lambda a: a.reshape((n // chunk, chunk) + a.shape[1:]), arrays)
+    out = jax.lax.map(lambda xs: fn(*xs), split)
+    return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
+
+
+def by_pixel(fn, chunk, mesh, replicated, pixels):
+    """``fn(*replicated, *pixels)`` chunk by chunk, on each device's rows of ``pixels``
+    (inside a jitted stage; ``chunk`` and ``mesh`` from `pixel_plan`)."""
+    def run(*args):
+        rep, pix = args[:len(replicated)], args[len(replicated):]
+        return _rows(lambda *xs: fn(*rep, *xs), chunk, *pix)
+    if mesh is None:
+        return run(*replicated, *pixels)
+    P = PartitionSpec
+    return jax.shard_map(run, mesh=mesh, in_specs=(P(),) * len(replicated) + (P("rays"),)
+                         * len(pixels), out_specs=P("rays"), check_vma=False)(
+                             *replicated, *pixels)

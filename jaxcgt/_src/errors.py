@@ -12,6 +12,9 @@ are all misses (``prim = -1``).
 
 from __future__ import annotations
 
+import enum
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,8 +30,8 @@ ERRORS = ("raise", "return")
 COORD_MAX = 1e18
 
 
-class ResultCode:
-    """Bit flags of a query's result code (0: success)."""
+class ResultCode(enum.IntFlag):
+    """Bit flags of a query's result code (0: success); ``.message`` says what failed."""
 
     OK = 0
     GRID_OVERFLOW = 1           # the grid needed more references than its bucket holds
@@ -41,22 +44,28 @@ class ResultCode:
     T_RANGE = 128               # a hit's t does not fit float32 in the caller's units
     BAD_FRAME = 256             # NaN / inf in the camera or lights, or negative intensity
 
-    MESSAGES = {
-        GRID_OVERFLOW: "the grid overflowed its reference capacity (rebuild it with "
-                       "jaxcgt.build_grid, which grows the bucket)",
-        NONFINITE_RAYS: "origins or directions contain NaN or inf",
-        ZERO_DIRECTION: "directions contain zero-length vectors",
-        BAD_INTERVAL: "tmin > tmax (or NaN) for some rays",
-        NONFINITE_VERTICES: "vertices contain NaN or inf",
-        COORD_RANGE: f"coordinates beyond +-{COORD_MAX:.0e} (the intersection test's float32 "
-                     "products would overflow; move the scene nearer the origin or rescale it)",
-        TINY_DIRECTION: "directions shorter than 1.2e-38 (denormal: XLA flushes them to "
-                        "zero; scale them up)",
-        BAD_FRAME: "the camera or lights contain NaN or inf, or a light intensity is "
-                   "negative",
-        T_RANGE: "a hit's t overflows or underflows float32 in the units of its direction "
-                 "(scale the directions towards unit length)",
-    }
+    @property
+    def message(self) -> str:
+        return _MESSAGES.get(int(self), "ok" if int(self) == 0 else describe(int(self)))
+
+
+_MESSAGES = {
+    ResultCode.GRID_OVERFLOW: "the grid overflowed its reference capacity (rebuild it with "
+                              "jaxcgt.build_grid, which grows the bucket)",
+    ResultCode.NONFINITE_RAYS: "origins or directions contain NaN or inf",
+    ResultCode.ZERO_DIRECTION: "directions contain zero-length vectors",
+    ResultCode.BAD_INTERVAL: "tmin > tmax (or NaN) for some rays",
+    ResultCode.NONFINITE_VERTICES: "vertices contain NaN or inf",
+    ResultCode.COORD_RANGE: f"coordinates beyond +-{COORD_MAX:.0e} (the intersection test's "
+                            "float32 products would overflow; move the scene nearer the "
+                            "origin or rescale it)",
+    ResultCode.TINY_DIRECTION: "directions shorter than 1.2e-38 (denormal: XLA flushes them "
+                               "to zero; scale them up)",
+    ResultCode.BAD_FRAME: "the camera or lights contain NaN or inf, or a light intensity is "
+                          "negative",
+    ResultCode.T_RANGE: "a hit's t overflows or underflows float32 in the units of its "
+                        "direction (scale the directions towards unit length)",
+}
 
 
 def describe(code) -> str:
@@ -64,7 +73,7 @@ def describe(code) -> str:
     c = int(np.bitwise_or.reduce(np.asarray(code, np.int64).ravel())) if np.size(code) else 0
     if c == 0:
         return "ok"
-    return "; ".join(msg for bit, msg in ResultCode.MESSAGES.items() if c & bit)
+    return "; ".join(msg for bit, msg in _MESSAGES.items() if c & bit)
 
 
 def check(code) -> None:
@@ -144,8 +153,6 @@ def _parse_bytes(text: str) -> int:
 def memory_budget(budget=None) -> int:
     """Bytes a single build may use: ``budget`` (int or "8G"), else ``$JAXCGT_MEMORY_BUDGET``,
     else three quarters of physical memory."""
-    import os
-
     if budget is None:
         budget = os.environ.get("JAXCGT_MEMORY_BUDGET")
     if budget is None:

@@ -21,10 +21,14 @@ import os
 import time
 import uuid
 
-from .animate import AnimationRenderer, check_video_path, write_video
+from tqdm.auto import tqdm
+
+from .animate import AnimationRenderer
 from .animation import Animation
-from .devices import without_device_count
-from .render import to_uint8
+from .config import RenderConfig, resolve
+from .devices import DEVICE_COUNT_ENV
+from .image import check_video_path, to_uint8, write_video
+from .scenes import animation_by_name
 
 __all__ = ["farm", "FarmReport", "local_cluster", "frame_path", "JOURNAL"]
 
@@ -80,8 +84,6 @@ _RENDERERS: dict = {}      # per worker process: job token -> AnimationRenderer
 def _renderer(job: _Job, scene):
     r = _RENDERERS.get(job.token)
     if r is None:
-        from .scenes import animation_by_name
-
         anim = animation_by_name(scene) if isinstance(scene, str) else scene
         r = AnimationRenderer(anim, job.width, job.height, **dict(job.options))
         _RENDERERS.clear()                     # one job at a time per worker
@@ -154,15 +156,14 @@ def local_cluster(workers: int = 2, devices_per_worker: int = 1):
         from distributed import LocalCluster
     except ImportError as err:
         raise ImportError("the farm needs Dask: pip install 'jaxcgt[farm]'") from err
-    env = {"JAXCGT_HOST_DEVICES": str(int(devices_per_worker)),
-           "XLA_FLAGS": without_device_count(os.environ.get("XLA_FLAGS", ""))}
+    env = {DEVICE_COUNT_ENV: str(int(devices_per_worker))}    # read when JAX starts there
     return LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
                         dashboard_address=None, env=env)
 
 
 def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
-         height: int = 256, mode: str = "full", method: str = "cgt", packet_size: int = 8,
-         workers: int = 2, devices_per_worker: int = 1, scheduler=None,
+         height: int = 256, config: RenderConfig | None = None, mode: str | None = None,
+         method: str | None = None, packet_size: int | None = None, workers: int = 2, devices_per_worker: int = 1, scheduler=None,
          pin: bool | None = None, output=None,
          fps: float | None = None, progress: bool = True, **renderer_kw) -> FarmReport:
     """Render ``frames`` frames of ``scene`` on Dask workers into ``frames_dir``.
@@ -170,6 +171,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     Args:
       scene: a name `jaxcgt.cli` knows (a built-in or shared scene, an ``.npz`` or mesh
         path: each worker builds it itself) or an `Animation` (sent to each worker once).
+      config, mode, method, packet_size: as in `jaxcgt.render_frame` (``renderer_kw``
+        go to each worker's `AnimationRenderer`).
       scheduler: None for a `local_cluster` of ``workers`` processes; a Dask scheduler
         address (``"tcp://host:8786"``, workers must share ``frames_dir``) or a
         ``distributed.Client``.
@@ -188,8 +191,6 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
         from distributed import Client, as_completed
     except ImportError as err:
         raise ImportError("the farm needs Dask: pip install 'jaxcgt[farm]'") from err
-    from .scenes import animation_by_name
-
     if isinstance(scene, str):
         anim = animation_by_name(scene)
     elif isinstance(scene, Animation):
@@ -202,7 +203,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     times = [float(t) for t in anim.times(frames)]
     frames_dir = os.path.abspath(os.fspath(frames_dir))
     os.makedirs(frames_dir, exist_ok=True)
-    options = dict(mode=mode, method=method, packet_size=packet_size, **renderer_kw)
+    config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size)
+    options = dict(config=config, **renderer_kw)
     job = _Job(token=uuid.uuid4().hex, frames_dir=frames_dir, width=int(width),
                height=int(height), options=tuple(sorted(options.items())))
     todo = [k for k in range(len(times)) if not os.path.exists(frame_path(frames_dir, k))]
@@ -226,7 +228,6 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
             payload = scene if isinstance(scene, str) else client.scatter(anim, broadcast=True)
             futures = [client.submit(_render_task, job, payload, k, times[k], pure=False,
                                      key=f"jaxcgt-frame-{job.token}-{k}") for k in todo]
-            from tqdm.auto import tqdm
             with tqdm(total=len(todo), desc=f"farm {anim.name}", unit="frame",
                       disable=not progress) as bar:
                 for fut in as_completed(futures):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .errors import MemoryBudgetError, memory_budget
 from .mesh import Mesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
 from .triangle import canonical_triangles, world_normals
@@ -227,7 +228,6 @@ def build_bytes(num_triangles: int, resolution, capacity: int) -> int:
 
 
 def _check_budget(num_triangles, resolution, capacity, budget):
-    from .errors import MemoryBudgetError, memory_budget
     need = build_bytes(num_triangles, resolution, capacity)
     have = memory_budget(budget)
     if need > have:
@@ -236,6 +236,16 @@ def _check_budget(num_triangles, resolution, capacity, budget):
             f"{capacity} references needs about {need / 2**30:.2f} GiB, over the memory "
             f"budget of {have / 2**30:.2f} GiB (set memory_budget= or JAXCGT_MEMORY_BUDGET, "
             "or lower cells_per_triangle)")
+
+
+def default_resolution(tris, cells_per_triangle: float = 4.0):
+    """`grid_resolution` of concrete ``(F, 3, 3)`` triangles, from the bounds and count of
+    the valid ones (all of them when none is valid)."""
+    t = np.asarray(tris)
+    valid = np.asarray(triangle_valid(jnp.asarray(t)))
+    pts = t[valid] if valid.any() else t
+    return grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)), int(valid.sum()),
+                           cells_per_triangle)
 
 
 def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: float = 4.0,
@@ -255,34 +265,42 @@ def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: flo
         3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
         allocating (`build_bytes` is the estimate).
     """
+    if isinstance(vertices, Mesh):
+        if faces is not None:
+            raise ValueError("pass either a Mesh or (vertices, faces), not both")
+        vertices, faces = vertices.vertices, vertices.faces       # checked when made
+    elif faces is None:
+        raise ValueError("faces is required when vertices is an array")
+    else:
+        validate_mesh_arrays(vertices, faces)
+    return build_checked(vertices, faces, resolution=resolution,
+                         cells_per_triangle=cells_per_triangle, capacity=capacity,
+                         tighten=tighten, density=density, memory_budget=memory_budget)
+
+
+def build_checked(vertices, faces, *, resolution=None, cells_per_triangle: float = 4.0,
+                  capacity: int | None = None, tighten: bool = False,
+                  density: float | None = None, memory_budget=None) -> Grid:
+    """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
+    made, a frame's vertices by its per-frame check): no host copy of them here."""
     if density is not None:
         cells_per_triangle = density
     if not cells_per_triangle > 0:
         raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
-    if isinstance(vertices, Mesh):
-        if faces is not None:
-            raise ValueError("pass either a Mesh or (vertices, faces), not both")
-        vertices, faces = vertices.vertices, vertices.faces
-    if faces is None:
-        raise ValueError("faces is required when vertices is an array")
     traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
-    if not traced:
-        validate_mesh_arrays(vertices, faces)
     tris = jnp.asarray(vertices, jnp.float32)[jnp.asarray(faces, jnp.int32)]
     if resolution is None:
         if traced:
-            raise ValueError("resolution must be given when building inside jit")
-        t = np.asarray(tris)
-        valid = np.asarray(triangle_valid(tris))
-        pts = t[valid] if valid.any() else t
-        resolution = grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)),
-                                     int(valid.sum()), cells_per_triangle)
+            raise ValueError("build_grid under a transformation (jit, grad, vmap) needs a "
+                             "static resolution=")
+        resolution = default_resolution(tris, cells_per_triangle)
     resolution = tuple(int(r) for r in resolution)
     if len(resolution) != 3 or min(resolution) < 1:
         raise ValueError(f"resolution must be three positive ints, got {resolution}")
     if capacity is None:
         if traced:
-            raise ValueError("capacity must be given when building inside jit")
+            raise ValueError("build_grid under a transformation (jit, grad, vmap) needs a "
+                             "static capacity=")
         capacity = int(count_references(tris, resolution))
     capacity = next_pow2(max(int(capacity), 1024))
     if not traced:

@@ -23,39 +23,62 @@ from .errors import COORD_MAX
 #: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
 EXTENT_MIN = 1e-15
 
-__all__ = ["Mesh", "load_mesh", "read_trimesh", "check_file", "validate_mesh_arrays", "triangle_valid"]
+__all__ = ["Mesh", "load_mesh", "read_trimesh", "check_file", "validate_mesh_arrays",
+           "check_vertices", "check_faces", "triangle_valid"]
+
+
+def check_vertices(vertices, name: str = "vertices") -> None:
+    """Raise ValueError unless ``vertices`` are ``(V, 3)`` finite floats the float32 test
+    can use (per-frame data: checked once per frame; skipped under a trace, where the
+    result code checks them on the device)."""
+    if isinstance(vertices, jax.core.Tracer):
+        return
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (V, 3), got {v.shape}")
+    if not np.issubdtype(v.dtype, np.floating):
+        raise ValueError(f"{name} must be floating point, got dtype {v.dtype}")
+    if v.shape[0] == 0:
+        raise ValueError(f"empty mesh: {name} has no rows")
+    if not np.all(np.isfinite(v)):
+        bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
+        raise ValueError(f"{name} contain NaN or inf ({bad} vertices)")
+    if np.max(np.abs(v)) > COORD_MAX:
+        raise ValueError(f"{name} have coordinates beyond +-{COORD_MAX:.0e} (largest "
+                         f"{float(np.max(np.abs(v))):.3g}), where the float32 intersection test "
+                         "overflows; move the scene nearer the origin or rescale it")
+    ext = float(np.max(np.ptp(v, axis=0)))          # O(V): this runs once per frame
+    if 0 < ext < EXTENT_MIN:
+        raise ValueError(f"the mesh spans only {ext:.3g}: below {EXTENT_MIN:.0e} the "
+                         "intersection test's float32 products underflow; scale it up")
+
+
+def check_faces(faces, num_vertices: int) -> None:
+    """Raise ValueError unless ``faces`` are ``(F, 3)`` integer indices into
+    ``num_vertices`` vertices (static data: checked once, when a mesh or scene is made)."""
+    if isinstance(faces, jax.core.Tracer):
+        return
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[-1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
+    if f.shape[0] == 0:
+        raise ValueError(f"empty mesh: {num_vertices} vertices, 0 faces")
+    if f.min() < 0 or f.max() >= num_vertices:
+        raise ValueError(
+            f"face indices out of range [0, {num_vertices}): min {f.min()}, max {f.max()}")
 
 
 def validate_mesh_arrays(vertices, faces) -> None:
     """Raise ValueError when (vertices, faces) cannot describe a triangle mesh."""
     if isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer):
         return  # inside a trace: checked when the caller built the mesh
-    v = np.asarray(vertices)
     f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[-1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[-1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
-    if not np.issubdtype(v.dtype, np.floating):
-        raise ValueError(f"vertices must be floating point, got dtype {v.dtype}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
-    if v.shape[0] == 0 or f.shape[0] == 0:
-        raise ValueError(f"empty mesh: {v.shape[0]} vertices, {f.shape[0]} faces")
-    if not np.all(np.isfinite(v)):
-        bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
-        raise ValueError(f"vertices contain NaN or inf ({bad} vertices)")
-    if np.max(np.abs(v)) > COORD_MAX:
-        raise ValueError(f"vertices have coordinates beyond +-{COORD_MAX:.0e} (largest "
-                         f"{float(np.max(np.abs(v))):.3g}), where the float32 intersection test "
-                         "overflows; move the scene nearer the origin or rescale it")
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise ValueError(
-            f"face indices out of range [0, {v.shape[0]}): min {f.min()}, max {f.max()}")
-    ext = float(np.max(np.ptp(v, axis=0)))          # O(V): this runs once per frame too
-    if 0 < ext < EXTENT_MIN:
-        raise ValueError(f"the mesh spans only {ext:.3g}: below {EXTENT_MIN:.0e} the "
-                         "intersection test's float32 products underflow; scale it up")
+    if f.ndim == 2 and f.shape[-1] == 3 and f.shape[0] == 0:
+        raise ValueError(f"empty mesh: {np.shape(vertices)[0]} vertices, 0 faces")
+    check_vertices(vertices)
+    check_faces(faces, np.shape(vertices)[0])
 
 
 def triangle_valid(tris):

@@ -16,18 +16,16 @@ import numpy as np
 from jax import lax
 
 from .brute import trace_brute
-from .cgt import STAT_NAMES, CGTConfig, trace_cgt
+from .cgt import STAT_NAMES, trace_cgt
+from .config import METHODS, PACKET_SIZES, TraceConfig, resolve
 from .dda import trace_dda
-from .devices import check_tiles, shard_rays
+from .devices import shard_rays
 from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, memory_budget,
                      raise_in_jit, result_code)
 from .grid import Grid
 from .hits import Hits
 
-__all__ = ["intersect", "occluded", "METHODS", "PACKET_SIZES"]
-
-METHODS = ("cgt", "dda", "brute")
-PACKET_SIZES = (4, 8, 16)
+__all__ = ["intersect", "occluded", "trace", "METHODS", "PACKET_SIZES"]
 
 
 def _concrete(x) -> bool:
@@ -47,7 +45,7 @@ def _check_ray_budget(n: int) -> None:
                                 "raise JAXCGT_MEMORY_BUDGET)")
 
 
-def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors="raise"):
+def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
     """Static checks (always raise), then value checks: on the host for concrete inputs
     with ``errors="raise"``, else a result code computed with the query. Returns the rays
     (all replaced by empty-interval dummies when the code fails, so a bad batch costs
@@ -56,10 +54,6 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors=
         raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a jaxcgt.Grid (see build_grid), got {type(grid)}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if packet_size not in PACKET_SIZES:
-        raise ValueError(f"packet_size must be one of {PACKET_SIZES}, got {packet_size!r}")
     o = jnp.asarray(origins)
     d = jnp.asarray(directions)
     for name, a in (("origins", o), ("directions", d)):
@@ -108,7 +102,7 @@ def _prepare(grid, origins, directions, tmin, tmax, method, packet_size, errors=
 
 
 def _check_devices(code, errors, devices):
-    many = devices == "all" or (isinstance(devices, int) and devices > 1)
+    many = devices == "all" or (not isinstance(devices, (str, type(None))) and devices > 1)
     if code is not None and errors == "raise" and many:
         raise ValueError("devices > 1 inside jit/vmap/grad needs errors='return': a check "
                          "that raises on one device would leave the others waiting")
@@ -118,7 +112,7 @@ def _t_range(code, bad_t):
     """Fold the post-trace ``t`` range check into the code (host: raise now)."""
     if code is None:
         if bool(bad_t):
-            raise ValueError(f"jaxcgt: {ResultCode.MESSAGES[ResultCode.T_RANGE]}")
+            raise ValueError(f"jaxcgt: {ResultCode.T_RANGE.message}")
         return None
     return code | jnp.where(bad_t, ResultCode.T_RANGE, 0).astype(code.dtype)
 
@@ -155,21 +149,21 @@ def direction_scale(d):
     return _pow2(k), _pow2(-k)
 
 
-def _trace(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
-           devices=None, tiles="interleaved"):
-    """The discrete search, always in 32 bits: under ``jax_enable_x64`` (e.g. a float64
-    gradient check) the traversals are still traced with 32-bit defaults, so their loop
-    carries keep one dtype; hits come back as float32 / int32.
+def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
+          stats: bool = False):
+    """The discrete search behind `intersect` and `occluded` (and a frame's rays), on
+    checked rays: ``(hits, stats or None, bad_t)``. Always in 32 bits: under
+    ``jax_enable_x64`` (e.g. a float64 gradient check) the traversals are still traced
+    with 32-bit defaults, so their loop carries keep one dtype; hits come back as
+    float32 / int32.
 
     Directions are scaled to about unit length first (`direction_scale`) and ``t`` is
     scaled back; a hit whose ``t`` then leaves float32's normal range is flagged in the
     returned ``bad_t`` (``ResultCode.T_RANGE``) instead of coming back as inf or 0."""
-    check_tiles(tiles)              # here too: brute force never reaches the sharding
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
     with jax.enable_x64(False):
         ds, t0, t1, scale = _scale_rays(f32(d), f32(t0), f32(t1))
-        hits, st = _trace32(grid, f32(o), ds, t0, t1, method, packet_size, any_hit, stats,
-                            mailbox, cull, devices, tiles)
+        hits, st = _trace32(grid, f32(o), ds, t0, t1, config, any_hit, stats)
         hits, bad_t = _unscale_hits(hits, scale)
     return hits, st, bad_t
 
@@ -192,17 +186,16 @@ def _unscale_hits(hits, scale):
     return dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf)), jnp.any(bad_t)
 
 
-def _trace32(grid, o, d, t0, t1, method, packet_size, any_hit, stats, mailbox, cull,
-             devices, tiles):
+def _trace32(grid, o, d, t0, t1, config, any_hit, stats):
     rays = (o, d, t0, t1)
-    if method == "brute":
+    if config.method == "brute":
         return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None
-    if method == "dda":
-        hits, iters = shard_rays(_dda_fn, grid, rays, 1, devices, tiles, any_hit=any_hit)
+    if config.method == "dda":
+        hits, iters = shard_rays(_dda_fn, grid, rays, 1, config.devices, config.tiles,
+                                 any_hit=any_hit)
         return hits, ({"iterations": iters} if stats else None)
-    cfg = CGTConfig(packet_size=packet_size, any_hit=any_hit, stats=stats, mailbox=mailbox,
-                    cull=cull)
-    hits, st = shard_rays(_cgt_fn, grid, rays, packet_size ** 2, devices, tiles, cfg=cfg)
+    hits, st = shard_rays(_cgt_fn, grid, rays, config.packet_size ** 2, config.devices,
+                          config.tiles, cfg=config.traversal(any_hit, stats))
     if stats:
         st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
     return hits, st
@@ -216,23 +209,29 @@ def _cgt_fn(grid, o, d, t0, t1, cfg):
     return trace_cgt(grid, o, d, t0, t1, cfg)
 
 
-def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
-              tmax=float("inf"), packet_size: int = 8, stats: bool = False,
-              mailbox: bool = True, cull: bool = True, devices: int | str | None = None,
-              tiles: str = "interleaved", errors: str = "raise"):
+def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
+              stats: bool = False, errors: str = "raise", config: TraceConfig | None = None,
+              method: str | None = None, packet_size: int | None = None,
+              devices: int | str | None = None, tiles: str | None = None,
+              mailbox: bool | None = None, cull: bool | None = None):
     """Closest hits of rays against the grid's triangles.
 
     Args:
       grid: from `jaxcgt.build_grid`.
       origins, directions: ``(N, 3)`` float rays (directions need not be unit length; ``t``
         is in units of the given direction).
-      method: ``"cgt"`` (coherent grid traversal, packets of ``packet_size**2`` consecutive
-        rays), ``"dda"`` (single-ray 3D-DDA) or ``"brute"`` (every ray vs every triangle).
       tmin, tmax: scalars or ``(N,)``: only hits with ``tmin <= t <= tmax`` count.
-      packet_size: 4, 8 or 16 (CGT only).
       stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
         DDA: loop iterations per ray).
-      mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits).
+      errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
+        the host for concrete inputs; under an outer jit when the computation runs);
+        ``"return"``: return a `ResultCode` int as the last output instead (then a failed
+        batch is all misses).
+      config: a `jaxcgt.TraceConfig` (default ``TraceConfig()``); the options below, when
+        given, replace its fields:
+      method: ``"cgt"`` (coherent grid traversal, packets of ``packet_size**2`` consecutive
+        rays), ``"dda"`` (single-ray 3D-DDA) or ``"brute"`` (every ray vs every triangle).
+      packet_size: 4, 8 or 16 (CGT only).
       devices: where to shard whole packets: None (default) is every device JAX has for
         concrete rays (every process's after `jax.distributed.initialize`: then a
         collective call) and one device inside a caller's jit/vmap/grad; ``"all"`` is
@@ -242,19 +241,17 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
         every device gets an even sample of the screen; see `jaxcgt.tile_order`),
         ``"strided"`` (round-robin) or ``"contiguous"`` (one block each). It never
         changes a hit.
-      errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
-        the host for concrete inputs; under an outer jit when the computation runs);
-        ``"return"``: return a `ResultCode` int as the last output instead (then a failed
-        batch is all misses).
+      mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits);
+        the other `jaxcgt.CGTConfig` knobs are set through ``config.cgt``.
     Returns:
       `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)``;
       ``(Hits, dict)`` when ``stats``; the code appended when ``errors="return"``.
     """
-    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
-                                  errors)
-    _check_devices(code, errors, devices)
-    hits, st, bad_t = _trace(grid, o, d, t0, t1, method, packet_size, False, stats, mailbox,
-                             cull, devices, tiles)
+    config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
+                     devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
+    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, errors)
+    _check_devices(code, errors, config.devices)
+    hits, st, bad_t = trace(grid, o, d, t0, t1, config, stats=stats)
     code = _t_range(code, bad_t)
     if code is not None:                   # a failed batch is all misses
         hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
@@ -262,19 +259,20 @@ def intersect(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 
-def occluded(grid: Grid, origins, directions, *, method: str = "cgt", tmin=0.0,
-             tmax=float("inf"), packet_size: int = 8, mailbox: bool = True,
-             cull: bool = True, devices: int | str | None = None,
-             tiles: str = "interleaved", errors: str = "raise"):
+def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
+             errors: str = "raise", config: TraceConfig | None = None,
+             method: str | None = None, packet_size: int | None = None,
+             devices: int | str | None = None, tiles: str | None = None,
+             mailbox: bool | None = None, cull: bool | None = None):
     """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
 
     Same traversal as `intersect`, with any-hit termination (for shadow rays: a segment
-    between a surface point and a light, ``t`` in ``[0, 1]``). ``devices``, ``tiles`` and
-    ``errors`` as in `intersect`.
+    between a surface point and a light, ``t`` in ``[0, 1]``). The other arguments as in
+    `intersect`.
     """
-    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, method, packet_size,
-                                  errors)
-    _check_devices(code, errors, devices)
-    hits, _, _ = _trace(grid, o, d, t0, t1, method, packet_size, True, False, mailbox, cull,
-                        devices, tiles)
+    config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
+                     devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
+    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, errors)
+    _check_devices(code, errors, config.devices)
+    hits, _, _ = trace(grid, o, d, t0, t1, config, any_hit=True)
     return _finish(code, errors, hits.prim >= 0)

@@ -21,7 +21,7 @@ from .camera import Camera
 from .mesh import Mesh, load_mesh, read_trimesh, validate_mesh_arrays
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
-           "point_lights"]
+           "point_lights", "check_lights", "headlight"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +89,29 @@ def point_lights(positions, intensities=1.0) -> Lights:
     if not isinstance(i, jax.core.Tracer) and bool(jnp.any(i < 0)):
         raise ValueError("light intensities must be non-negative")
     return Lights(position=p, intensity=i)
+
+
+def check_lights(lights) -> None:
+    """Raise unless ``lights`` are finite with non-negative intensities (values under a
+    trace are checked on the device, see `errors.result_code`)."""
+    if not isinstance(lights, Lights):
+        raise TypeError(f"lights must be jaxcgt.Lights (see point_lights), got {type(lights)}")
+    if any(isinstance(x, jax.core.Tracer) for x in (lights.position, lights.intensity)):
+        return
+    if not (np.all(np.isfinite(np.asarray(lights.position)))
+            and np.all(np.isfinite(np.asarray(lights.intensity)))):
+        raise ValueError("lights contain NaN or inf")
+    if np.any(np.asarray(lights.intensity) < 0):
+        raise ValueError("light intensities must be non-negative")
+
+
+def headlight(camera: Camera, extent: float, strength: float = 1.0) -> Lights:
+    """One white point light above and right of the eye, bright enough for a scene of size
+    ``extent`` seen from that camera (intensity scaled by the squared distance)."""
+    right, up, fwd = camera.basis()
+    dist = jnp.linalg.norm(camera.target - camera.eye)
+    pos = camera.eye + 0.3 * dist * (right + up)
+    return point_lights(pos, strength * 1.2 * (dist * dist + (0.5 * extent) ** 2))
 
 
 @jax.tree_util.register_dataclass
@@ -222,7 +245,7 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
     return scene, jnp.asarray(np.concatenate(verts))
 
 
-def _trimesh_parts(tm, default: Material):
+def trimesh_parts(tm, default: Material):
     """``(mesh, material, uvs)`` of one trimesh.Trimesh, with its texture if it has one."""
     v = np.asarray(tm.vertices, np.float32)
     f = np.asarray(tm.faces, np.int32)
@@ -252,4 +275,4 @@ def load_scene(path, material: Material | None = None, **scene_kwargs):
     tm = read_trimesh(path)
     if isinstance(tm, tuple):                  # the lenient OBJ reader's (v, f): no UVs
         return make_scene([(Mesh(vertices=tm[0], faces=tm[1]), material)], **scene_kwargs)
-    return make_scene([_trimesh_parts(tm, material)], **scene_kwargs)
+    return make_scene([trimesh_parts(tm, material)], **scene_kwargs)

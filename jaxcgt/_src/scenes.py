@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from .animation import (Keyframes, RigidMotion, compose, flying_objects, load_animation,
+                        rotation)
 from .camera import Camera
-from .mesh import Mesh
+from .mesh import Mesh, load_mesh
+from .scene import Material, point_lights
 
 __all__ = ["icosphere", "builtin_scene", "BUILTIN_SCENES", "default_camera"]
 
@@ -147,8 +152,6 @@ def marbles_animation(n_side: int = 3, subdivisions: int = 2, seed: int = 0,
                       duration: float = 4.0, fps: float = 24.0):
     """Marbles (the paper's 8.8K scene): ``n_side**3`` spinning spheres bouncing in an open,
     checker-textured box; the camera looks in through the open side."""
-    from .animation import RigidMotion, compose
-    from .scene import Material
 
     rng = np.random.default_rng(seed)
     r = 0.28 / (n_side / 3)
@@ -164,9 +167,8 @@ def marbles_animation(n_side: int = 3, subdivisions: int = 2, seed: int = 0,
     wall = 1.4
 
     def pose(t):
-        from .animation import _rotation
         c = _triangle_wave(c0 + vel * t, -wall + r, wall - r)
-        return _rotation(axes, rates * t), c - c0
+        return rotation(axes, rates * t), c - c0
 
     parts = []
     by_colour = [np.flatnonzero(np.arange(n) % len(_PALETTE) == k) for k in range(len(_PALETTE))]
@@ -186,7 +188,6 @@ def marbles_animation(n_side: int = 3, subdivisions: int = 2, seed: int = 0,
                                                         texture=checker_texture()), None, buv))
     cam = Camera(eye=np.array([0.9, 0.8, 4.6], np.float32), target=np.zeros(3, np.float32),
                  up=np.array([0, 1, 0], np.float32), fov=np.float32(45.0))
-    from .scene import point_lights
     lights = point_lights([[0.6, 1.2, 2.2]], 5.0)
     return compose(parts, camera=cam, lights=lights, duration=duration, fps=fps,
                    name="marbles", ambient=(0.08, 0.08, 0.08))
@@ -212,8 +213,6 @@ def torus(R=1.0, r=0.35, n_major=24, n_minor=12):
 def toys_animation(n_side: int = 6, seed: int = 1, duration: float = 4.0, fps: float = 24.0):
     """Toys (the paper's 11K rigid-body scene): ``n_side**2`` tori, spheres and boxes
     tumbling and hopping over a checker-textured floor."""
-    from .animation import RigidMotion, _rotation, compose
-    from .scene import Material, point_lights
 
     rng = np.random.default_rng(seed)
     n = n_side * n_side
@@ -237,7 +236,7 @@ def toys_animation(n_side: int = 6, seed: int = 1, duration: float = 4.0, fps: f
             y = hop * np.abs(np.sin(np.pi * t / duration * 4 + phase))
             drift = 0.2 * np.stack([np.cos(2 * np.pi * t / duration + phase), y / 0.2,
                                     np.sin(2 * np.pi * t / duration + phase)], -1)
-            return _rotation(axes, rates * t), drift
+            return rotation(axes, rates * t), drift
         parts.append((Mesh(vertices=rest, faces=faces),
                       Material(diffuse=_PALETTE[k], specular=(0.4, 0.4, 0.4),
                                smooth=(k != 2)),
@@ -275,8 +274,6 @@ def _finger(rings, segs):
 def hand_animation(rings: int = 48, segs: int = 20, duration: float = 3.0, fps: float = 24.0):
     """A deforming hand (about 15K triangles, like the paper's 16K Hand): an ellipsoid palm
     and five capped tubes whose three joints curl in a wave; topology never changes."""
-    from .animation import compose
-    from .scene import Material, point_lights
 
     pv, pf = icosphere(4)
     pv = pv * np.array([0.9, 0.22, 1.0], np.float32)
@@ -344,7 +341,6 @@ def builtin_animation(name: str, **kwargs):
 def shared_root(root=None) -> str:
     """Folder of the shared test scenes: ``root``, ``$JAXCGT_SHARED`` or ``../shared/scenes``
     (relative to the working directory or to this checkout)."""
-    import os
     cands = [root, os.environ.get("JAXCGT_SHARED"), os.path.join("..", "shared", "scenes"),
              os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "scenes")]
     for c in cands:
@@ -355,12 +351,11 @@ def shared_root(root=None) -> str:
 
 def _placed(motion, scale, heading0, path):
     """A keyframed character scaled, and moved along ``path(t) -> (position, heading)``."""
-    from .animation import _rotation
 
     def at(t):
         v = np.asarray(motion(t), np.float64) * scale
         pos, heading = path(t)
-        R = _rotation(np.array([[0.0, 1.0, 0.0]]), np.array([heading + heading0]))[0]
+        R = rotation(np.array([[0.0, 1.0, 0.0]]), np.array([heading + heading0]))[0]
         return (v @ R.T + pos).astype(np.float32)
     return at
 
@@ -374,11 +369,7 @@ def shared_animation(name: str, root=None):
     ``fox``, ``horse_gallop`` (textured / morph bakes) and ``fairy`` (a static cathedral,
     ``mcguire_sibenik``, with the fox and the horse running through it: Fairy-Forest-like).
     """
-    import os
 
-    from .animation import Keyframes, compose, flying_objects, load_animation
-    from .mesh import load_mesh
-    from .scene import Material, point_lights
 
     r = shared_root(root)
     p = lambda *a: os.path.join(r, *a)                               # noqa: E731
@@ -440,10 +431,7 @@ SHARED_ANIMATIONS = ("toasters", "horse_poses", "brainstem", "fox", "horse_gallo
 def animation_by_name(name: str):
     """The `Animation` a command line or a farm worker means by ``name``: a built-in
     animation or scene, an ``.npz`` bake or mesh file, or a shared-mesh scene."""
-    import os
 
-    from .animation import compose, load_animation
-    from .scene import Material
 
     if name in BUILTIN_ANIMATIONS:
         return BUILTIN_ANIMATIONS[name]()

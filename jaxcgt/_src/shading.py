@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from .numerics import safe_div, safe_norm, safe_normalize
 
 __all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
-           "shade", "shade_eye_light_scene", "SHADOW_TMAX"]
+           "shade", "shade_eye_light_scene", "shade_eye_light", "SHADOW_TMAX"]
 
 #: shadow rays run from the light (t = 0) to just above the shaded point (t = 1)
 SHADOW_TMAX = 1.0
@@ -196,11 +196,25 @@ def shade(scene, surf: Surface, directions, lights, visibility=None):
     return jnp.where(surf.hit[:, None], rgb, scene.background)
 
 
+def _eye_light(albedo, normal, directions, hit, background):
+    """Albedo times ``0.15 + 0.85 |cos|`` of the normal with the view ray (a headlight);
+    background for misses."""
+    cos = jnp.abs(_dot(normal, safe_normalize(directions)))
+    rgb = albedo * (0.15 + 0.85 * cos)[:, None]
+    return jnp.where(hit[:, None], rgb, jnp.asarray(background, jnp.float32))
+
+
 def shade_eye_light_scene(scene, surf: Surface, directions):
     """Ray-cast shading (the paper's first number): material diffuse times
     ``0.15 + 0.85 |cos|`` of the geometric normal with the view ray; no lights, textures or
     shadows."""
-    kd = scene.materials.diffuse[surf.material]
-    cos = jnp.abs(_dot(surf.geometric, safe_normalize(directions)))
-    rgb = kd * (0.15 + 0.85 * cos)[:, None]
-    return jnp.where(surf.hit[:, None], rgb, scene.background)
+    return _eye_light(scene.materials.diffuse[surf.material], surf.geometric, directions,
+                      surf.hit, scene.background)
+
+
+def shade_eye_light(grid, directions, hits, color=(0.8, 0.8, 0.8),
+                    background=(0.1, 0.1, 0.12)):
+    """The same eye light for a bare grid's hits (no scene: one grey ``color``)."""
+    tri = grid.tris[jnp.maximum(hits.prim, 0)]
+    n = safe_normalize(jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    return _eye_light(jnp.asarray(color, jnp.float32), n, directions, hits.hit, background)
