@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
@@ -9,18 +10,46 @@ import pytest
 from hypothesis import settings
 
 import jax
+import jaxcgt
 
-from reference import reference_intersect
+jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
 
-jax.config.update("jax_numpy_dtype_promotion", "standard")
+from reference import reference_intersect  # noqa: E402
+
+# the library mixes no dtypes implicitly: any int/float or float32/float64 promotion in it
+# is an error under strict promotion (tests opt out where they build float64 references)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 settings.register_profile("ci", max_examples=12, deadline=None, derandomize=True,
                           print_blob=True)
 settings.register_profile("long", max_examples=400, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-SHARED = os.environ.get("JAXCGT_SHARED",
-                        os.path.join(os.path.dirname(__file__), "..", "..", "shared", "scenes"))
+try:
+    SHARED = jaxcgt.shared_root()           # the library's one resolver ($JAXCGT_SHARED, ...)
+except FileNotFoundError:
+    SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "scenes")
+
+#: the event XLA compilations report to `jax.monitoring` (one per backend compile)
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """``with count_compiles() as n: ...``: ``n[0]`` XLA compilations happened inside.
+
+    Counts every compile in the process (sharded programs included, which a jitted
+    function's own ``_cache_size`` does not see)."""
+    count = [0]
+
+    def listener(event, duration, **kw):
+        if event == BACKEND_COMPILE_EVENT:
+            count[0] += 1
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield count
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def shared_scene(*parts):

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 import jaxcgt
-from conftest import shared_scene
+from conftest import count_compiles, shared_scene
 
 
 def test_keyframes_are_exact_at_their_times_and_linear_between():
@@ -74,18 +74,9 @@ def test_builtin_animations_keep_topology_and_move(name):
 
 
 def _count_compiles(fn):
-    from jax._src import dispatch
-    count = [0]
-
-    def listener(event, duration, **kw):
-        if event == dispatch.BACKEND_COMPILE_EVENT:
-            count[0] += 1
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with count_compiles() as n:
         fn()
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-    return count[0]
+    return n[0]
 
 
 def test_frames_after_the_first_compile_nothing():

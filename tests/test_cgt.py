@@ -6,7 +6,7 @@ import pytest
 
 import jaxcgt
 from jaxcgt._src.cgt import trace_cgt
-from conftest import assert_hits_match, camera_rays, shared_scene
+from conftest import assert_hits_match, camera_rays, count_compiles, shared_scene
 
 
 @pytest.fixture(scope="module")
@@ -103,14 +103,16 @@ def test_camera_inside_the_grid():
 
 def test_second_frame_compiles_nothing(teapot):
     mesh, grid, o, d = teapot
-    jaxcgt.intersect(grid, o, d, method="cgt")
-    before = trace_cgt._cache_size()
+    jax.block_until_ready(jaxcgt.intersect(grid, o, d, method="cgt"))
     rng = np.random.default_rng(1)
-    for k in range(2):
-        v = np.asarray(mesh.vertices) * (1 + 0.01 * k) + rng.normal(size=(3,)).astype(np.float32)
-        g2 = jaxcgt.build_grid(v, mesh.faces, resolution=grid.resolution, capacity=grid.capacity)
-        jax.block_until_ready(jaxcgt.intersect(g2, o, d, method="cgt"))
-    assert trace_cgt._cache_size() == before
+    with count_compiles() as compiles:
+        for k in range(2):
+            v = (np.asarray(mesh.vertices) * (1 + 0.01 * k)
+                 + rng.normal(size=(3,)).astype(np.float32))
+            g2 = jaxcgt.build_grid(v, mesh.faces, resolution=grid.resolution,
+                                   capacity=grid.capacity)
+            jax.block_until_ready(jaxcgt.intersect(g2, o, d, method="cgt"))
+    assert compiles[0] == 0
 
 
 def test_cgt_under_jit_and_vmap(teapot):

@@ -1,20 +1,55 @@
 """Sharding packets (screen tiles) over devices never changes a result, and balances work."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import jax
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import jaxcgt
-from jaxcgt._src.devices import TILES, device_loads, tile_order, without_device_count
+from jaxcgt._src.devices import TILES, device_loads, tile_order
 
 
 def test_two_host_devices_are_configured():
-    # jaxcgt asks XLA for one CPU device per core when imported before JAX starts
-    import os
+    # conftest asks for one CPU device per core (jaxcgt.configure_host_devices)
     if (os.cpu_count() or 1) < 2 or os.environ.get("JAXCGT_HOST_DEVICES") == "0":
         pytest.skip("single core")
     assert jax.local_device_count() >= 2
+
+
+def _python(code, **env):
+    e = {k: v for k, v in os.environ.items()
+         if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXCGT_HOST_DEVICES")}
+    e.update(env)
+    return subprocess.run([sys.executable, "-c", code], env=e, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_importing_jaxcgt_changes_no_global_state():
+    r = _python("import os, jax, jaxcgt; print(os.environ.get('XLA_FLAGS', ''), "
+                "jax.local_device_count())")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["1"]
+
+
+def test_host_devices_are_an_explicit_call_and_late_calls_say_so():
+    r = _python("import jax, jaxcgt; n = jaxcgt.configure_host_devices(3); "
+                "print(n, jax.local_device_count()); jaxcgt.configure_host_devices(3)\n"
+                "try:\n    jaxcgt.configure_host_devices(2)\n"
+                "except RuntimeError as e:\n    print(e)")
+    assert r.returncode == 0, r.stderr
+    first, late = r.stdout.splitlines()
+    assert first == "3 3"                          # a repeated call with the same count is fine
+    assert "already started with 3 CPU device(s)" in late and "before any JAX" in late
+    r = _python("import jax, jaxcgt; print(jaxcgt.configure_host_devices(), "
+                "jax.local_device_count())", JAXCGT_HOST_DEVICES="0")
+    assert r.stdout.split() == ["None", "1"]        # the opt-out
+    r = _python("import jax, jaxcgt; print(jaxcgt.configure_host_devices(), "
+                "jax.local_device_count())", JAX_NUM_CPU_DEVICES="2")
+    assert r.stdout.split() == ["None", "2"]        # a count in the environment wins
 
 
 @pytest.mark.parametrize("method", ["cgt", "dda"])
@@ -82,9 +117,3 @@ def test_bad_device_counts_and_tile_assignments_are_refused(bad):
         jaxcgt.intersect(grid, o, d, devices=bad)
     with pytest.raises(ValueError, match="tiles"):
         jaxcgt.intersect(grid, o, d, tiles="diagonal", method="brute")
-
-
-def test_a_child_process_can_drop_the_forced_device_count():
-    flags = "--xla_cpu_x=1 --xla_force_host_platform_device_count=8 --xla_cpu_y=2"
-    assert without_device_count(flags) == "--xla_cpu_x=1 --xla_cpu_y=2"
-    assert without_device_count("") == ""

@@ -38,7 +38,8 @@ def _check_against_fd(scene, frame, which, outputs=("depth", "position", "rgb"),
                       seed=0, min_pixels=40):
     """Directional derivative of every pixel of ``outputs`` w.r.t. parameter ``which``
     (0 vertices, 1 eye, 2 light position, 3 intensity, 4 albedo): JVP and VJP vs FD."""
-    with jax.enable_x64(True):
+    # float64 parameters meet the scene's float32 arrays: promotion is the point here
+    with jax.enable_x64(True), jax.numpy_dtype_promotion("standard"):
         params = _params(scene, frame)
         rng = np.random.default_rng(seed)
         direction = jnp.asarray(rng.normal(size=params[which].shape))

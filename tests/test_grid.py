@@ -7,7 +7,7 @@ import pytest
 
 import jaxcgt
 from jaxcgt._src.grid import build_grid_static, count_references
-from conftest import shared_scene
+from conftest import count_compiles, shared_scene
 
 
 def _cell_lists(grid):
@@ -137,12 +137,13 @@ def test_rebuild_with_new_vertices_compiles_nothing():
     tris = random_soup(rng, 256)
     v, f = tris.reshape(-1, 3), np.arange(768).reshape(-1, 3)
     g1 = jaxcgt.build_grid(v, f)
-    before = build_grid_static._cache_size()
-    for k in range(3):
-        v2 = v + rng.normal(size=v.shape).astype(np.float32) * 0.01 + k
-        g2 = jaxcgt.build_grid(v2, f, resolution=g1.resolution, capacity=g1.capacity)
-        jax.block_until_ready(g2)
-    assert build_grid_static._cache_size() == before
+    jaxcgt.build_grid(v + 1, f, resolution=g1.resolution, capacity=g1.capacity)
+    with count_compiles() as compiles:
+        for k in range(3):
+            v2 = v + rng.normal(size=v.shape).astype(np.float32) * 0.01 + k
+            g2 = jaxcgt.build_grid(v2, f, resolution=g1.resolution, capacity=g1.capacity)
+            jax.block_until_ready(g2)
+    assert compiles[0] == 0
 
 
 def test_real_mesh_degenerate_triangles_are_flagged_not_referenced():

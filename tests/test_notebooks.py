@@ -27,9 +27,12 @@ def kernel(tmp_path_factory):
     return nbclient, str(root)
 
 
-def test_there_are_five_notebooks():
+def test_the_notebooks_are_the_five_the_readme_lists():
     names = [os.path.basename(p) for p in NOTEBOOKS]
-    assert len(names) >= 5 and names[0].startswith("01_quickstart")
+    assert names == ["01_quickstart.ipynb", "02_animation.ipynb", "03_how_cgt_works.ipynb",
+                     "04_packets_culling_mailboxing.ipynb", "05_differentiable.ipynb"]
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    assert all(name.removesuffix(".ipynb") in readme for name in names)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[os.path.basename(p) for p in NOTEBOOKS])

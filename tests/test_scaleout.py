@@ -14,7 +14,9 @@ import pytest
 from PIL import Image
 
 import jaxcgt
+from jaxcgt._src.devices import pixel_plan
 from jaxcgt._src.farm import JOURNAL, farm, frame_path, local_cluster
+from jaxcgt._src.image import to_uint8
 
 
 def _free_port():
@@ -24,9 +26,8 @@ def _free_port():
 
 
 def _env():
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    return env
+    return {k: v for k, v in os.environ.items()
+            if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXCGT_HOST_DEVICES")}
 
 
 def test_two_processes_render_one_frame_together(tmp_path):
@@ -56,8 +57,6 @@ def test_two_processes_render_one_frame_together(tmp_path):
 ])
 def test_odd_and_even_forced_host_device_counts_give_the_same_image(tmp_path, ndev, width,
                                                                      height):
-    from jaxcgt._src.render import pixel_plan
-
     out = tmp_path / "img.npy"
     run = subprocess.run([sys.executable, "-m", "jaxcgt.cli", "render", "toys", "--width",
                           str(width), "--height", str(height), "--devices", str(ndev), "-o",
@@ -135,7 +134,7 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
         for k, t in enumerate(anim.times(frames)):
             img, _ = ref.render(t)
             np.testing.assert_array_equal(np.asarray(Image.open(frame_path(tmp_path, k))),
-                                          jaxcgt._src.render.to_uint8(img))
+                                          to_uint8(img))
         # a re-run renders nothing; after losing two frames it renders exactly those
         stamp = {k: os.stat(frame_path(tmp_path, k)).st_mtime_ns for k in range(frames)}
         again = farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)

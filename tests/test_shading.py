@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 import jaxcgt
-from jaxcgt._src.render import _primary
 from conftest import shared_scene
 from reference import pair_test
 
@@ -13,7 +12,7 @@ W = H = 32
 
 def _hit_points(cam, plane_z=0.0):
     """Pixel grid ``(H, W, 3)`` of hit points of the camera rays on the plane z = plane_z."""
-    o, d = (np.asarray(jaxcgt.untile(a, W, H, 8), np.float64) for a in _primary(cam, W, H, 8))
+    o, d = (np.asarray(jaxcgt.untile(a, W, H, 8), np.float64) for a in cam.rays(W, H, 8))
     t = (plane_z - o[..., 2]) / d[..., 2]
     return o + t[..., None] * d, d
 
@@ -75,7 +74,7 @@ def test_sphere_over_plane_casts_the_geometric_shadow():
     cam = jaxcgt.Camera(eye=[0.0, -6.0, 7.0], target=[0.0, 0.0, 0.0], fov=45.0)
     frame = jaxcgt.Frame(vertices=verts, camera=cam, lights=jaxcgt.point_lights(light, 20.0))
     img = np.asarray(jaxcgt.render(scene, frame, 64, 64, mode="full"))
-    o, d = (np.asarray(jaxcgt.untile(a, 64, 64, 8), np.float64) for a in _primary(cam, 64, 64, 8))
+    o, d = (np.asarray(jaxcgt.untile(a, 64, 64, 8), np.float64) for a in cam.rays(64, 64, 8))
     # plane pixels: those whose ray reaches z = 0 before coming near the sphere
     t = -o[..., 2] / d[..., 2]
     p = o + t[..., None] * d
@@ -143,7 +142,7 @@ def test_shadow_rays_never_hit_their_own_surface(path):
     cam = jaxcgt.view_camera(lo, hi)
     c = 0.5 * (lo + hi)
     lights = jaxcgt.point_lights(c + size * np.array([[0.6, 1.0, 0.8], [-1.0, 0.1, 1.0]]))
-    o, d = _primary(cam, 64, 64, 8)
+    o, d = cam.rays(64, 64, 8)
     hits = jaxcgt.intersect(grid, o, d)
     surf = jaxcgt.surface(scene, verts, o, d, hits.prim)
     so, sd, t0, t1, active = jaxcgt.shadow_rays(surf, lights, float(np.max(hi - lo)))
@@ -168,7 +167,7 @@ def test_shadow_rays_never_hit_their_own_surface(path):
 def test_smooth_normals_interpolate_and_flat_materials_do_not():
     v, f = jaxcgt.icosphere(2)
     cam = jaxcgt.Camera(eye=[0.0, 0.0, 3.0], target=[0.0, 0.0, 0.0], fov=40.0)
-    o, d = _primary(cam, W, H, 8)
+    o, d = cam.rays(W, H, 8)
     out = []
     for smooth in (True, False):
         scene, verts = jaxcgt.make_scene([((v, f), jaxcgt.Material(smooth=smooth))])

@@ -34,7 +34,7 @@ import numpy as np
 from jax import lax
 
 from .config import CGTConfig
-from .dda import clip_to_grid, dda_tp
+from .dda import clip_to_grid, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
@@ -166,7 +166,7 @@ def _slice_boxes(s: _Setup, j):
     v0 = jnp.maximum(b[4] + dk * b[6] + jnp.minimum(b[6], 0.0), f[2]) - eps
     v1 = jnp.minimum(b[5] + dk * b[7] + jnp.maximum(b[7], 0.0), f[3]) + eps
     nu, nv = s.n[s.U], s.n[s.V]
-    fl = lambda x, m: jnp.clip(jnp.floor(x), -1, m).astype(jnp.int32)
+    fl = lambda x, m: jnp.clip(jnp.floor(x), -1, m.astype(x.dtype)).astype(jnp.int32)
     u0, u1 = jnp.maximum(fl(u0, nu), 0), jnp.minimum(fl(u1, nu), nu - 1)
     v0, v1 = jnp.maximum(fl(v0, nv), 0), jnp.minimum(fl(v1, nv), nv - 1)
     return u0, u1, v0, v1
@@ -189,12 +189,24 @@ def _packet_finished(s: _Setup, best, j, any_hit):
     return (j > s.j_last) | jnp.all(ray_done | ~s.live)
 
 
-def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
-    S, W, C, T, M = cfg.lookahead, cfg.window, cfg.fetch, cfg.test, cfg.mailbox_size
+class _Window(NamedTuple):
+    """The cell runs (segments) one fetch can see, from the cursor on."""
+    sw: jax.Array       # (W + 1,) slice offset of each window position (S: past the window)
+    gw: jax.Array       # (W + 1,) segment index within its slice
+    in_win: jax.Array   # (W + 1,) bool
+    ncell: jax.Array    # (W + 1,) cells per segment
+    rs: jax.Array       # (W,) first reference of each segment (the cursor's offset applied)
+    seg_len: jax.Array  # (W,) references per segment
+    pinc: jax.Array     # (W,) inclusive prefix sum of seg_len
+    pexc: jax.Array     # (W,) exclusive prefix sum
+
+
+def _window(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _Window:
+    """Segments of slices ``j .. j+S-1`` inside the frustum: a run of consecutive cells per
+    row when U is the grid's fastest axis, else one cell each."""
+    S, W = cfg.lookahead, cfg.window
     contig = s.U == 0           # cells along U are adjacent in memory: one run per row
     nK = s.n[s.K]
-
-    # -- the window: segments of slices j .. j+S-1 ------------------------------------------
     js = st.j + jnp.arange(S, dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
     nu = jnp.maximum(u1 - u0 + 1, 0)
@@ -214,7 +226,6 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     vseg = jnp.where(contig, v0[swc] + gw, v0[swc] + gw // jnp.maximum(nu_w, 1))
     kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
     first = kreal * s.stride[s.K] + useg * s.stride[s.U] + vseg * s.stride[s.V]
-    ncell_w = jnp.where(contig, nu_w, 1)
     last = first + jnp.where(contig, nu_w - 1, 0)
     seg_ok = in_win[:W]
     rs = jnp.where(seg_ok, grid.cell_start[jnp.where(in_win, first, 0)[:W]], 0)
@@ -222,88 +233,120 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     rs = rs + jnp.where(jnp.arange(W) == 0, st.r, 0)
     seg_len = jnp.maximum(re - rs, 0)
     pinc = jnp.cumsum(seg_len)
-    pexc = pinc - seg_len
-    total = pinc[-1]
+    return _Window(sw=sw, gw=gw, in_win=in_win, ncell=jnp.where(contig, nu_w, 1), rs=rs,
+                   seg_len=seg_len, pinc=pinc, pexc=pinc - seg_len)
 
-    # -- fetch C references --------------------------------------------------------------
+
+def _fetch(grid, cfg: CGTConfig, win: _Window):
+    """The next ``C`` references of the window: ``(tri (C,), fetched (C,) bool)``."""
+    C, W = cfg.fetch, cfg.window
     c = jnp.arange(C, dtype=jnp.int32)
-    wc = jnp.minimum(jnp.sum(pinc[None, :] <= c[:, None], axis=1), W - 1)
-    fetched = c < total
-    ref = jnp.where(fetched, rs[wc] + c - pexc[wc], 0)
-    tri = jnp.where(fetched, grid.tri_ids[ref], 0)
+    wc = jnp.minimum(jnp.sum(win.pinc[None, :] <= c[:, None], axis=1), W - 1)
+    fetched = c < win.pinc[-1]
+    ref = jnp.where(fetched, win.rs[wc] + c - win.pexc[wc], 0)
+    return jnp.where(fetched, grid.tri_ids[ref], 0), fetched
 
-    # -- frustum culling (Dmitriev et al. 2004): reject triangles wholly outside one plane --
-    cand = fetched
-    culled = jnp.zeros((C,), bool)
-    if cfg.cull:
-        gt = (grid.tris[tri] - grid.lo) * grid.inv_cell         # (C, 3, 3) grid coords
-        kv = jnp.where(s.sgn > 0, gt[..., s.K], nK - gt[..., s.K])
-        uv, vv = gt[..., s.U], gt[..., s.V]
-        dk = kv - s.j_first.astype(jnp.float32)
-        b, f, e = s.box, s.foot, CELL_EPS
-        t_far = jnp.minimum(st.best[0], s.tout) if not cfg.any_hit else s.tout
-        k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
-        k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
-        outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
-                   vv < b[4] + dk * b[6] - e, vv > b[5] + dk * b[7] + e,
-                   uv < f[0] - e, uv > f[1] + e, vv < f[2] - e, vv > f[3] + e,
-                   kv < k_near - e, kv > k_far + e]
-        culled = fetched & jnp.any(jnp.stack([jnp.all(x, axis=-1) for x in outside]), axis=0)
-        cand = cand & ~culled
 
-    # -- mailboxing (Kirk & Arvo 1991): skip triangles this packet already tested ----------
-    # The mailbox holds the ids of the last M tested triangles (a shift register, newest
-    # first); membership and in-fetch duplicates are found by comparison, which XLA:CPU
-    # vectorises, instead of hashed scatters, which it runs element by element.
-    mailboxed = jnp.zeros((C,), bool)
-    if cfg.mailbox:
-        seen = jnp.any(tri[:, None] == st.mail[None, :], axis=1)
-        earlier = (tri[:, None] == tri[None, :]) & (c[None, :] < c[:, None]) & cand[None, :]
-        mailboxed = cand & (seen | jnp.any(earlier, axis=1))
-        cand = cand & ~mailboxed
+def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched):
+    """Frustum culling (Dmitriev et al. 2004): ``(C,)`` True for fetched triangles wholly
+    outside one of the packet's ten planes (four slopes, four footprint sides, the packet's
+    nearest entry and farthest useful exit along K)."""
+    if not cfg.cull:
+        return jnp.zeros(tri.shape, bool)
+    nK = s.n[s.K]
+    gt = (grid.tris[tri] - grid.lo) * grid.inv_cell         # (C, 3, 3) grid coords
+    kv = jnp.where(s.sgn > 0, gt[..., s.K], nK.astype(jnp.float32) - gt[..., s.K])
+    uv, vv = gt[..., s.U], gt[..., s.V]
+    dk = kv - s.j_first.astype(jnp.float32)
+    b, f, e = s.box, s.foot, CELL_EPS
+    t_far = jnp.minimum(best[0], s.tout) if not cfg.any_hit else s.tout
+    k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
+    k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
+    outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
+               vv < b[4] + dk * b[6] - e, vv > b[5] + dk * b[7] + e,
+               uv < f[0] - e, uv > f[1] + e, vv < f[2] - e, vv > f[3] + e,
+               kv < k_near - e, kv > k_far + e]
+    return fetched & jnp.any(jnp.stack([jnp.all(x, axis=-1) for x in outside]), axis=0)
 
-    # -- consume a prefix of the fetch whose candidates fit the test buffer ----------------
+
+def _mailbox(cfg: CGTConfig, mail, tri, cand):
+    """Mailboxing (Kirk & Arvo 1991): ``(C,)`` True for candidates this packet already
+    tested (in ``mail``, the ids of the last ``M`` tested, newest first) or that repeat
+    an earlier candidate of the same fetch. Found by comparison, which XLA:CPU
+    vectorises, instead of hashed scatters, which it runs element by element."""
+    if not cfg.mailbox:
+        return jnp.zeros(tri.shape, bool)
+    c = jnp.arange(tri.shape[0], dtype=jnp.int32)
+    seen = jnp.any(tri[:, None] == mail[None, :], axis=1)
+    earlier = (tri[:, None] == tri[None, :]) & (c[None, :] < c[:, None]) & cand[None, :]
+    return cand & (seen | jnp.any(earlier, axis=1))
+
+
+def _compact(cfg: CGTConfig, tri, cand, total):
+    """The longest prefix of the fetch whose candidates fit the test buffer:
+    ``(buf (T,) ids or -1, cut, used (C,) bool)``; the k-th slot takes the (k+1)-th
+    candidate (compaction by comparison)."""
+    C, T = cfg.fetch, cfg.test
     ccum = jnp.cumsum(cand.astype(jnp.int32))
     cut = jnp.minimum(jnp.sum(ccum <= T), total)
-    used = c < cut
-    take = cand & used
-    # compaction by comparison: the k-th test slot takes the (k+1)-th candidate
+    used = jnp.arange(C, dtype=jnp.int32) < cut
     k = jnp.arange(T, dtype=jnp.int32)
     src = jnp.sum(ccum[None, :] < (k[:, None] + 1), axis=1)              # (T,)
     nsel = jnp.minimum(ccum[-1], T)
     buf = jnp.where((k < nsel) & (src < cut), tri[jnp.minimum(src, C - 1)], -1)
-    mail = st.mail
-    if cfg.mailbox:
-        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
+    return buf, cut, used
 
-    # -- packet-wide ray/triangle test -----------------------------------------------------
+
+def _test(grid, cfg: CGTConfig, s: _Setup, best, buf):
+    """The packet-wide ray/triangle test of the buffer, merged into ``best``."""
     bvalid = buf >= 0
     bid = jnp.maximum(buf, 0)
-    best = st.best
     t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
     tri_p = split_tris(permute_xyz(grid.tris[bid], s.perm)[:, None])   # [vertex][coord] (T, 1)
     n_p = frame_normals(grid.normals[bid], s.perm)
     t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[None], t_hi[None], tri_p, s.d_p,
                                   [x[:, None] for x in n_p])              # (T, R)
     t = jnp.where(bvalid[:, None] & s.live[None], t, jnp.inf)
-    best = merge(*best, *closest(t, bid[:, None], axis=0))
+    return merge(*best, *closest(t, bid[:, None], axis=0))
 
-    # -- advance the cursor past the consumed references -----------------------------------
-    wstar = jnp.sum(pinc <= cut)                                  # first unfinished segment
+
+def _advance(cfg: CGTConfig, st: _State, win: _Window, cut):
+    """The cursor ``(j, g, r)`` past the consumed references, and the first unfinished
+    window position."""
+    S, W = cfg.lookahead, cfg.window
+    wstar = jnp.sum(win.pinc <= cut)                              # first unfinished segment
     wsel = jnp.minimum(wstar, W)
-    off = cut - jnp.where(wstar < W, pexc[jnp.minimum(wstar, W - 1)], pinc[-1])
+    off = cut - jnp.where(wstar < W, win.pexc[jnp.minimum(wstar, W - 1)], win.pinc[-1])
     r_new = jnp.where(wstar == 0, st.r, 0) + off
     r_new = jnp.where(wstar < W, r_new, 0)
-    j_new = jnp.where(in_win[wsel], st.j + sw[wsel], st.j + S)
-    g_new = jnp.where(in_win[wsel], gw[wsel], 0)
+    j_new = jnp.where(win.in_win[wsel], st.j + win.sw[wsel], st.j + S)
+    g_new = jnp.where(win.in_win[wsel], win.gw[wsel], 0)
+    return j_new, g_new, r_new, wstar
+
+
+def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
+    """One loop iteration of a packet: window, fetch, cull, mailbox, compact, test,
+    advance. The cursor only moves past references it consumed, so none is dropped."""
+    M, T, W = cfg.mailbox_size, cfg.test, cfg.window
+    win = _window(grid, cfg, s, st)
+    tri, fetched = _fetch(grid, cfg, win)
+    culled = _cull(grid, cfg, s, st.best, tri, fetched)
+    mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
+    cand = fetched & ~culled & ~mailboxed
+    buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
+    mail = st.mail
+    if cfg.mailbox:
+        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
+    best = _test(grid, cfg, s, st.best, buf)
+    j_new, g_new, r_new, wstar = _advance(cfg, st, win, cut)
     done = _packet_finished(s, best, j_new, cfg.any_hit)
 
     stats = st.stats
     if cfg.stats:
         i32 = lambda x: jnp.sum(x).astype(jnp.int32)
-        ntest = i32(take)
+        ntest = i32(cand & used)
         stats = stats + jnp.stack([
-            jnp.int32(1), j_new - st.j, i32(jnp.where(jnp.arange(W) < wstar, ncell_w[:W], 0)),
+            jnp.int32(1), j_new - st.j, i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)),
             cut, i32(culled & used), i32(mailboxed & used), ntest,
             ntest * i32(s.live), jnp.int32(0)])
     return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
@@ -414,7 +457,7 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
         k, best = carry
         sel = lax.dynamic_slice(idx, (k * B,), (B,))
         ok = (k * B + jnp.arange(B)) < nfb
-        h, _ = dda_tp(grid, o_all[sel], d_all[sel], t0_all[sel],
+        h, _ = dda_search(grid, o_all[sel], d_all[sel], t0_all[sel],
                       jnp.where(ok, t1_all[sel], -1.0), any_hit=cfg.any_hit, batch=B)
         tgt = jnp.where(ok, sel, npad)
         best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)

@@ -18,7 +18,7 @@ from .hits import closest, merge
 from .record import finish_hits, frame_tris
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
-__all__ = ["trace_dda", "dda_tp", "clip_to_grid"]
+__all__ = ["trace_dda", "dda_search", "clip_to_grid"]
 
 
 def clip_to_grid(og, dg, tmin, tmax, res):
@@ -44,9 +44,10 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     nzd = dg != 0
     inv = jnp.where(nzd, 1.0 / jnp.where(nzd, dg, 1.0), 0.0)
     p = og + jnp.where(jnp.isfinite(tin), tin, 0.0) * dg
-    cell = jnp.clip(jnp.floor(p), 0, n - 1).astype(jnp.int32)
+    cell = jnp.clip(jnp.floor(p), 0, (n - 1).astype(p.dtype)).astype(jnp.int32)
     step = jnp.where(dg > 0, 1, jnp.where(dg < 0, -1, 0)).astype(jnp.int32)
-    tnext = jnp.where(nzd, (cell + (dg > 0) - og) * inv, jnp.inf)
+    tnext = jnp.where(nzd, ((cell + (dg > 0).astype(jnp.int32)).astype(og.dtype) - og) * inv,
+                      jnp.inf)
     tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
     fr = ray_frame(d)
     o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
@@ -93,7 +94,7 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     return best, iters
 
 
-def dda_tp(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
+def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
     """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray."""
     n = origins.shape[0]
     nb = -(-n // batch) * batch
@@ -108,5 +109,5 @@ def dda_tp(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=
 @functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))
 def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
     """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``."""
-    (t, prim), iters = dda_tp(grid, origins, directions, tmin, tmax, any_hit, chunk, batch)
+    (t, prim), iters = dda_search(grid, origins, directions, tmin, tmax, any_hit, chunk, batch)
     return finish_hits(grid, origins, directions, t, prim), iters

@@ -125,8 +125,9 @@ def _cell_ranges(tris, valid, lo, inv_cell, res):
     g = (tris - lo) * inv_cell                                   # grid coordinates
     cmin = jnp.floor(jnp.min(g, axis=1) - CELL_EPS)
     cmax = jnp.floor(jnp.max(g, axis=1) + CELL_EPS)
-    cmin = jnp.clip(cmin, 0, n - 1).astype(jnp.int32)
-    cmax = jnp.clip(cmax, 0, n - 1).astype(jnp.int32)
+    top = (n - 1).astype(cmin.dtype)
+    cmin = jnp.clip(cmin, 0, top).astype(jnp.int32)
+    cmax = jnp.clip(cmax, 0, top).astype(jnp.int32)
     ext = cmax - cmin + 1
     count = jnp.where(valid, ext[:, 0] * ext[:, 1] * ext[:, 2], 0)
     return cmin, ext, count

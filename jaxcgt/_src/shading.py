@@ -115,8 +115,8 @@ def texture_lookup(materials, material, uv):
     has = size[:, 0] > 0
     h = jnp.maximum(size[:, 0], 1)
     w = jnp.maximum(size[:, 1], 1)
-    x = uv[:, 0] * w - 0.5
-    y = (1.0 - uv[:, 1]) * h - 0.5
+    x = uv[:, 0] * w.astype(uv.dtype) - 0.5
+    y = (1.0 - uv[:, 1]) * h.astype(uv.dtype) - 0.5
     x0, y0 = jnp.floor(x), jnp.floor(y)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
     x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)

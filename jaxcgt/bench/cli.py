@@ -1,0 +1,129 @@
+"""``jaxcgt bench`` / ``python -m jaxcgt.bench``: pick the suites, print, save, check."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import jax
+
+from .._src.devices import configure_host_devices
+from .common import ANIMATED, BUILD_SCALING, SCENES, machine, save_and_check, shared_dir
+from .peers import bench_peers
+from .report import (markdown, markdown_animated, markdown_peers, markdown_scale,
+                     markdown_watertight)
+from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_scale,
+                     bench_scene, bench_watertight)
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="jaxcgt bench", description="jaxcgt benchmark suite")
+    p.add_argument("--quick", action="store_true", help="small sizes, for CI (a smoke test)")
+    p.add_argument("--json", help="write every figure to this JSON file")
+    p.add_argument("--scenes", help="comma-separated: " + ",".join(SCENES))
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--packet", help="comma-separated packet sizes (4,8,16)")
+    p.add_argument("--methods", default="cgt,dda")
+    p.add_argument("--runs", type=int)
+    p.add_argument("--build-scaling", action="store_true", help="also time builds up to 1M tris")
+    p.add_argument("--tighten", action="store_true",
+                   help="build grids with the triangle-plane/cell overlap test")
+    p.add_argument("--animated", nargs="?", const="default",
+                   help="animated scenes, per-frame rebuild, raycast and full fps "
+                        "(comma-separated: " + ",".join(ANIMATED) + ")")
+    p.add_argument("--frames", type=int, help="frames per animated scene")
+    p.add_argument("--peers", action="store_true",
+                   help="Embree (embreex), trimesh and Mitsuba 3 on the same rays, if installed")
+    p.add_argument("--watertight", nargs="?", type=int, const=1_000_000,
+                   help="only the watertightness run: N rays (default 1M) from inside a "
+                        "closed icosphere; --quick runs 20K of them after the scenes")
+    p.add_argument("--scale", nargs="?", const="default",
+                   help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
+                        "workers (comma-separated animated scenes; --frames: farm frames)")
+    a = p.parse_args(argv)
+    configure_host_devices()       # one XLA device per core, before JAX starts
+    if a.watertight:
+        rows = bench_watertight(a.watertight, a.runs or 2)
+        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+              f"{len(jax.local_devices())} XLA devices\n")
+        print(markdown_watertight(rows))
+        return save_and_check({"machine": machine(), "watertight": rows}, a.json, rows)
+    if a.scale:
+        return _main_scale(a)
+    if a.animated:
+        return _main_animated(a)
+    scenes = (a.scenes.split(",") if a.scenes else
+              (["marbles", "hand"] if a.quick else ["marbles", "hand", "toasters", "ben"]))
+    w = a.width or (96 if a.quick else 1024)
+    h = a.height or (96 if a.quick else 1024)
+    packets = [int(x) for x in a.packet.split(",")] if a.packet else ([8] if a.quick else [4, 8, 16])
+    runs = a.runs or (2 if a.quick else 5)
+    methods = a.methods.split(",")
+    result = {"machine": machine(), "devices": None, "packets": packets, "scenes": [],
+              "local_devices": len(jax.local_devices())}
+    for name in scenes:
+        r = bench_scene(name, w, h, packets, methods, runs, a.tighten)
+        if r is None:
+            print(f"skipped {name}: shared scene not found (under {shared_dir()})",
+                  file=sys.stderr)
+            continue
+        result["scenes"].append(r)
+        print(f"done {name}", file=sys.stderr, flush=True)
+    if not a.quick and "hand" in scenes:
+        result["devices"] = bench_devices("hand", w, h, runs)
+    if a.build_scaling:
+        result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs)
+    if a.peers:
+        result["peers"] = [r for r in (bench_peers(n, w, h, runs) for n in scenes) if r]
+    if a.quick:
+        result["watertight"] = bench_watertight(20_000, runs)
+    print(markdown(result))
+    if result.get("watertight"):
+        print("\nWatertightness, rays from inside a closed mesh:\n")
+        print(markdown_watertight(result["watertight"]))
+    if result.get("peers"):
+        print("\nPeers, same rays, same run:\n")
+        print(markdown_peers(result["peers"]))
+    return save_and_check(result, a.json, result["scenes"] + result.get("watertight", []))
+
+
+def _main_scale(a):
+    names = a.scale.split(",") if a.scale != "default" else (
+        ["marbles"] if a.quick else ["marbles", "toys", "hand"])
+    w = a.width or (64 if a.quick else 1024)
+    h = a.height or (64 if a.quick else 1024)
+    runs = a.runs or (1 if a.quick else 3)
+    frames = a.frames if a.frames is not None else (0 if a.quick else 24)
+    res = bench_scale(names, w, h, runs, farm_frames=frames)
+    res["machine"] = machine()
+    m = res["machine"]
+    print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+          f"{len(jax.local_devices())} XLA devices; {w}x{h}\n")
+    print(markdown_scale(res))
+    return save_and_check(res, a.json, res["frames"])
+
+
+def _main_animated(a):
+    names = (list(ANIMATED) if a.animated == "default" and not a.quick else
+             ["marbles"] if a.animated == "default" else a.animated.split(","))
+    w = a.width or (64 if a.quick else 1024)
+    h = a.height or (64 if a.quick else 1024)
+    frames = a.frames or (3 if a.quick else 6)
+    packet = int(a.packet) if a.packet else 8
+    result = {"machine": machine(), "local_devices": len(jax.local_devices()),
+              "animated": []}
+    for name in names:
+        if name not in ANIMATED:
+            raise SystemExit(f"unknown animated scene {name!r}; choose from {list(ANIMATED)}")
+        r = bench_animated(name, w, h, frames, packet)
+        if r is None:
+            print(f"skipped {name}: shared scenes not found", file=sys.stderr)
+            continue
+        result["animated"].append(r)
+        print(f"done {name}", file=sys.stderr, flush=True)
+    m = result["machine"]
+    print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+          f"{result['local_devices']} XLA devices; {w}x{h}, {frames} frames, packets {packet}\n")
+    print(markdown_animated(result["animated"]))
+    return save_and_check(result, a.json, result["animated"])

@@ -1,0 +1,112 @@
+"""Peers on the same rays: Embree (embreex, through trimesh), trimesh's own ray test and
+Mitsuba 3's LLVM backend, each skipped with a hint when it is not installed."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from .._src.grid import build_grid, build_grid_static
+from .._src.query import intersect
+from .._src.scenes import default_camera
+from .common import load_mesh_named, time_runs
+
+def _peer_embree(v, f, o, d, runs):
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    tm = trimesh.Trimesh(v, f, process=False)
+    t0 = time.perf_counter()
+    rmi = RayMeshIntersector(tm)
+    rmi.intersects_first(o[:1], d[:1])                     # builds the BVH
+    build = time.perf_counter() - t0
+    ts, prim = [], None
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        prim = rmi.intersects_first(o, d)
+        ts.append(time.perf_counter() - t0)
+    return build, statistics.median(ts), np.asarray(prim), None
+
+
+def _peer_trimesh(v, f, o, d, runs, sample=4096):
+    import trimesh
+    from trimesh.ray.ray_triangle import RayMeshIntersector
+    tm = trimesh.Trimesh(v, f, process=False)
+    t0 = time.perf_counter()
+    rmi = RayMeshIntersector(tm)
+    rmi.intersects_first(o[:1], d[:1])                     # builds its r-tree
+    build = time.perf_counter() - t0
+    idx = np.random.default_rng(0).choice(len(o), min(sample, len(o)), replace=False)
+    t0 = time.perf_counter()
+    prim = rmi.intersects_first(o[idx], d[idx])
+    cast = (time.perf_counter() - t0) * len(o) / len(idx)   # scaled to all rays
+    return build, cast, np.asarray(prim), idx
+
+
+def _peer_mitsuba(v, f, o, d, runs):
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    t0 = time.perf_counter()
+    m = mi.Mesh("m", vertex_count=len(v), face_count=len(f), has_vertex_normals=False,
+                has_vertex_texcoords=False)
+    params = mi.traverse(m)
+    params["vertex_positions"] = dr.ravel(mi.Point3f(v[:, 0], v[:, 1], v[:, 2]))
+    params["faces"] = dr.ravel(mi.Vector3u(f[:, 0], f[:, 1], f[:, 2]))
+    params.update()
+    scene = mi.load_dict({"type": "scene", "mesh": m})
+    build = time.perf_counter() - t0
+    ray = mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]))
+    ts = []
+    for _ in range(runs + 1):                              # the first call JIT-compiles
+        t0 = time.perf_counter()
+        si = scene.ray_intersect_preliminary(ray, coherent=True)
+        dr.eval(si.t, si.prim_index)
+        dr.sync_thread()
+        ts.append(time.perf_counter() - t0)
+    t = np.asarray(si.t)
+    prim = np.where(np.isfinite(t), np.asarray(si.prim_index).astype(np.int64), -1)
+    return build, statistics.median(ts[1:]), prim, None
+
+
+PEERS = {"embree (embreex, via trimesh)": _peer_embree, "trimesh ray_triangle": _peer_trimesh,
+         "mitsuba 3 llvm_ad_rgb": _peer_mitsuba}
+
+
+def bench_peers(name, width, height, runs, packet=8):
+    """jaxcgt's CGT next to the peers on the same rays: build and cast time, Mrays/s, the
+    ratio jaxcgt / peer and the share of rays on which the peer hits the same triangle."""
+    mesh = load_mesh_named(name)
+    if mesh is None:
+        return None
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.faces, np.int32)
+    cam = default_camera(mesh)
+    o, d = (np.asarray(a) for a in cam.rays(width, height, packet))
+    n = len(o)
+    grid = jax.block_until_ready(build_grid(mesh))
+    _, build = time_runs(lambda: build_grid_static(mesh.triangles, grid.resolution, grid.capacity),
+                     runs)
+    _, cast = time_runs(lambda: intersect(grid, o, d, packet_size=packet).t, runs)
+    ours = np.asarray(intersect(grid, o, d, packet_size=packet).prim)
+    rows = [{"tracer": f"jaxcgt CGT {packet}x{packet}", "build_ms": 1e3 * build,
+             "cast_ms": 1e3 * cast, "mrays_s": n / cast / 1e6, "agree": 1.0}]
+    for peer, fn in PEERS.items():
+        try:
+            pb, pc, prim, idx = fn(v, f, o, d, runs)
+        except ImportError as err:
+            rows.append({"tracer": peer, "skipped": f"not installed ({err.name}); "
+                         "pip install 'jaxcgt[bench]'"})
+            continue
+        mine = ours if idx is None else ours[idx]
+        rows.append({"tracer": peer, "build_ms": 1e3 * pb, "cast_ms": 1e3 * pc,
+                     "mrays_s": n / pc / 1e6, "agree": float(np.mean(prim == mine)),
+                     "rays_timed": n if idx is None else len(idx)})
+    for r in rows[1:]:
+        if "mrays_s" in r:
+            r["jaxcgt_over_peer"] = rows[0]["mrays_s"] / r["mrays_s"]
+            r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
+    return {"scene": name, "triangles": mesh.num_triangles, "width": width, "height": height,
+            "rows": rows}

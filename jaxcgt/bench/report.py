@@ -1,0 +1,147 @@
+"""Markdown tables of the suites' results (what BENCHMARKS.md quotes)."""
+
+from __future__ import annotations
+
+from .common import PAPER_FPS, PAPER_NOTES
+
+def markdown(result):
+    m = result["machine"]
+    lines = [f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
+             f"{result['local_devices']} XLA devices", ""]
+    lines.append("| scene | paper | tris | grid | refs/tri | build ms | DDA Mrays/s | "
+                 + " | ".join(f"CGT{P} Mrays/s (fps)" for P in result["packets"])
+                 + " | CGT/DDA | paper raycast fps |")
+    lines.append("|" + "---|" * (9 + len(result["packets"])))
+    for s in result["scenes"]:
+        dda = s.get("dda", {})
+        cg = s.get("cgt", {})
+        best = max((v["mrays_s"] for v in cg.values()), default=None)
+        sp = (best / dda["mrays_s"]) if best and dda else None
+        paper = PAPER_FPS.get(s["paper_scene"] or "", (None,))[0]
+        dda_cell = f"{dda['mrays_s']:.2f}" if dda else "-"
+        lines.append(
+            f"| {s['scene']} | {s['paper_scene'] or '-'} | {s['triangles']} | "
+            f"{'x'.join(map(str, s['resolution']))} | {s['refs_per_tri']:.2f} | "
+            f"{s['build_ms']:.1f} | {dda_cell} | "
+            + " | ".join(f"{cg[str(P)]['mrays_s']:.2f} ({cg[str(P)]['fps']:.2f})"
+                         if str(P) in cg else "-" for P in result["packets"])
+            + (f" | {sp:.1f}x" if sp else " | -") + f" | {paper if paper else '-'} |")
+    lines += ["", "Triangle tests per ray (CGT, P = 8), by mailboxing / frustum culling:", "",
+              "| scene | both | mailbox only | culling only | neither | mailbox saves | culling saves |",
+              "|---|---|---|---|---|---|---|"]
+    for s in result["scenes"]:
+        t = s.get("tests_per_ray")
+        if not t:
+            continue
+        g = lambda mb, c: t[f"mailbox={mb},cull={c}"]["ray_tests_per_ray"]
+        lines.append(f"| {s['scene']} | {g(True, True):.1f} | {g(True, False):.1f} | "
+                     f"{g(False, True):.1f} | {g(False, False):.1f} | "
+                     f"{g(False, True) / max(g(True, True), 1e-9):.2f}x | "
+                     f"{g(True, False) / max(g(True, True), 1e-9):.2f}x |")
+    lines += ["", "Compile time (s, first call minus a warm call):", "",
+              "| scene | build | DDA | " + " | ".join(f"CGT{P}" for P in result["packets"]) + " |",
+              "|" + "---|" * (3 + len(result["packets"]))]
+    for s in result["scenes"]:
+        cg = s.get("cgt", {})
+        dda_c = s["dda"]["compile_s"] if "dda" in s else None
+        lines.append(f"| {s['scene']} | {s['build_compile_s']:.1f} | "
+                     f"{'-' if dda_c is None else f'{dda_c:.1f}'} | "
+                     + " | ".join(f"{cg[str(P)]['compile_s']:.1f}" if str(P) in cg else "-"
+                                  for P in result["packets"]) + " |")
+    dv = result.get("devices")
+    if dv:
+        lines += ["", f"Devices ({dv['scene']}, {dv['width']}x{dv['height']}; packets sharded "
+                  "over XLA host devices):", "", "| method | packet | devices | ms | Mrays/s |",
+                  "|---|---|---|---|---|"]
+        for r in dv["rows"]:
+            lines.append(f"| {r['method']} | {r['packet']} | {r['devices']} | {r['ms']:.0f} | "
+                         f"{r['mrays_s']:.2f} |")
+    bs = result.get("build_scaling")
+    if bs and bs["rows"]:
+        lines += ["", "Grid build scaling:", "",
+                  "| mesh | triangles | grid | refs | build ms | peak MiB (XLA buffers) |",
+                  "|---|---|---|---|---|---|"]
+        for r in bs["rows"]:
+            lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
+                         f"| {r['refs']} | {r['build_ms']:.1f} | {r.get('peak_mb', 0):.0f} |")
+        if bs["ms_per_million_triangles"] is not None:
+            lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
+    lines += ["", PAPER_NOTES]
+    return "\n".join(lines)
+
+
+def markdown_animated(rows):
+    lines = ["| scene | paper scene | tris | grid | build ms | raycast fps | full fps | "
+             "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pr, pf = PAPER_FPS[r["paper_scene"]]
+        rc, fu = r["raycast"], r["full"]
+        lines.append(
+            f"| {r['scene']} | {r['paper_scene']} | {r['triangles']} | "
+            f"{'x'.join(map(str, r['resolution']))} | {r['build_ms']:.1f} | {rc['fps']:.2f} | "
+            f"{fu['fps']:.2f} | {fu['primary_ms']:.0f} / {fu['shade_ms']:.0f} / "
+            f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} |")
+    return "\n".join(lines)
+
+
+def markdown_peers(results):
+    lines = ["| scene | tris | tracer | build ms | cast ms | Mrays/s | jaxcgt / peer (speed) | "
+             "build ratio (ours / peer) | same triangle |", "|---|---|---|---|---|---|---|---|---|"]
+    for res in results:
+        for r in res["rows"]:
+            if "skipped" in r:
+                lines.append(f"| {res['scene']} | {res['triangles']} | {r['tracer']} | "
+                             f"skipped: {r['skipped']} | | | | | |")
+                continue
+            ratio = f"{r['jaxcgt_over_peer']:.2f}x" if "jaxcgt_over_peer" in r else "-"
+            bratio = f"{r['build_ratio']:.2f}" if "build_ratio" in r else "-"
+            lines.append(f"| {res['scene']} | {res['triangles']} | {r['tracer']} | "
+                         f"{r['build_ms']:.1f} | {r['cast_ms']:.1f} | {r['mrays_s']:.2f} | "
+                         f"{ratio} | {bratio} | {100 * r['agree']:.2f}% |")
+    return "\n".join(lines)
+
+
+def markdown_scale(res):
+    lines = ["| scene | mode | 1 device ms | {0} devices ms | speed-up | 1-device stages "
+             "build / primary / shade / shadows ms | identical |".format(
+                 res["frames"][0]["devices"] if res["frames"] else 2),
+             "|---|---|---|---|---|---|---|"]
+    for r in res["frames"]:
+        nd = r["devices"]
+        st = r["stages_1"]
+        lines.append(f"| {r['scene']} | {r['mode']} | {r['ms_1']:.0f} | {r[f'ms_{nd}']:.0f} | "
+                     f"{r['speedup']:.2f}x | {st['build']:.0f} / {st['primary']:.0f} / "
+                     f"{st['shade']:.0f} / {st['shadows']:.0f} | "
+                     f"{'yes' if not r['mismatches'] else 'NO'} |")
+    lines += ["", "Primary rays on all local devices, by tile assignment (ms, median of "
+              "alternated runs), and one device's cost per 8x8 tile:", "",
+              "| scene | interleaved | strided | contiguous | 1 device | ms per tile |",
+              "|---|---|---|---|---|---|"]
+    for r in res["tiles"]:
+        lines.append(f"| {r['scene']} | {r['interleaved']:.0f} | {r['strided']:.0f} | "
+                     f"{r['contiguous']:.0f} | {r['one_device_ms']:.0f} | "
+                     f"{r['ms_per_packet']:.4f} |")
+    lines += ["", "Load imbalance (max / mean of per-device loop iterations) on D devices:", "",
+              "| scene | D | interleaved | strided | contiguous |", "|---|---|---|---|---|"]
+    for r in res["imbalance"]:
+        lines.append(f"| {r['scene']} | {r['devices']} | {r['interleaved']:.3f} | "
+                     f"{r['strided']:.3f} | {r['contiguous']:.3f} |")
+    if res["farm"]:
+        lines += ["", "| farm scene | workers | frames | size | wall s (incl. start-up, "
+                  "compile) | frames/min | steady frames/min |", "|---|---|---|---|---|---|---|"]
+        for r in res["farm"]:
+            lines.append(f"| {r['scene']} | {r['workers']} | {r['frames']} | {r['width']}x"
+                         f"{r['height']} | {r['seconds']:.1f} | {r['fpm']:.1f} | "
+                         f"{r['steady_fpm']:.1f} |")
+    return "\n".join(lines)
+
+
+def markdown_watertight(rows):
+    out = ["| scene | tris | method | rays | misses | run s | Mrays/s | compile s |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['scene']} | {r['triangles']} | {r['method']} | {r['rays']} | "
+                   f"{r['misses']} | {r['run_s']:.2f} | {r['mrays_s']:.2f} | "
+                   f"{r['compile_s']:.1f} |")
+    return "\n".join(out)
