@@ -23,6 +23,8 @@ def worker(a):
     import jaxcgt
     if a.nproc > 1:
         jaxcgt.distributed.initialize(f"127.0.0.1:{a.port}", a.nproc, a.rank, local_devices=1)
+    else:
+        jaxcgt.configure_host_devices()          # $JAXCGT_HOST_DEVICES devices
     import jax
     anim = jaxcgt.builtin_animation(a.scene)
     out = {}

@@ -21,7 +21,8 @@ from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, packet_frustum
 from ._src.config import CGTConfig, RenderConfig, TraceConfig
 from ._src import distributed
-from ._src.devices import TILES, configure_host_devices, device_loads, tile_order
+from ._src.devices import TILES, device_loads, tile_order
+from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.farm import FarmReport, farm, local_cluster
 from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
@@ -56,7 +57,7 @@ __all__ = [
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
     "AnimationRenderer", "FrameTiming", "animate",
     # scale-out
-    "configure_host_devices", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
+    "configure_host_devices", "configure_compilation_cache", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
     "local_cluster", "animation_by_name",
     # built-in scenes
     "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",

@@ -19,7 +19,7 @@ import numpy as np
 from ._src import distributed
 from ._src.animate import AnimationRenderer, animate
 from ._src.config import METHODS, MODES, PACKET_SIZES, TILES, RenderConfig
-from ._src.devices import configure_host_devices
+from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.farm import farm
 from ._src.image import save_image
 from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
@@ -164,8 +164,9 @@ def main(argv=None):
         if val is not None and val < 1:
             p.error(f"--{name} must be positive, got {val}")
     try:
-        if args.cmd != "farm":         # farm workers get their count from the farm
-            configure_host_devices(args.devices)
+        configure_compilation_cache()  # a second run loads its executables (opt out:
+        if args.cmd != "farm":         # JAXCGT_CACHE_DIR=0); farm workers get their device
+            configure_host_devices(args.devices)     # count from the farm
         {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
     except (ValueError, TypeError, OSError, MemoryError, ImportError) as err:
         # bad input (files, sizes, values) and missing extras: one clear line, no traceback

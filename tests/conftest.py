@@ -13,6 +13,7 @@ import jax
 import jaxcgt
 
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
+jaxcgt.configure_compilation_cache()    # as the CLI does: modules and subprocesses share it
 
 from reference import reference_intersect  # noqa: E402
 
@@ -30,20 +31,22 @@ try:
 except FileNotFoundError:
     SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "scenes")
 
-#: the event XLA compilations report to `jax.monitoring` (one per backend compile)
-BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+#: the event `jax.monitoring` reports whenever a program is lowered for compilation: once per
+#: new executable, whether XLA then compiles it or loads it from the persistent cache
+LOWERING_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 
 
 @contextlib.contextmanager
 def count_compiles():
-    """``with count_compiles() as n: ...``: ``n[0]`` XLA compilations happened inside.
+    """``with count_compiles() as n: ...``: ``n[0]`` programs were compiled (or loaded
+    from the persistent compilation cache) inside.
 
-    Counts every compile in the process (sharded programs included, which a jitted
+    Counts every new executable in the process (sharded programs included, which a jitted
     function's own ``_cache_size`` does not see)."""
     count = [0]
 
     def listener(event, duration, **kw):
-        if event == BACKEND_COMPILE_EVENT:
+        if event == LOWERING_EVENT:
             count[0] += 1
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:

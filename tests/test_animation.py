@@ -119,3 +119,23 @@ def test_cli_animates_a_shared_mesh_sequence_to_gif(tmp_path):
     with Image.open(out) as im:
         assert im.size == (40, 24) and im.n_frames == 3
     assert "ms/frame" in r.stdout and "shadows" in r.stdout
+
+
+def test_static_data_is_checked_once_and_each_frame_once(monkeypatch):
+    from jaxcgt._src import mesh as mesh_mod, render as render_mod
+
+    anim = jaxcgt.builtin_animation("marbles")
+    r = jaxcgt.AnimationRenderer(anim, 16, 16, mode="raycast")
+    calls = {"faces": 0, "vertices": 0}
+
+    def counting(key, real):
+        def f(*args, **kw):
+            calls[key] += 1
+            return real(*args, **kw)
+        return f
+    monkeypatch.setattr(mesh_mod, "check_faces", counting("faces", mesh_mod.check_faces))
+    monkeypatch.setattr(render_mod, "check_vertices",
+                        counting("vertices", render_mod.check_vertices))
+    for t in (0.0, 0.1, 0.2):
+        r.render(t)
+    assert calls == {"faces": 0, "vertices": 3}    # the scene's faces were checked when made

@@ -1,5 +1,7 @@
 """The benchmark's own checks: peers agree with us on the same rays, or are skipped."""
 
+import pytest
+
 import jaxcgt.bench as bench
 
 
@@ -34,3 +36,29 @@ def test_watertight_benchmark_counts_misses():
     assert [r["method"] for r in rows] == ["cgt", "dda"]
     assert all(r["rays"] == 2048 and r["misses"] == 0 and r["run_s"] > 0 for r in rows)
     assert bench.markdown_watertight(rows).count("\n") == 3
+
+
+def _scene_row(methods):
+    row = {"scene": "marbles", "paper_scene": "Marbles (8.8K)", "triangles": 8650,
+           "resolution": [20, 20, 20], "refs_per_tri": 3.0, "build_ms": 12.0,
+           "build_compile_s": 1.0, "mismatches": 0}
+    if "dda" in methods:
+        row["dda"] = {"mrays_s": 1.0, "fps": 1.0, "compile_s": 2.0, "ms": 1000.0}
+    if "cgt" in methods:
+        row["cgt"] = {"8": {"mrays_s": 3.0, "fps": 3.0, "compile_s": 4.0, "ms": 333.0}}
+    return row
+
+
+@pytest.mark.parametrize("methods", [("cgt",), ("dda",), ("cgt", "dda")])
+def test_the_scene_table_keeps_every_figure_whatever_the_methods(methods):
+    result = {"machine": {"cpu": "cpu", "cores": 2, "jax": "0", "date": "today"},
+              "local_devices": 2, "packets": [8], "scenes": [_scene_row(methods)]}
+    table = bench.markdown(result)
+    row = next(line for line in table.splitlines() if line.startswith("| marbles | Marbles"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cells) == 10                      # every column, none collapsed
+    assert cells[:6] == ["marbles", "Marbles (8.8K)", "8650", "20x20x20", "3.00", "12.0"]
+    assert cells[6] == ("1.00" if "dda" in methods else "-")
+    assert cells[7] == ("3.00 (3.00)" if "cgt" in methods else "-")
+    assert cells[8] == ("3.0x" if len(methods) == 2 else "-")
+    assert cells[9] == "57.1"

@@ -3,8 +3,8 @@
 On this project's 2-core CPU machines XLA's own threading slows a vmapped while-loop tracer,
 while one host device per core, each running its own loop on its share of the packets, was
 measured 1.6-2.6x faster (BENCHMARKS.md). JAX starts with one CPU device, so a program asks
-for more with `configure_host_devices` before its first JAX computation (the CLI, the farm's
-workers and the benchmark do; importing jaxcgt changes nothing). Results do not depend on
+for more with `runtime.configure_host_devices` before its first JAX computation (the CLI, the
+farm's workers and the benchmark do; importing jaxcgt changes nothing). Results do not depend on
 the number of devices: every packet is traced the same way wherever it runs.
 
 Tiles are interleaved over devices (``tiles="interleaved"``, see `tile_order`) because
@@ -21,7 +21,6 @@ fixed-size row chunks (`pixel_plan`, `by_pixel`).
 from __future__ import annotations
 
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -30,45 +29,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import TILES, check_devices, one_of
 
-__all__ = ["configure_host_devices", "shard_rays", "device_mesh", "device_loads", "tile_order",
+__all__ = ["shard_rays", "device_mesh", "device_loads", "tile_order",
            "pixel_plan", "by_pixel", "TILES"]
-
-#: the environment variable JAX reads its CPU device count from (children inherit it)
-DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
-
-
-def configure_host_devices(count: int | None = None) -> int | None:
-    """Ask XLA for ``count`` CPU devices: one per core by default (or
-    ``$JAXCGT_HOST_DEVICES``; ``0`` there opts out, and so does a count already given in
-    ``$JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS``). Returns the count asked for, or None when
-    left to the environment.
-
-    Call it once, right after ``import jaxcgt`` and before any JAX computation: JAX fixes
-    its devices when its backend starts. Called later with a different count it raises
-    RuntimeError (a notebook: restart the kernel and make it the first cell, or set
-    ``JAX_NUM_CPU_DEVICES`` before starting Jupyter). It only changes the CPU platform.
-    """
-    if count is None:
-        want = os.environ.get("JAXCGT_HOST_DEVICES", "")
-        if (want == "0" or os.environ.get(DEVICE_COUNT_ENV)
-                or "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")):
-            return None
-        count = int(want) if want.isdigit() else (os.cpu_count() or 1)
-    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count must be a positive int, got {count!r}")
-    count = int(count)
-    try:
-        jax.config.update("jax_num_cpu_devices", count)
-    except RuntimeError:
-        have = len(jax.devices("cpu"))
-        if have != count:
-            raise RuntimeError(
-                f"jaxcgt.configure_host_devices({count}): JAX has already started with "
-                f"{have} CPU device(s). Call it right after importing jaxcgt, before any JAX "
-                "computation (in a notebook: restart the kernel and make it the first cell), "
-                f"or set {DEVICE_COUNT_ENV}={count} in the environment") from None
-    return count
-
 
 @functools.lru_cache(maxsize=None)
 def _local_mesh(ndev):

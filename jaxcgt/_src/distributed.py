@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import jax
 
-from .devices import configure_host_devices
+from .runtime import configure_host_devices
 
 __all__ = ["initialize", "shutdown", "is_leader", "process_count"]
 

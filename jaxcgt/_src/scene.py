@@ -202,11 +202,11 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
     for k, part in enumerate(parts):
         mesh, material = part[0], part[1]
         uv = part[2] if len(part) > 2 else None
-        if isinstance(mesh, Mesh):
+        if isinstance(mesh, Mesh):                 # checked when it was made
             v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         else:
             v, f = np.asarray(mesh[0]), np.asarray(mesh[1])
-        validate_mesh_arrays(v, f)
+            validate_mesh_arrays(v, f)
         if material is None:
             material = Material()
         if not isinstance(material, Material):

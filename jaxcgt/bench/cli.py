@@ -8,7 +8,7 @@ import sys
 
 import jax
 
-from .._src.devices import configure_host_devices
+from .._src.runtime import configure_host_devices
 from .common import ANIMATED, BUILD_SCALING, SCENES, machine, save_and_check, shared_dir
 from .peers import bench_peers
 from .report import (markdown, markdown_animated, markdown_peers, markdown_scale,

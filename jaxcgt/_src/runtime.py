@@ -1,0 +1,94 @@
+"""Process set-up, by explicit calls: XLA host devices and the persistent compilation cache.
+
+Importing jaxcgt changes no global state. A program (the CLI, the farm's workers, the
+benchmark, a notebook's first cell) calls these once, before its first JAX computation:
+
+- `configure_host_devices`: one XLA CPU device per core. On this project's 2-core machines
+  one device per core, each running its own traversal loop on its share of the packets, was
+  measured 1.6-2.6x faster than XLA's own threads (BENCHMARKS.md).
+- `configure_compilation_cache`: JAX's persistent compilation cache in the user's cache
+  directory, so a second run of the same program loads its executables instead of compiling
+  them again (a CGT query: 26 s to first hit, then 5 s).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+
+__all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
+           "cache_dir"]
+
+#: the environment variable JAX reads its CPU device count from (children inherit it)
+DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
+
+
+def configure_host_devices(count: int | None = None) -> int | None:
+    """Ask XLA for ``count`` CPU devices: one per core by default (or
+    ``$JAXCGT_HOST_DEVICES``; ``0`` there opts out, and so does a count already given in
+    ``$JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS``). Returns the count asked for, or None when
+    left to the environment.
+
+    Call it once, right after ``import jaxcgt`` and before any JAX computation: JAX fixes
+    its devices when its backend starts. Called later with a different count it raises
+    RuntimeError (a notebook: restart the kernel and make it the first cell, or set
+    ``JAX_NUM_CPU_DEVICES`` before starting Jupyter). It only changes the CPU platform.
+    """
+    if count is None:
+        want = os.environ.get("JAXCGT_HOST_DEVICES", "")
+        if (want == "0" or os.environ.get(DEVICE_COUNT_ENV)
+                or "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")):
+            return None
+        count = int(want) if want.isdigit() else (os.cpu_count() or 1)
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count must be a positive int, got {count!r}")
+    count = int(count)
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        have = len(jax.devices("cpu"))
+        if have != count:
+            raise RuntimeError(
+                f"jaxcgt.configure_host_devices({count}): JAX has already started with "
+                f"{have} CPU device(s). Call it right after importing jaxcgt, before any JAX "
+                "computation (in a notebook: restart the kernel and make it the first cell), "
+                f"or set {DEVICE_COUNT_ENV}={count} in the environment") from None
+    return count
+
+
+#: programs that compile faster than this are not worth a file (JAX's default is 1 s, which
+#: leaves out most of a frame's small stages)
+CACHE_MIN_COMPILE_S = 0.1
+
+
+def cache_dir() -> str | None:
+    """Where `configure_compilation_cache` puts executables by default:
+    ``$JAXCGT_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxcgt/xla`` (``~/.cache/jaxcgt/xla``);
+    None when ``$JAXCGT_CACHE_DIR`` is ``0`` or ``off`` (the opt-out)."""
+    env = os.environ.get("JAXCGT_CACHE_DIR", "")
+    if env.lower() in ("0", "off", "none"):
+        return None
+    if env:
+        return os.path.abspath(os.path.expanduser(env))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxcgt", "xla")
+
+
+def configure_compilation_cache(path: str | None = None) -> str | None:
+    """Keep compiled XLA executables on disk in ``path`` (default: `cache_dir`), so that
+    repeated runs and fresh processes skip compilation. Returns the folder, or None when
+    opted out (``JAXCGT_CACHE_DIR=0``) or when a cache folder was already set (by JAX's own
+    ``JAX_COMPILATION_CACHE_DIR`` or an earlier call). Entries are keyed by the program,
+    the devices and the XLA flags, so a stale entry is never used; delete the folder to
+    reclaim space. Call it before the first compilation."""
+    if jax.config.jax_compilation_cache_dir:
+        return None
+    path = os.path.abspath(os.path.expanduser(path)) if path else cache_dir()
+    if path is None:
+        return None
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path
