@@ -33,6 +33,16 @@ def _config(args) -> RenderConfig:
                         shadows=not args.no_shadows, devices=devices, tiles=args.tiles)
 
 
+def _host_devices(count):
+    """One device per core (or ``count``) when this process starts JAX; when ``main`` runs
+    inside a program that already started it, ``--devices`` still chooses how many of its
+    devices a frame uses (the config's ``devices``)."""
+    try:
+        configure_host_devices(count)
+    except RuntimeError:
+        pass
+
+
 def _animation(name):
     try:
         return animation_by_name(name)
@@ -166,7 +176,7 @@ def main(argv=None):
     try:
         configure_compilation_cache()  # a second run loads its executables (opt out:
         if args.cmd != "farm":         # JAXCGT_CACHE_DIR=0); farm workers get their device
-            configure_host_devices(args.devices)     # count from the farm
+            _host_devices(args.devices)              # count from the farm
         {"render": _render, "animate": _animate, "farm": _farm}[args.cmd](args)
     except (ValueError, TypeError, OSError, MemoryError, ImportError) as err:
         # bad input (files, sizes, values) and missing extras: one clear line, no traceback

@@ -31,7 +31,8 @@ def test_the_notebooks_are_the_five_the_readme_lists():
     names = [os.path.basename(p) for p in NOTEBOOKS]
     assert names == ["01_quickstart.ipynb", "02_animation.ipynb", "03_how_cgt_works.ipynb",
                      "04_packets_culling_mailboxing.ipynb", "05_differentiable.ipynb"]
-    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    with open(os.path.join(os.path.dirname(__file__), "..", "README.md")) as fh:
+        readme = fh.read()
     assert all(name.removesuffix(".ipynb") in readme for name in names)
 
 

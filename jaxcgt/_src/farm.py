@@ -21,13 +21,12 @@ import os
 import time
 import uuid
 
-import jax
 from tqdm.auto import tqdm
 
 from .animate import AnimationRenderer
 from .animation import Animation
 from .config import RenderConfig, resolve
-from .runtime import CACHE_MIN_COMPILE_S, DEVICE_COUNT_ENV
+from .runtime import DEVICE_COUNT_ENV, cache_environment
 from .image import check_video_path, to_uint8, write_video
 from .scenes import animation_by_name
 
@@ -157,10 +156,8 @@ def local_cluster(workers: int = 2, devices_per_worker: int = 1):
         from distributed import LocalCluster
     except ImportError as err:
         raise ImportError("the farm needs Dask: pip install 'jaxcgt[farm]'") from err
-    env = {DEVICE_COUNT_ENV: str(int(devices_per_worker))}    # read when JAX starts there
-    if jax.config.jax_compilation_cache_dir:                  # workers share the cache
-        env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
-        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(CACHE_MIN_COMPILE_S)
+    env = {DEVICE_COUNT_ENV: str(int(devices_per_worker)),    # read when JAX starts there
+           **cache_environment()}                              # workers share the cache
     return LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
                         dashboard_address=None, env=env)
 

@@ -27,17 +27,22 @@ __all__ = ["Mesh", "load_mesh", "read_trimesh", "check_file", "validate_mesh_arr
            "check_vertices", "check_faces", "triangle_valid"]
 
 
+def _rows_of_three(x, name, rows, kind, what) -> np.ndarray:
+    a = np.asarray(x)
+    if a.ndim != 2 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape ({rows}, 3), got {a.shape}")
+    if not np.issubdtype(a.dtype, kind):
+        raise ValueError(f"{name} must be {what}, got dtype {a.dtype}")
+    return a
+
+
 def check_vertices(vertices, name: str = "vertices") -> None:
     """Raise ValueError unless ``vertices`` are ``(V, 3)`` finite floats the float32 test
     can use (per-frame data: checked once per frame; skipped under a trace, where the
     result code checks them on the device)."""
     if isinstance(vertices, jax.core.Tracer):
         return
-    v = np.asarray(vertices)
-    if v.ndim != 2 or v.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (V, 3), got {v.shape}")
-    if not np.issubdtype(v.dtype, np.floating):
-        raise ValueError(f"{name} must be floating point, got dtype {v.dtype}")
+    v = _rows_of_three(vertices, name, "V", np.floating, "floating point")
     if v.shape[0] == 0:
         raise ValueError(f"empty mesh: {name} has no rows")
     if not np.all(np.isfinite(v)):
@@ -58,11 +63,7 @@ def check_faces(faces, num_vertices: int) -> None:
     ``num_vertices`` vertices (static data: checked once, when a mesh or scene is made)."""
     if isinstance(faces, jax.core.Tracer):
         return
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[-1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
+    f = _rows_of_three(faces, "faces", "F", np.integer, "integer indices")
     if f.shape[0] == 0:
         raise ValueError(f"empty mesh: {num_vertices} vertices, 0 faces")
     if f.min() < 0 or f.max() >= num_vertices:

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 __all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
-           "cache_dir"]
+           "cache_dir", "cache_environment"]
 
 #: the environment variable JAX reads its CPU device count from (children inherit it)
 DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
@@ -62,6 +62,12 @@ def configure_host_devices(count: int | None = None) -> int | None:
 #: leaves out most of a frame's small stages)
 CACHE_MIN_COMPILE_S = 0.1
 
+#: the cache's size bound (least recently used entries go first). A bound also makes JAX
+#: lock the folder around each read and write, so processes compiling the same program at
+#: once (the farm's workers, the processes of one distributed frame) never read a
+#: half-written entry
+CACHE_MAX_BYTES = 4 << 30
+
 
 def cache_dir() -> str | None:
     """Where `configure_compilation_cache` puts executables by default:
@@ -82,7 +88,8 @@ def configure_compilation_cache(path: str | None = None) -> str | None:
     opted out (``JAXCGT_CACHE_DIR=0``) or when a cache folder was already set (by JAX's own
     ``JAX_COMPILATION_CACHE_DIR`` or an earlier call). Entries are keyed by the program,
     the devices and the XLA flags, so a stale entry is never used; delete the folder to
-    reclaim space. Call it before the first compilation."""
+    reclaim space (it is kept under 4 GiB, least recently used first). Call it before the
+    first compilation."""
     if jax.config.jax_compilation_cache_dir:
         return None
     path = os.path.abspath(os.path.expanduser(path)) if path else cache_dir()
@@ -91,4 +98,16 @@ def configure_compilation_cache(path: str | None = None) -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return path
+
+
+def cache_environment() -> dict:
+    """The environment variables that give a child process this process's compilation
+    cache (empty when there is none)."""
+    path = jax.config.jax_compilation_cache_dir
+    if not path:
+        return {}
+    return {"JAX_COMPILATION_CACHE_DIR": path,
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(CACHE_MIN_COMPILE_S),
+            "JAX_COMPILATION_CACHE_MAX_SIZE": str(CACHE_MAX_BYTES)}
