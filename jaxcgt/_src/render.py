@@ -286,8 +286,9 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     ``render(scene, frame, W, H)`` renders a `Scene` with a `Frame` (default
     ``mode="full"``, see `render_frame` for the keyword arguments);
     ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid` with a grey
-    eye-light (default ``mode="raycast"``; ``"full"`` on a `Mesh` adds ``lights``, by
-    default a `headlight`, and shadows). ``config`` and the options as in `render_frame`.
+    eye-light (default ``mode="raycast"`` when neither ``config`` nor ``mode`` is given;
+    ``"full"`` on a `Mesh` adds ``lights``, by default a `headlight`, and shadows).
+    ``config`` and the options as in `render_frame`.
     """
     if mode is None and config is None:
         mode = "full" if isinstance(subject, Scene) else "raycast"
