@@ -85,7 +85,7 @@ def cache_dir() -> str | None:
 def configure_compilation_cache(path: str | None = None) -> str | None:
     """Keep compiled XLA executables on disk in ``path`` (default: `cache_dir`), so that
     repeated runs and fresh processes skip compilation. Returns the folder, or None when
-    opted out (``JAXCGT_CACHE_DIR=0``) or when a cache folder was already set (by JAX's own
+    opted out (``JAXCGT_CACHE_DIR=0``), when the folder cannot be made, or when one was already set (by JAX's own
     ``JAX_COMPILATION_CACHE_DIR`` or an earlier call). Entries are keyed by the program,
     the devices and the XLA flags, so a stale entry is never used; delete the folder to
     reclaim space (it is kept under 4 GiB, least recently used first). Call it before the
@@ -95,7 +95,10 @@ def configure_compilation_cache(path: str | None = None) -> str | None:
     path = os.path.abspath(os.path.expanduser(path)) if path else cache_dir()
     if path is None:
         return None
-    os.makedirs(path, exist_ok=True)
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:                  # a read-only home: run without the cache
+        return None
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
