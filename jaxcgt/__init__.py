@@ -25,7 +25,8 @@ from ._src.devices import TILES, device_loads, tile_order
 from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.farm import FarmReport, farm, local_cluster
-from ._src.grid import Grid, build_grid, build_grid_static, grid_resolution
+from ._src.build import LEVELS, build_grid, grid_buckets
+from ._src.grid import Grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
 from ._src.query import METHODS, PACKET_SIZES, intersect, occluded
@@ -44,6 +45,7 @@ __version__ = "0.1.0"
 __all__ = [
     # meshes, grids, queries
     "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
+    "grid_buckets", "LEVELS",
     "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
     "TraceConfig", "RenderConfig", "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
     "MemoryBudgetError",

@@ -1,9 +1,10 @@
 """Rendering animations: per-frame rebuild with one compiled pipeline, timing, video files.
 
-Every frame rebuilds the grid from scratch (the paper's point: no refit). The grid resolution
-is fixed from the first frame and the reference bucket only grows, so frames 2..N reuse the
-compiled build, traversals and shading even when the reference count changes between frames
-(a grown bucket compiles once more, and never drops a triangle).
+Every frame rebuilds the grid from scratch (the paper's point: no refit). The structure
+(uniform or two-level) and its resolution are fixed from the first frame and the buckets
+only grow, so frames 2..N reuse the compiled build, traversals and shading even when the
+reference count changes between frames (a grown bucket compiles once more, and never drops
+a triangle).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 
 from .animation import Animation
 from .config import RenderConfig, resolve
-from .grid import build_checked, count_references, default_resolution
+from .build import build_checked, grid_buckets
 from .image import check_video_path, save_image, to_uint8, write_video
 from .numerics import next_pow2
 from .camera import untile
@@ -47,7 +48,8 @@ class AnimationRenderer:
 
     ``config`` (a `RenderConfig`) and the options ``mode``, ``method``, ``packet_size``,
     ``shadows``, ``devices``, ``tiles`` are as in `jaxcgt.render_frame`;
-    ``cells_per_triangle`` sets the resolution (from the first frame's bounds);
+    ``cells_per_triangle`` sets the resolution and ``levels`` the structure (as in
+    `jaxcgt.build_grid`, from the first frame);
     ``headroom`` pads the first bucket so that later frames rarely need a bigger one.
     """
 
@@ -56,7 +58,7 @@ class AnimationRenderer:
                  method: str | None = None, packet_size: int | None = None,
                  shadows: bool | None = None, devices=None, tiles: str | None = None,
                  cells_per_triangle: float = 4.0, headroom: float = 1.25, resolution=None,
-                 tighten: bool = False):
+                 tighten: bool = False, levels=None):
         if not isinstance(animation, Animation):
             raise TypeError(f"expected a jaxcgt.Animation, got {type(animation)}")
         self.animation = animation
@@ -65,11 +67,21 @@ class AnimationRenderer:
                               tiles=tiles)
         self.width, self.height = check_image_size(width, height, self.config.mode)
         self.tighten = tighten
-        tris = np.asarray(animation.vertices(0.0))[np.asarray(animation.scene.faces)]
-        self.resolution = (tuple(int(r) for r in resolution) if resolution is not None
-                           else default_resolution(tris, cells_per_triangle))
-        refs = int(count_references(tris, self.resolution))
-        self.capacity = next_pow2(max(1024, int(refs * headroom)))
+        # the structure, resolution and buckets come from the first frame (its own build),
+        # the buckets padded by ``headroom`` so that later frames rarely need bigger ones
+        first = build_checked(np.asarray(animation.vertices(0.0)), animation.scene.faces,
+                              levels=levels, resolution=resolution,
+                              cells_per_triangle=cells_per_triangle, tighten=tighten)
+        self.buckets = {k: (next_pow2(max(1024, int(v * headroom))) if k.endswith("capacity")
+                            else v) for k, v in grid_buckets(first).items()}
+
+    @property
+    def resolution(self):
+        return self.buckets["resolution"]
+
+    @property
+    def capacity(self):
+        return self.buckets["capacity"]
 
     @property
     def devices(self):
@@ -81,9 +93,11 @@ class AnimationRenderer:
         timings = {}
         start = time.perf_counter()
         check_frame(scene, frame, self.width, self.height, self.config.mode)   # once
-        grid = build_checked(frame.vertices, scene.faces, resolution=self.resolution,
-                             capacity=self.capacity, tighten=self.tighten)
-        self.capacity = max(self.capacity, grid.capacity)       # the bucket only grows
+        grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
+                             **self.buckets)
+        grown = grid_buckets(grid)                               # buckets only grow
+        self.buckets = {k: max(v, grown[k]) if k.endswith("capacity") else v
+                        for k, v in self.buckets.items()}
         jax.block_until_ready(grid)
         timings["build"] = time.perf_counter() - start
         rgb = render_tiled(scene, frame, self.width, self.height, self.config, grid,

@@ -1,5 +1,7 @@
 """Single-ray 3D-DDA grid traversal (Amanatides & Woo 1987): the paper's baseline.
 
+Over a uniform grid or a two-level grid (one DDA per level, nested in one loop).
+
 One `lax.while_loop` iteration visits ``chunk`` references of the current cell; the loop is
 vmapped over a batch of rays. A ray stops once its closest hit lies before the exit of the
 current cell, so a triangle hit beyond the cell (found because the triangle also overlaps
@@ -94,14 +96,106 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     return best, iters
 
 
+def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
+    """The DDA over a two-level grid: a DDA over the top level and, in each occupied top
+    cell, one over its sub-grid, as one loop: an iteration tests up to ``chunk``
+    references of the current leaf, then steps to the next leaf, or out of the top cell
+    to the next occupied one's entry leaf. Empty top cells cost one step each."""
+    n = jnp.asarray(grid.resolution, jnp.int32)
+    res = n.astype(jnp.float32)
+    nx, ny = grid.resolution[0], grid.resolution[1]
+    og = (o - grid.lo) * grid.inv_cell
+    dg = d * grid.inv_cell
+    tin, tout, alive = clip_to_grid(og, dg, tmin, tmax, res)
+    nzd = dg != 0
+    inv = jnp.where(nzd, 1.0 / jnp.where(nzd, dg, 1.0), 0.0)
+    pos = dg > 0
+    step = jnp.where(pos, 1, jnp.where(dg < 0, -1, 0)).astype(jnp.int32)
+    t_start = jnp.where(jnp.isfinite(tin), tin, 0.0)
+    cell = jnp.clip(jnp.floor(og + t_start * dg), 0, (n - 1).astype(og.dtype)).astype(jnp.int32)
+    tnext = jnp.where(nzd, ((cell + pos.astype(jnp.int32)).astype(og.dtype) - og) * inv,
+                      jnp.inf)
+    tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
+    fr = ray_frame(d)
+    o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
+    sh = split_xyz(fr.s)
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
+    lane = jnp.arange(chunk, dtype=jnp.int32)
+
+    def enter(cell, t):
+        """Sub-grid of top cell ``cell`` entered at ``t``: ``(m, base, leaf xyz, tnext)``."""
+        c = cell[0] + nx * (cell[1] + ny * cell[2])
+        m = grid.sub_res[c]
+        mf = jnp.maximum(m, 1).astype(og.dtype)
+        sp = (og + t * dg - cell.astype(og.dtype)) * mf
+        sub = jnp.clip(jnp.floor(sp), 0, mf - 1).astype(jnp.int32)
+        bound = cell.astype(og.dtype) + (sub + pos.astype(jnp.int32)).astype(og.dtype) / mf
+        stn = jnp.where(nzd, (bound - og) * inv, jnp.inf)
+        return m, grid.sub_base[c], sub, stn
+
+    def cond(s):
+        return ~s[-2]
+
+    def body(s):
+        cell, tnext, m, base, sub, stn, cursor, best, done, iters = s
+        leaf = base + sub[0] + m[0] * (sub[1] + m[1] * sub[2])
+        empty = m[0] == 0
+        start = jnp.where(empty, 0, grid.cell_start[jnp.where(empty, 0, leaf)])
+        end = jnp.where(empty, 0, grid.cell_start[jnp.where(empty, 0, leaf + 1)])
+        idx = start + cursor + lane
+        ok = idx < end
+        ids = jnp.where(ok, grid.tri_ids[jnp.where(ok, idx, 0)], 0)
+        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
+        tri_p = frame_tris(grid.tris[ids], fr.perm)
+        n_p = frame_normals(grid.normals[ids], fr.perm)
+        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
+        t = jnp.where(ok, t, jnp.inf)
+        best = merge(*best, *closest(t, ids))
+        leaf_done = start + cursor + chunk >= end
+        t_top = jnp.min(tnext)
+        texit = jnp.minimum(jnp.min(stn), t_top)
+        finished = leaf_done & ((best[0] <= texit) | (texit >= tout))
+        if any_hit:
+            finished = finished | (best[0] < jnp.inf)
+        # next leaf in this top cell, or the next top cell's entry leaf
+        sa = jnp.arange(3) == jnp.argmin(stn)
+        nsub = sub + jnp.where(sa, step, 0)
+        mf = jnp.maximum(m, 1).astype(og.dtype)
+        bound = cell.astype(og.dtype) + (nsub + pos.astype(jnp.int32)).astype(og.dtype) / mf
+        nstn = jnp.where(nzd, (bound - og) * inv, jnp.inf)       # from the boundary: no drift
+        leave = empty | jnp.any((nsub < 0) | (nsub >= m)) | (jnp.min(stn) >= t_top)
+        ta = jnp.arange(3) == jnp.argmin(tnext)
+        ncell = cell + jnp.where(ta, step, 0)
+        ntnext = tnext + jnp.where(ta, tdelta, 0.0)
+        out = jnp.any((ncell < 0) | (ncell >= n))
+        em, ebase, esub, estn = enter(jnp.clip(ncell, 0, n - 1), t_top)
+        advance = leaf_done & ~finished
+        top_step = advance & leave
+        done = finished | (leaf_done & leave & out)
+        pick = lambda a, b, c: jnp.where(top_step, a, jnp.where(advance, b, c))  # noqa: E731
+        cell, tnext = pick(ncell, cell, cell), pick(ntnext, tnext, tnext)
+        m, base = pick(em, m, m), pick(ebase, base, base)
+        sub, stn = pick(esub, nsub, sub), pick(estn, nstn, stn)
+        cursor = jnp.where(leaf_done, 0, cursor + chunk)
+        return cell, tnext, m, base, sub, stn, cursor, best, done, iters + 1
+
+    m0, base0, sub0, stn0 = enter(cell, t_start)
+    init = (cell, tnext, m0, base0, sub0, stn0, jnp.int32(0),
+            (jnp.float32(jnp.inf), jnp.int32(-1)), ~alive, jnp.int32(0))
+    out = lax.while_loop(cond, body, init)
+    return out[-3], out[-1]
+
+
 def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
-    """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray."""
+    """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray
+    (over either structure of `jaxcgt.Grid`)."""
     n = origins.shape[0]
     nb = -(-n // batch) * batch
     pad = lambda a, v: jnp.concatenate(
         [a, jnp.full((nb - n,) + a.shape[1:], v, a.dtype)]).reshape((-1, batch) + a.shape[1:])
     args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 1.0), pad(tmax, 0.0))
-    fn = jax.vmap(lambda o, d, t0, t1: _dda_ray(grid, o, d, t0, t1, any_hit, chunk))
+    ray = _dda_ray if grid.levels == 1 else _dda_ray2
+    fn = jax.vmap(lambda o, d, t0, t1: ray(grid, o, d, t0, t1, any_hit, chunk))
     best, iters = lax.map(lambda a: fn(*a), args)
     return jax.tree.map(lambda a: a.reshape(-1)[:n], (best, iters))
 

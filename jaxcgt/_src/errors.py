@@ -98,7 +98,7 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
     def flag(cond, bit):
         return jnp.where(cond, jnp.int32(bit), jnp.int32(0))
     if grid is not None:
-        code |= flag(grid.num_refs > grid.capacity, ResultCode.GRID_OVERFLOW)
+        code |= flag(grid.overflowed, ResultCode.GRID_OVERFLOW)
     if origins is not None:
         bad = ~jnp.all(jnp.isfinite(origins)) | ~jnp.all(jnp.isfinite(directions))
         code |= flag(bad, ResultCode.NONFINITE_RAYS)

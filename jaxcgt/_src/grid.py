@@ -7,7 +7,7 @@ references are stored as CSR cell lists: the triangles of cell ``c`` are
 Static: the resolution ``(nx, ny, nz)`` and the reference capacity (a power of two, the
 length of ``tri_ids``). Per frame: bounds and everything else. So frames of an animation
 reuse one compiled build as long as the references fit the capacity; when they do not, the
-host-level `build_grid` grows the bucket and rebuilds, it never drops a triangle.
+host-level `build.build_grid` grows the bucket and rebuilds, it never drops a triangle.
 """
 
 from __future__ import annotations
@@ -20,13 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .errors import MemoryBudgetError, memory_budget
-from .mesh import Mesh, triangle_valid, validate_mesh_arrays
-from .numerics import next_pow2
+from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
 
-__all__ = ["Grid", "build_grid", "build_grid_static", "grid_resolution", "count_references",
-           "build_bytes"]
+__all__ = ["Grid", "build_grid_static", "grid_resolution", "count_references"]
 
 #: padding of triangle boxes and traversal boxes, in cells: keeps every conservative test
 #: conservative under float32 rounding
@@ -35,11 +32,12 @@ CELL_EPS = 1e-3
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
-                                "tris", "normals", "tri_order", "tri_valid"],
-                   meta_fields=["resolution"])
+                                "tris", "normals", "tri_order", "tri_valid", "sub_res",
+                                "sub_base", "sub_need"],
+                   meta_fields=["resolution", "top_capacity"])
 @dataclasses.dataclass(frozen=True)
 class Grid:
-    """A uniform grid over a triangle soup.
+    """A uniform grid over a triangle soup, or a two-level grid (`twolevel`).
 
     Attributes:
       lo, hi: ``(3,)`` world-space bounds; inv_cell: ``(3,)`` cells per world unit.
@@ -49,7 +47,14 @@ class Grid:
         `triangle.canonical_triangles`; tri_order: ``(F, 3) int32`` original slot of each.
       normals: ``(F, 3)`` unnormalised normals (for the edge-on test; `world_normals`).
       tri_valid: ``(F,) bool`` (False: degenerate, never referenced, never hit).
-      resolution: static ``(nx, ny, nz)``.
+      resolution: static ``(nx, ny, nz)`` (of the top level for a two-level grid).
+
+    A two-level grid (Kalojanov et al. 2011) also has ``sub_res (ncells, 3) int32``, the
+    resolution of each top cell's sub-grid (0 for an empty top cell), ``sub_base (ncells +
+    1,) int32``, the first leaf of each top cell (leaf ``sub_base[c] + x + mx * (y + my *
+    z)``), and ``sub_need (2,) int32``, the top references and leaves its build needed
+    (static bounds: ``top_capacity`` and ``leaf_capacity``). Then ``cell_start`` and
+    ``tri_ids`` are the CSR lists of the leaves. For a uniform grid all three are None.
     """
 
     lo: jax.Array
@@ -63,10 +68,24 @@ class Grid:
     tri_order: jax.Array
     tri_valid: jax.Array
     resolution: tuple
+    sub_res: jax.Array | None = None
+    sub_base: jax.Array | None = None
+    sub_need: jax.Array | None = None
+    top_capacity: int = 0
+
+    @property
+    def levels(self) -> int:
+        """1 for a uniform grid, 2 for a two-level grid."""
+        return 1 if self.sub_res is None else 2
 
     @property
     def capacity(self) -> int:
         return int(self.tri_ids.shape[0])
+
+    @property
+    def leaf_capacity(self) -> int:
+        """Leaves the CSR lists can hold (the cells of a uniform grid)."""
+        return int(self.cell_start.shape[0]) - 1
 
     @property
     def num_cells(self) -> int:
@@ -79,8 +98,13 @@ class Grid:
     @property
     def overflowed(self):
         """True when the build needed more references than its capacity (never silently
-        used: `jaxcgt.intersect` raises on such a grid)."""
-        return self.num_refs > self.capacity
+        used: `jaxcgt.intersect` raises on such a grid). A two-level grid also overflows
+        when its top references or leaves exceed their buckets."""
+        over = self.num_refs > self.capacity
+        if self.levels == 2:
+            caps = jnp.asarray([self.top_capacity, self.leaf_capacity], jnp.int32)
+            over = over | jnp.any(self.sub_need > caps)
+        return over
 
 
 def grid_resolution(lo, hi, num_triangles: int, density: float = 4.0,
@@ -154,6 +178,46 @@ def _plane_overlaps(g_tri, cell_xyz):
     return jnp.abs(dist) <= radius * (1 + 1e-5) + 1e-6 * jnp.max(jnp.abs(nrm), axis=-1)
 
 
+def expand_boxes(cmin, ext, count, capacity):
+    """One slot per (item, cell of its box): item ``i`` owns slots ``[excl_i, excl_i +
+    count_i)`` of a prefix sum. Returns ``owner (capacity,)``, the cell ``xyz (capacity, 3)``,
+    ``keep`` (slot in use) and the slots needed (``> capacity``: overflow)."""
+    incl = jnp.cumsum(count)
+    excl = incl - count
+    total = incl[-1]
+    slot = jnp.arange(capacity, dtype=jnp.int32)
+    start_at = jnp.where(count > 0, excl, capacity)
+    marker = jnp.zeros((capacity,), jnp.int32).at[start_at].max(
+        jnp.arange(count.shape[0], dtype=jnp.int32), mode="drop")
+    owner = lax.cummax(marker)                                   # owner item of each slot
+    local = slot - excl[owner]
+    ex, ey = ext[owner, 0], ext[owner, 1]
+    ix = local % ex
+    iy = (local // ex) % ey
+    iz = local // (ex * ey)
+    xyz = cmin[owner] + jnp.stack([ix, iy, iz], axis=-1)
+    return owner, xyz, slot < total, total
+
+
+def sort_into_csr(cell, tri, ncells: int, tri_bits: int, packed: bool):
+    """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
+    (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there).
+
+    A triangle appears at most once per cell, so (cell, tri) is unique and, packed into one
+    int32 (``packed``), carries its own payload: a one-operand sort is ~7x faster on
+    XLA:CPU than a keyed two-operand sort."""
+    if packed:
+        key = lax.sort((cell << tri_bits) | tri)
+        cell_sorted = key >> tri_bits
+        tri_sorted = key & ((1 << tri_bits) - 1)
+    else:
+        cell_sorted, tri_sorted = lax.sort((cell, tri), num_keys=2)
+    counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
+    cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
+    tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
+    return cell_start.astype(jnp.int32), tri_ids
+
+
 @functools.partial(jax.jit, static_argnames=("resolution", "capacity", "tighten", "sort"))
 def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") -> Grid:
     """Jitted build from ``tris (F, 3, 3)`` with static resolution and capacity.
@@ -180,137 +244,17 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") ->
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
     cmin, ext, count = _cell_ranges(tris, valid, lo, inv, resolution)
 
-    # prefix sum of counts: reference slots [excl[i], excl[i] + count[i]) belong to tri i
-    incl = jnp.cumsum(count)
-    excl = incl - count
-    total = incl[-1]
-    slot = jnp.arange(capacity, dtype=jnp.int32)
-    start_at = jnp.where(count > 0, excl, capacity)
-    marker = jnp.zeros((capacity,), jnp.int32).at[start_at].max(
-        jnp.arange(num_tris, dtype=jnp.int32), mode="drop")
-    tri = lax.cummax(marker)                                     # owner triangle of slot
-    local = slot - excl[tri]
-    ex, ey = ext[tri, 0], ext[tri, 1]
-    ix = local % ex
-    iy = (local // ex) % ey
-    iz = local // (ex * ey)
-    cxyz = cmin[tri] + jnp.stack([ix, iy, iz], axis=-1)
+    owner, cxyz, keep, total = expand_boxes(cmin, ext, count, capacity)
+    tri = owner
     cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
-    keep = slot < total
     if tighten:
         g_tri = (tris[tri] - lo) * inv
         keep = keep & _plane_overlaps(g_tri, cxyz)
     cell = jnp.where(keep, cell, ncells)                          # sentinel sorts last
-
-    # sort by cell id; a triangle appears at most once per cell, so (cell, tri) is unique
-    # and, packed into one int32, carries its own payload (a one-operand sort is ~7x faster
-    # on XLA:CPU than a keyed two-operand sort)
-    if packed_fits and sort != "keyed":
-        key = lax.sort((cell << tri_bits) | tri)
-        cell_sorted = key >> tri_bits
-        tri_sorted = key & ((1 << tri_bits) - 1)
-    else:
-        cell_sorted, tri_sorted = lax.sort((cell, tri), num_keys=2)
-    counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
-    cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
-    tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
+    cell_start, tri_ids = sort_into_csr(cell, tri, ncells, tri_bits,
+                                        packed_fits and sort != "keyed")
     canon, order = canonical_triangles(tris)
-    return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start.astype(jnp.int32),
+    return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start,
                 tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=canon,
                 normals=world_normals(canon),
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
-
-
-def build_bytes(num_triangles: int, resolution, capacity: int) -> int:
-    """Estimated peak bytes of `build_grid_static` (reference arrays and sort buffers,
-    cell offsets, triangle copies), used to refuse a build before allocating it."""
-    ncells = int(np.prod(resolution))
-    return 28 * int(capacity) + 12 * ncells + 200 * int(num_triangles)
-
-
-def _check_budget(num_triangles, resolution, capacity, budget):
-    need = build_bytes(num_triangles, resolution, capacity)
-    have = memory_budget(budget)
-    if need > have:
-        raise MemoryBudgetError(
-            f"building a grid of {num_triangles} triangles at resolution {resolution} with "
-            f"{capacity} references needs about {need / 2**30:.2f} GiB, over the memory "
-            f"budget of {have / 2**30:.2f} GiB (set memory_budget= or JAXCGT_MEMORY_BUDGET, "
-            "or lower cells_per_triangle)")
-
-
-def default_resolution(tris, cells_per_triangle: float = 4.0):
-    """`grid_resolution` of concrete ``(F, 3, 3)`` triangles, from the bounds and count of
-    the valid ones (all of them when none is valid)."""
-    t = np.asarray(tris)
-    valid = np.asarray(triangle_valid(jnp.asarray(t)))
-    pts = t[valid] if valid.any() else t
-    return grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)), int(valid.sum()),
-                           cells_per_triangle)
-
-
-def build_grid(vertices, faces=None, *, resolution=None, cells_per_triangle: float = 4.0,
-               capacity: int | None = None, tighten: bool = False,
-               density: float | None = None, memory_budget=None) -> Grid:
-    """Build a `Grid` over a mesh; grows the reference bucket instead of dropping triangles.
-
-    Args:
-      vertices: ``(V, 3)`` float positions, or a `Mesh` (then ``faces`` is omitted).
-      faces: ``(F, 3)`` int vertex indices.
-      resolution: ``(nx, ny, nz)``; by default `grid_resolution` with
-        ``cells_per_triangle`` (the heuristic's lambda, about 3 to 5; ``density`` is an
-        alias). Pass it (and ``capacity``) to keep one compiled build across frames.
-      capacity: reference bucket; rounded up to a power of two; grown when exceeded.
-      tighten: also drop references whose cell the triangle's plane misses.
-      memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
-        3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
-        allocating (`build_bytes` is the estimate).
-    """
-    if isinstance(vertices, Mesh):
-        if faces is not None:
-            raise ValueError("pass either a Mesh or (vertices, faces), not both")
-        vertices, faces = vertices.vertices, vertices.faces       # checked when made
-    elif faces is None:
-        raise ValueError("faces is required when vertices is an array")
-    else:
-        validate_mesh_arrays(vertices, faces)
-    return build_checked(vertices, faces, resolution=resolution,
-                         cells_per_triangle=cells_per_triangle, capacity=capacity,
-                         tighten=tighten, density=density, memory_budget=memory_budget)
-
-
-def build_checked(vertices, faces, *, resolution=None, cells_per_triangle: float = 4.0,
-                  capacity: int | None = None, tighten: bool = False,
-                  density: float | None = None, memory_budget=None) -> Grid:
-    """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
-    made, a frame's vertices by its per-frame check): no host copy of them here."""
-    if density is not None:
-        cells_per_triangle = density
-    if not cells_per_triangle > 0:
-        raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
-    traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
-    tris = jnp.asarray(vertices, jnp.float32)[jnp.asarray(faces, jnp.int32)]
-    if resolution is None:
-        if traced:
-            raise ValueError("build_grid under a transformation (jit, grad, vmap) needs a "
-                             "static resolution=")
-        resolution = default_resolution(tris, cells_per_triangle)
-    resolution = tuple(int(r) for r in resolution)
-    if len(resolution) != 3 or min(resolution) < 1:
-        raise ValueError(f"resolution must be three positive ints, got {resolution}")
-    if capacity is None:
-        if traced:
-            raise ValueError("build_grid under a transformation (jit, grad, vmap) needs a "
-                             "static capacity=")
-        capacity = int(count_references(tris, resolution))
-    capacity = next_pow2(max(int(capacity), 1024))
-    if not traced:
-        _check_budget(tris.shape[0], resolution, capacity, memory_budget)
-    grid = build_grid_static(tris, resolution, capacity, tighten)
-    if traced:
-        return grid
-    needed = int(grid.num_refs)
-    if needed > capacity:                                  # grow the bucket, rebuild
-        _check_budget(tris.shape[0], resolution, next_pow2(needed), memory_budget)
-        grid = build_grid_static(tris, resolution, next_pow2(needed), tighten)
-    return grid

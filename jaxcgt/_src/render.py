@@ -27,7 +27,8 @@ from .config import MODES, RenderConfig, one_of, resolve
 from .devices import by_pixel, device_mesh, pixel_plan
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
                      result_code)
-from .grid import Grid, build_checked, build_grid
+from .build import build_checked, build_grid
+from .grid import Grid
 from .mesh import Mesh, check_vertices
 from .query import intersect, trace
 from .scene import Frame, Material, Scene, check_lights, headlight, make_scene

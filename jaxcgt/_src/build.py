@@ -1,0 +1,203 @@
+"""Host-level grid builds: choose the structure, size the buckets, grow them, never drop.
+
+`build_grid` picks a uniform grid (`grid`) or a two-level grid (`twolevel`), by default
+from the cost model `twolevel.ray_cost` (``levels="auto"``). The jitted builds have static
+resolutions and buckets; here the buckets are sized from exact counts, checked against
+the memory budget before anything is allocated, and grown (then rebuilt) when a build
+reports that it needed more. `grid_buckets` gives what a later frame needs to reuse the same
+compiled build.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import MemoryBudgetError, memory_budget
+from .grid import Grid, build_grid_static, count_references, grid_resolution
+from .mesh import Mesh, triangle_valid, validate_mesh_arrays
+from .numerics import next_pow2
+from .twolevel import TOP_DENSITY, build_two_level_static, ray_cost, two_level_sizes
+
+__all__ = ["build_grid", "build_checked", "grid_buckets", "default_resolution", "build_bytes",
+           "LEVELS", "AUTO_MARGIN"]
+
+#: what ``levels=`` accepts
+LEVELS = (1, 2, "auto")
+
+#: ``"auto"`` takes the two-level grid only when the cost model puts it this many times
+#: cheaper than the uniform grid (the two-level traversal's overhead per cell is higher)
+AUTO_MARGIN = 2.0
+
+#: smallest bucket (references, leaves, top references)
+MIN_BUCKET = 1024
+
+
+def build_bytes(num_triangles: int, resolution, capacity: int, leaf_capacity: int = 0,
+                top_capacity: int = 0) -> int:
+    """Estimated peak bytes of a jitted build (reference arrays and sort buffers, cell or
+    leaf offsets, triangle copies), used to refuse a build before allocating it."""
+    ncells = int(np.prod(resolution))
+    return (28 * int(capacity) + 12 * (ncells + int(leaf_capacity)) + 48 * int(top_capacity)
+            + 200 * int(num_triangles))
+
+
+def _check_budget(num_triangles, resolution, budget, **caps):
+    need = build_bytes(num_triangles, resolution, **caps)
+    have = memory_budget(budget)
+    if need > have:
+        raise MemoryBudgetError(
+            f"building a grid of {num_triangles} triangles at resolution {resolution} with "
+            f"{caps['capacity']} references needs about {need / 2**30:.2f} GiB, over the "
+            f"memory budget of {have / 2**30:.2f} GiB (set memory_budget= or "
+            "JAXCGT_MEMORY_BUDGET, or lower cells_per_triangle)")
+
+
+def default_resolution(tris, cells_per_triangle: float = 4.0):
+    """`grid_resolution` of concrete ``(F, 3, 3)`` triangles, from the bounds and count of
+    the valid ones (all of them when none is valid)."""
+    t = np.asarray(tris)
+    valid = np.asarray(triangle_valid(jnp.asarray(t)))
+    pts = t[valid] if valid.any() else t
+    return grid_resolution(pts.min(axis=(0, 1)), pts.max(axis=(0, 1)), int(valid.sum()),
+                           cells_per_triangle)
+
+
+def grid_buckets(grid: Grid) -> dict:
+    """The static part of ``grid`` as `build_grid` keywords: a later frame built with them
+    reuses the same compiled build (and the traversals compiled for ``grid``)."""
+    out = {"levels": grid.levels, "resolution": grid.resolution, "capacity": grid.capacity}
+    if grid.levels == 2:
+        out.update(leaf_capacity=grid.leaf_capacity, top_capacity=grid.top_capacity)
+    return out
+
+
+def build_grid(vertices, faces=None, *, levels=None, resolution=None,
+               cells_per_triangle: float = 4.0, capacity: int | None = None,
+               leaf_capacity: int | None = None, top_capacity: int | None = None,
+               tighten: bool = False, density: float | None = None,
+               memory_budget=None) -> Grid:
+    """Build a `Grid` over a mesh; grows its buckets instead of dropping triangles.
+
+    Args:
+      vertices: ``(V, 3)`` float positions, or a `Mesh` (then ``faces`` is omitted).
+      faces: ``(F, 3)`` int vertex indices.
+      levels: ``1`` (a uniform grid), ``2`` (a two-level grid: a coarse top level whose
+        occupied cells hold sub-grids sized by their reference counts) or ``"auto"`` (the
+        default: the cheaper by `twolevel.ray_cost`, which prefers two levels only where
+        references per cell are very uneven, a small dense object in a large space).
+        ``"auto"`` with an explicit ``resolution`` or ``capacity``, or under a
+        transformation, is ``1``.
+      resolution: ``(nx, ny, nz)`` (of the top level when ``levels=2``); by default
+        `grid_resolution` with ``cells_per_triangle`` (the heuristic's lambda, about 3 to
+        5; ``density`` is an alias), or `twolevel.TOP_DENSITY` for a top level. Pass it (and
+        the buckets, see `grid_buckets`) to keep one compiled build across frames.
+      capacity: reference bucket (of the leaves when ``levels=2``); rounded up to a power
+        of two; grown when exceeded. ``leaf_capacity``, ``top_capacity``: a two-level
+        grid's buckets of leaves and of top references, likewise.
+      tighten: also drop references whose cell the triangle's plane misses.
+      memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
+        3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
+        allocating (`build_bytes` is the estimate).
+    """
+    if isinstance(vertices, Mesh):
+        if faces is not None:
+            raise ValueError("pass either a Mesh or (vertices, faces), not both")
+        vertices, faces = vertices.vertices, vertices.faces       # checked when made
+    elif faces is None:
+        raise ValueError("faces is required when vertices is an array")
+    else:
+        validate_mesh_arrays(vertices, faces)
+    return build_checked(vertices, faces, levels=levels, resolution=resolution,
+                         cells_per_triangle=cells_per_triangle, capacity=capacity,
+                         leaf_capacity=leaf_capacity, top_capacity=top_capacity,
+                         tighten=tighten, density=density, memory_budget=memory_budget)
+
+
+def build_checked(vertices, faces, *, levels=None, resolution=None,
+                  cells_per_triangle: float = 4.0, capacity: int | None = None,
+                  leaf_capacity: int | None = None, top_capacity: int | None = None,
+                  tighten: bool = False, density: float | None = None,
+                  memory_budget=None) -> Grid:
+    """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
+    made, a frame's vertices by its per-frame check): no host copy of them here."""
+    levels = "auto" if levels is None else levels
+    if levels not in LEVELS:
+        raise ValueError(f"levels must be one of {LEVELS}, got {levels!r}")
+    if density is not None:
+        cells_per_triangle = density
+    if not cells_per_triangle > 0:
+        raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
+    traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
+    tris = jnp.asarray(vertices, jnp.float32)[jnp.asarray(faces, jnp.int32)]
+    if resolution is not None:
+        resolution = tuple(int(r) for r in resolution)
+        if len(resolution) != 3 or min(resolution) < 1:
+            raise ValueError(f"resolution must be three positive ints, got {resolution}")
+    if traced and (resolution is None or capacity is None
+                   or (levels == 2 and (leaf_capacity is None or top_capacity is None))):
+        need = ("resolution=, capacity=" if levels != 2 else
+                "resolution=, capacity=, leaf_capacity= and top_capacity=")
+        raise ValueError(f"build_grid under a transformation (jit, grad, vmap) needs static "
+                         f"{need} (see jaxcgt.grid_buckets: they come from a grid built outside)")
+    if levels == "auto" and (traced or resolution is not None or capacity is not None):
+        levels = 1
+    if levels == 1:
+        return _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten,
+                              memory_budget, traced)
+    if levels == 2:
+        return _build_two_level(tris, resolution, capacity, leaf_capacity, top_capacity,
+                                tighten, memory_budget, traced)
+    one = _build_uniform(tris, None, cells_per_triangle, None, tighten, memory_budget, False)
+    two = _build_two_level(tris, None, None, None, None, tighten, memory_budget, False)
+    return two if AUTO_MARGIN * ray_cost(two) < ray_cost(one) else one
+
+
+def _bucket(n) -> int:
+    return next_pow2(max(int(n), MIN_BUCKET))
+
+
+def _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten, budget, traced):
+    if resolution is None:
+        resolution = default_resolution(tris, cells_per_triangle)
+    if capacity is None:
+        capacity = int(count_references(tris, resolution))
+    capacity = _bucket(capacity)
+    if not traced:
+        _check_budget(tris.shape[0], resolution, budget, capacity=capacity)
+    grid = build_grid_static(tris, resolution, capacity, tighten)
+    if traced:
+        return grid
+    needed = int(grid.num_refs)
+    if needed > capacity:                                  # grow the bucket, rebuild
+        _check_budget(tris.shape[0], resolution, budget, capacity=_bucket(needed))
+        grid = build_grid_static(tris, resolution, _bucket(needed), tighten)
+    return grid
+
+
+def _build_two_level(tris, resolution, capacity, leaf_capacity, top_capacity, tighten,
+                     budget, traced):
+    if resolution is None:
+        resolution = default_resolution(tris, TOP_DENSITY)
+    if top_capacity is None:
+        top_capacity = int(count_references(tris, resolution))
+    top_capacity = _bucket(top_capacity)
+    if capacity is None or leaf_capacity is None:
+        _, leaves, refs = (int(x) for x in two_level_sizes(tris, resolution, top_capacity))
+        capacity = refs if capacity is None else capacity
+        leaf_capacity = leaves if leaf_capacity is None else leaf_capacity
+    caps = {"capacity": _bucket(capacity), "leaf_capacity": _bucket(leaf_capacity),
+            "top_capacity": top_capacity}
+    while True:
+        if not traced:
+            _check_budget(tris.shape[0], resolution, budget, **caps)
+        grid = build_two_level_static(tris, resolution, tighten=tighten, **caps)
+        if traced:
+            return grid
+        top_need, leaf_need = (int(x) for x in grid.sub_need)
+        need = {"capacity": int(grid.num_refs), "leaf_capacity": leaf_need,
+                "top_capacity": top_need}
+        if all(need[k] <= caps[k] for k in caps):
+            return grid
+        caps = {k: max(caps[k], _bucket(need[k])) for k in caps}   # grow, rebuild
