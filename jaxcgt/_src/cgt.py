@@ -79,6 +79,8 @@ class _Setup(NamedTuple):
     foot: jax.Array     # (4,) u_lo, u_hi, v_lo, v_hi footprint of all segments
     n: jax.Array        # (3,) int32 resolution
     stride: jax.Array   # (3,) int32 cell strides
+    og: jax.Array       # (R, 3) origins in grid coordinates
+    dg: jax.Array       # (R, 3) directions in grid coordinates
 
 
 def _setup(grid, o, d, tmin, tmax, active):
@@ -109,27 +111,10 @@ def _setup(grid, o, d, tmin, tmax, active):
     ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
     live = active & inside & ok
     fallback = active & inside & ~ok
-    nK = res[K]
-    kc = lambda p: jnp.where(sgn > 0, p[..., K], nK - p[..., K])
-    tin_s = jnp.where(live, tin, 0.0)
-    tout_s = jnp.where(live, tout, 0.0)
-    p_in = og + tin_s[:, None] * dg
-    p_out = og + tout_s[:, None] * dg
-    kin, kout = kc(p_in), kc(p_out)
-    big = jnp.float32(3e38)
-    lmin = lambda x: jnp.min(jnp.where(live, x, big))
-    lmax = lambda x: jnp.max(jnp.where(live, x, -big))
-    j_first = jnp.clip(jnp.floor(lmin(kin) - CELL_EPS), 0, nK - 1)
-    j_last = jnp.clip(jnp.floor(lmax(kout) + CELL_EPS), 0, nK - 1)
-    j_last = jnp.where(jnp.any(live), j_last, -1.0)
-    au = p_in[:, U] + (j_first - kin) * su        # u on the plane k = j_first
-    av = p_in[:, V] + (j_first - kin) * sv
-    box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
-                     lmin(av), lmax(av), lmin(sv), lmax(sv)])
-    foot = jnp.stack([lmin(jnp.minimum(p_in[:, U], p_out[:, U])),
-                      lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
-                      lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
-                      lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
+    f = _frustum(og, dg, tin, tout, live, K, U, V, sgn, res)
+    kin, kout = f["kin"], f["kout"]
+    j_first, j_last, box, foot = f["j_first"], f["j_last"], f["box"], f["foot"]
+    tin_s, tout_s = f["tin"], f["tout"]
     # an incoherent packet (rays spread over many directions) has a frustum that covers far
     # more cells than its rays pass through: trace its rays one by one instead
     span = jnp.maximum(j_last - j_first + 1.0, 0.0)
@@ -150,10 +135,43 @@ def _setup(grid, o, d, tmin, tmax, active):
     d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[None]))
     setup = _Setup(o_p=split_xyz(o_p[None]), sh=split_xyz(fr.s[None]), d_p=d_p,
                    perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
-                   tout=tout_s, kin=kin, inv_dk=1.0 / jnp.where(live, dk, 1.0), K=K, U=U,
+                   tout=tout_s, kin=kin, inv_dk=f["inv_dk"], K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
-                   j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride)
+                   j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
+                   og=og, dg=dg)
     return setup, fallback
+
+
+def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
+    """The slices and the incremental overlap box of the ``live`` rays' segments
+    ``[tin, tout]`` through the grid ``[0, res]`` (grid coordinates, axes K, U, V)."""
+    dk = dg[:, K] * sgn
+    su = dg[:, U] / jnp.where(dk > 0, dk, 1.0)
+    sv = dg[:, V] / jnp.where(dk > 0, dk, 1.0)
+    nK = res[K]
+    kc = lambda p: jnp.where(sgn > 0, p[..., K], nK - p[..., K])      # noqa: E731
+    tin_s = jnp.where(live, tin, 0.0)
+    tout_s = jnp.where(live, tout, 0.0)
+    p_in = og + tin_s[:, None] * dg
+    p_out = og + tout_s[:, None] * dg
+    kin, kout = kc(p_in), kc(p_out)
+    big = jnp.float32(3e38)
+    lmin = lambda x: jnp.min(jnp.where(live, x, big))                # noqa: E731
+    lmax = lambda x: jnp.max(jnp.where(live, x, -big))               # noqa: E731
+    j_first = jnp.clip(jnp.floor(lmin(kin) - CELL_EPS), 0, nK - 1)
+    j_last = jnp.clip(jnp.floor(lmax(kout) + CELL_EPS), 0, nK - 1)
+    j_last = jnp.where(jnp.any(live), j_last, -1.0)
+    au = p_in[:, U] + (j_first - kin) * su        # u on the plane k = j_first
+    av = p_in[:, V] + (j_first - kin) * sv
+    box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
+                     lmin(av), lmax(av), lmin(sv), lmax(sv)])
+    foot = jnp.stack([lmin(jnp.minimum(p_in[:, U], p_out[:, U])),
+                      lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
+                      lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
+                      lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
+    return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "p_in": p_in,
+            "p_out": p_out, "j_first": j_first, "j_last": j_last, "box": box, "foot": foot,
+            "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
 
 
 def _slice_boxes(s: _Setup, j):
@@ -201,36 +219,46 @@ class _Window(NamedTuple):
     pexc: jax.Array     # (W,) exclusive prefix sum
 
 
-def _window(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _Window:
-    """Segments of slices ``j .. j+S-1`` inside the frustum: a run of consecutive cells per
-    row when U is the grid's fastest axis, else one cell each."""
+def _positions(avail, start, count: int):
+    """Items with ``avail (S,)`` entries each (the first one's counted from ``start``)
+    flattened into ``count`` positions: ``(item, entry, in_window)`` of each; positions
+    past the items have ``item == S`` and entry 0."""
+    S = avail.shape[0]
+    cum = jnp.cumsum(avail)
+    w = jnp.arange(count, dtype=jnp.int32)
+    item = jnp.sum(cum[None, :] <= w[:, None], axis=1)
+    inside = item < S
+    ic = jnp.minimum(item, S - 1)
+    entry = w - (cum[ic] - avail[ic]) + jnp.where(item == 0, start, 0)
+    return item, jnp.where(inside, entry, 0), inside
+
+
+def _window(grid, cfg: CGTConfig, s: _Setup, j, g, r, base=0) -> _Window:
+    """Segments of slices ``j .. j+S-1`` inside the frustum, from the cursor ``(j, g, r)``
+    on: a run of consecutive cells per row when U is the grid's fastest axis, else one
+    cell each (cell ids offset by ``base``: a sub-grid's first leaf)."""
     S, W = cfg.lookahead, cfg.window
     contig = s.U == 0           # cells along U are adjacent in memory: one run per row
     nK = s.n[s.K]
-    js = st.j + jnp.arange(S, dtype=jnp.int32)
+    js = j + jnp.arange(S, dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
     nu = jnp.maximum(u1 - u0 + 1, 0)
     nv = jnp.maximum(v1 - v0 + 1, 0)
     nseg = jnp.where((js <= s.j_last) & (nu > 0) & (nv > 0), jnp.where(contig, nv, nu * nv), 0)
-    avail = nseg - jnp.where(jnp.arange(S) == 0, st.g, 0)
-    cum = jnp.cumsum(avail)
-    w = jnp.arange(W + 1, dtype=jnp.int32)
-    sw = jnp.sum(cum[None, :] <= w[:, None], axis=1)              # slice of window pos w
-    in_win = sw < S
+    avail = nseg - jnp.where(jnp.arange(S) == 0, g, 0)
+    sw, gw, in_win = _positions(avail, g, W + 1)
     swc = jnp.minimum(sw, S - 1)
-    gw = w - (cum[swc] - avail[swc]) + jnp.where(sw == 0, st.g, 0)
-    gw = jnp.where(in_win, gw, 0)
     # segment -> first/last cell
     nu_w = nu[swc]
     useg = jnp.where(contig, u0[swc], u0[swc] + gw % jnp.maximum(nu_w, 1))
     vseg = jnp.where(contig, v0[swc] + gw, v0[swc] + gw // jnp.maximum(nu_w, 1))
     kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
-    first = kreal * s.stride[s.K] + useg * s.stride[s.U] + vseg * s.stride[s.V]
+    first = base + kreal * s.stride[s.K] + useg * s.stride[s.U] + vseg * s.stride[s.V]
     last = first + jnp.where(contig, nu_w - 1, 0)
     seg_ok = in_win[:W]
     rs = jnp.where(seg_ok, grid.cell_start[jnp.where(in_win, first, 0)[:W]], 0)
     re = jnp.where(seg_ok, grid.cell_start[jnp.where(in_win, last + 1, 0)[:W]], 0)
-    rs = rs + jnp.where(jnp.arange(W) == 0, st.r, 0)
+    rs = rs + jnp.where(jnp.arange(W) == 0, r, 0)
     seg_len = jnp.maximum(re - rs, 0)
     pinc = jnp.cumsum(seg_len)
     return _Window(sw=sw, gw=gw, in_win=in_win, ncell=jnp.where(contig, nu_w, 1), rs=rs,
@@ -247,14 +275,15 @@ def _fetch(grid, cfg: CGTConfig, win: _Window):
     return jnp.where(fetched, grid.tri_ids[ref], 0), fetched
 
 
-def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched):
+def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched, off=0.0, scale=1.0):
     """Frustum culling (Dmitriev et al. 2004): ``(C,)`` True for fetched triangles wholly
     outside one of the packet's ten planes (four slopes, four footprint sides, the packet's
-    nearest entry and farthest useful exit along K)."""
+    nearest entry and farthest useful exit along K), in the coordinates of ``s``: the
+    grid's, or a sub-grid's (``(grid coordinates - off) * scale``, as its build has them)."""
     if not cfg.cull:
         return jnp.zeros(tri.shape, bool)
     nK = s.n[s.K]
-    gt = (grid.tris[tri] - grid.lo) * grid.inv_cell         # (C, 3, 3) grid coords
+    gt = ((grid.tris[tri] - grid.lo) * grid.inv_cell - off) * scale     # (C, 3, 3)
     kv = jnp.where(s.sgn > 0, gt[..., s.K], nK.astype(jnp.float32) - gt[..., s.K])
     uv, vv = gt[..., s.U], gt[..., s.V]
     dk = kv - s.j_first.astype(jnp.float32)
@@ -310,16 +339,16 @@ def _test(grid, cfg: CGTConfig, s: _Setup, best, buf):
     return merge(*best, *closest(t, bid[:, None], axis=0))
 
 
-def _advance(cfg: CGTConfig, st: _State, win: _Window, cut):
+def _advance(cfg: CGTConfig, j, r, win: _Window, cut):
     """The cursor ``(j, g, r)`` past the consumed references, and the first unfinished
     window position."""
     S, W = cfg.lookahead, cfg.window
     wstar = jnp.sum(win.pinc <= cut)                              # first unfinished segment
     wsel = jnp.minimum(wstar, W)
     off = cut - jnp.where(wstar < W, win.pexc[jnp.minimum(wstar, W - 1)], win.pinc[-1])
-    r_new = jnp.where(wstar == 0, st.r, 0) + off
+    r_new = jnp.where(wstar == 0, r, 0) + off
     r_new = jnp.where(wstar < W, r_new, 0)
-    j_new = jnp.where(win.in_win[wsel], st.j + win.sw[wsel], st.j + S)
+    j_new = jnp.where(win.in_win[wsel], j + win.sw[wsel], j + S)
     g_new = jnp.where(win.in_win[wsel], win.gw[wsel], 0)
     return j_new, g_new, r_new, wstar
 
@@ -328,7 +357,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     """One loop iteration of a packet: window, fetch, cull, mailbox, compact, test,
     advance. The cursor only moves past references it consumed, so none is dropped."""
     M, T, W = cfg.mailbox_size, cfg.test, cfg.window
-    win = _window(grid, cfg, s, st)
+    win = _window(grid, cfg, s, st.j, st.g, st.r)
     tri, fetched = _fetch(grid, cfg, win)
     culled = _cull(grid, cfg, s, st.best, tri, fetched)
     mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
@@ -338,7 +367,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     if cfg.mailbox:
         mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
     best = _test(grid, cfg, s, st.best, buf)
-    j_new, g_new, r_new, wstar = _advance(cfg, st, win, cut)
+    j_new, g_new, r_new, wstar = _advance(cfg, st.j, st.r, win, cut)
     done = _packet_finished(s, best, j_new, cfg.any_hit)
 
     stats = st.stats
@@ -352,6 +381,147 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
 
 
+# ---- two-level grids -------------------------------------------------------------------
+# The packet walks the top level slice by slice as above, one top cell at a time; in an
+# occupied top cell it walks that cell's sub-grid with the same machinery (slices, box,
+# window, culling, mailboxing), using the frustum of only the rays that cross the cell,
+# until every such ray hit before the current sub-slice (or left the cell). Empty top
+# cells cost nothing: the scan passes over up to ``window`` of them in one iteration.
+
+class _Sub(NamedTuple):
+    """The frustum of the rays that cross one top cell, in its sub-grid's coordinates."""
+    tin: jax.Array      # (R,)
+    tout: jax.Array
+    kin: jax.Array
+    inv_dk: jax.Array
+    live: jax.Array
+    j_first: jax.Array  # () sub-slices; j_last -1: nothing to walk
+    j_last: jax.Array
+    box: jax.Array
+    foot: jax.Array
+    n: jax.Array        # (3,) int32 sub-grid resolution
+    stride: jax.Array   # (3,) int32 leaf strides
+    off: jax.Array      # (3,) the top cell's corner (grid coordinates)
+    base: jax.Array     # () int32 its first leaf
+
+
+class _State2(NamedTuple):
+    j: jax.Array        # top cursor: the top cell being walked, or the next one to look at
+    g: jax.Array
+    in_sub: jax.Array   # () bool: walking the sub-grid of top cell (j, g)
+    sub: _Sub
+    sj: jax.Array       # sub-grid cursor
+    sg: jax.Array
+    sr: jax.Array
+    mail: jax.Array
+    best: tuple
+    done: jax.Array
+    stats: jax.Array
+
+
+def _sub_frustum(grid, s: _Setup, cxyz, top, best, any_hit) -> _Sub:
+    m = grid.sub_res[top]
+    mf = m.astype(jnp.float32)
+    off = cxyz.astype(jnp.float32)
+    og = (s.og - off) * mf                       # as the build computes leaf coordinates
+    dg = s.dg * mf
+    tin, tout, inside = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
+    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)
+    live = s.live & inside & open_ & (m[0] > 0)
+    f = _frustum(og, dg, tin, tout, live, s.K, s.U, s.V, s.sgn, mf)
+    return _Sub(tin=f["tin"], tout=f["tout"], kin=f["kin"], inv_dk=f["inv_dk"], live=live,
+                j_first=f["j_first"].astype(jnp.int32), j_last=f["j_last"].astype(jnp.int32),
+                box=f["box"], foot=f["foot"], n=m, stride=jnp.stack([1, m[0], m[0] * m[1]]),
+                off=off, base=grid.sub_base[top])
+
+
+def _sub_setup(s: _Setup, sub: _Sub) -> _Setup:
+    return s._replace(tin=sub.tin, tout=sub.tout, kin=sub.kin, inv_dk=sub.inv_dk,
+                      live=sub.live, j_first=sub.j_first, j_last=sub.j_last, box=sub.box,
+                      foot=sub.foot, n=sub.n, stride=sub.stride)
+
+
+def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
+    """The first occupied top cell from the cursor ``(j, g)`` on, among the next
+    ``window``: ``(j, g, found, cell id, cell xyz)``; not found: the cursor past them."""
+    S, W = cfg.lookahead, cfg.window
+    nK = s.n[s.K]
+    js = j + jnp.arange(S, dtype=jnp.int32)
+    u0, u1, v0, v1 = _slice_boxes(s, js)
+    nu = jnp.maximum(u1 - u0 + 1, 0)
+    nv = jnp.maximum(v1 - v0 + 1, 0)
+    ntop = jnp.where((js <= s.j_last) & (nu > 0) & (nv > 0), nu * nv, 0)
+    avail = jnp.maximum(ntop - jnp.where(jnp.arange(S) == 0, g, 0), 0)
+    sw, gw, in_win = _positions(avail, g, W + 1)
+    swc = jnp.minimum(sw, S - 1)
+    nu_w = jnp.maximum(nu[swc], 1)
+    uc, vc = u0[swc] + gw % nu_w, v0[swc] + gw // nu_w
+    kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
+    top = jnp.where(in_win, kreal * s.stride[s.K] + uc * s.stride[s.U] + vc * s.stride[s.V], 0)
+    occupied = in_win[:W] & (grid.sub_res[top[:W], 0] > 0)
+    found = jnp.any(occupied)
+    p = jnp.where(found, jnp.argmax(occupied), W)
+    axis = jnp.arange(3)
+    cxyz = jnp.where(axis == s.K, kreal[p], jnp.where(axis == s.U, uc[p], vc[p]))
+    return (jnp.where(in_win[p], j + sw[p], j + S), gw[p], found, top[p], cxyz)
+
+
+def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
+    """One iteration over a two-level grid: a window of the current top cell's sub-grid
+    (fetch, cull, mailbox, compact, test, advance, as `_step`); when that walk is over,
+    the scan to the next occupied top cell and its frustum."""
+    M, T, W = cfg.mailbox_size, cfg.test, cfg.window
+    ss = _sub_setup(s, st.sub)
+    win = _window(grid, cfg, ss, st.sj, st.sg, st.sr, st.sub.base)
+    tri, fetched = _fetch(grid, cfg, win)
+    culled = _cull(grid, cfg, ss, st.best, tri, fetched, st.sub.off, st.sub.n.astype(jnp.float32))
+    mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
+    cand = fetched & ~culled & ~mailboxed
+    buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
+    mail = st.mail
+    if cfg.mailbox:
+        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
+    best = _test(grid, cfg, s, st.best, buf)
+    sj, sg, sr, wstar = _advance(cfg, st.sj, st.sr, win, cut)
+    sub_done = _packet_finished(ss, best, sj, cfg.any_hit)
+    scan = ~st.in_sub | sub_done
+    tj, tg, found, top, cxyz = _top_scan(grid, cfg, s, st.j,
+                                         st.g + (st.in_sub & sub_done).astype(jnp.int32))
+    nsub = _sub_frustum(grid, s, cxyz, top, best, cfg.any_hit)
+    keep = lambda a, b: jnp.where(scan, a, b)                    # noqa: E731
+    sub = jax.tree.map(keep, nsub, st.sub)
+    j, g = keep(tj, st.j), keep(tg, st.g)
+    done = _packet_finished(s, best, j, cfg.any_hit)
+
+    stats = st.stats
+    if cfg.stats:
+        i32 = lambda x: jnp.sum(x).astype(jnp.int32)             # noqa: E731
+        ntest = i32(cand & used)
+        stats = stats + jnp.stack([
+            jnp.int32(1), j - st.j, i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)),
+            cut, i32(culled & used), i32(mailboxed & used), ntest,
+            ntest * i32(s.live), jnp.int32(0)])
+    return _State2(j=j, g=g, in_sub=keep(found, st.in_sub), sub=sub, sj=keep(sub.j_first, sj),
+                   sg=keep(0, sg), sr=keep(0, sr), mail=mail, best=best, done=done,
+                   stats=stats)
+
+
+def _init_state2(grid, cfg: CGTConfig, s: _Setup, R: int) -> _State2:
+    st = _init_state(cfg, s, R)
+    empty = _sub_frustum(grid, s._replace(live=jnp.zeros_like(s.live)), jnp.zeros(3, jnp.int32),
+                         jnp.int32(0), st.best, cfg.any_hit)
+    return _State2(j=st.j, g=st.g, in_sub=jnp.bool_(False), sub=empty, sj=jnp.int32(0),
+                   sg=jnp.int32(0), sr=jnp.int32(0), mail=st.mail, best=st.best,
+                   done=st.done, stats=st.stats)
+
+
+def _loop(grid, cfg: CGTConfig):
+    """``(init, step)`` of the packet loop over ``grid``'s structure."""
+    if grid.levels == 1:
+        return (lambda s, R: _init_state(cfg, s, R)), (lambda s, st: _step(grid, cfg, s, st))
+    return (lambda s, R: _init_state2(grid, cfg, s, R)), (lambda s, st: _step2(grid, cfg, s, st))
+
+
 def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
     nstat = len(STAT_NAMES) if cfg.stats else 0
     best = (jnp.full((R,), jnp.inf), jnp.full((R,), -1, jnp.int32))
@@ -363,8 +533,8 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
 
 def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     s, fallback = _setup(grid, o, d, tmin, tmax, active)
-    st = _init_state(cfg, s, o.shape[0])
-    st = lax.while_loop(lambda st: ~st.done, lambda st: _step(grid, cfg, s, st), st)
+    init, step = _loop(grid, cfg)
+    st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
 
 
@@ -376,8 +546,9 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     S = min(cfg.batch, Np)
     nstat = len(STAT_NAMES) if cfg.stats else 0
     setup = jax.vmap(lambda *a: _setup(grid, *a))
-    init = jax.vmap(lambda s: _init_state(cfg, s, R))
-    step = jax.vmap(lambda s, st: _step(grid, cfg, s, st))
+    init1, step1 = _loop(grid, cfg)
+    init = jax.vmap(lambda s: init1(s, R))
+    step = jax.vmap(step1)
 
     def load(pid):
         q = jnp.clip(pid, 0, Np - 1)
