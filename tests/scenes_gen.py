@@ -14,6 +14,25 @@ RAY_KINDS = ("outside", "inside", "axis", "grazing", "vertex", "mixed", "shadow"
              "incoherent", "magnitudes")
 
 
+def clustered_scene(seed: int, n_objects: int = 40, spread: float = 1.5, floor: float = 200.0,
+                    subdivisions: int = 2):
+    """A teapot in a stadium: ``n_objects`` small spheres (320 triangles each at the default
+    ``subdivisions``) in a box of half-size ``spread`` on a floor of half-size ``floor``."""
+    from jaxcgt import icosphere
+    rng = np.random.default_rng(seed)
+    verts = [np.array([[-floor, -spread, -floor], [floor, -spread, -floor],
+                       [floor, -spread, floor], [-floor, -spread, floor]])]
+    faces = [np.array([[0, 2, 1], [0, 3, 2]])]
+    k = 4
+    for _ in range(n_objects):
+        v, f = icosphere(subdivisions, float(rng.uniform(0.08, 0.25)) * spread,
+                         rng.uniform(-0.8 * spread, 0.8 * spread, 3))
+        verts.append(np.asarray(v))
+        faces.append(np.asarray(f) + k)
+        k += len(v)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.int32)
+
+
 def make_scene(seed: int, kind: str, n_tris: int = 64):
     rng = np.random.default_rng(seed)
     c = rng.uniform(-1, 1, size=(n_tris, 1, 3))
