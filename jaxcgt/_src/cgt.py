@@ -174,8 +174,8 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
             "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
 
 
-def _slice_boxes(s: _Setup, j):
-    """Integer overlap boxes ``(u0, u1, v0, v1)`` of slices ``j (S,)`` (inclusive)."""
+def _slice_spans(s: _Setup, j):
+    """Float overlap boxes ``(u0, u1, v0, v1)`` of slices ``j (S,)``, padded."""
     dk = (j - s.j_first).astype(jnp.float32)
     b, f = s.box, s.foot
     eps = CELL_EPS
@@ -183,6 +183,12 @@ def _slice_boxes(s: _Setup, j):
     u1 = jnp.minimum(b[1] + dk * b[3] + jnp.maximum(b[3], 0.0), f[1]) + eps
     v0 = jnp.maximum(b[4] + dk * b[6] + jnp.minimum(b[6], 0.0), f[2]) - eps
     v1 = jnp.minimum(b[5] + dk * b[7] + jnp.maximum(b[7], 0.0), f[3]) + eps
+    return u0, u1, v0, v1
+
+
+def _slice_boxes(s: _Setup, j):
+    """Integer overlap boxes ``(u0, u1, v0, v1)`` of slices ``j (S,)`` (inclusive)."""
+    u0, u1, v0, v1 = _slice_spans(s, j)
     nu, nv = s.n[s.U], s.n[s.V]
     fl = lambda x, m: jnp.clip(jnp.floor(x), -1, m.astype(x.dtype)).astype(jnp.int32)
     u0, u1 = jnp.maximum(fl(u0, nu), 0), jnp.minimum(fl(u1, nu), nu - 1)
@@ -401,7 +407,8 @@ class _Sub(NamedTuple):
     foot: jax.Array
     n: jax.Array        # (3,) int32 sub-grid resolution
     stride: jax.Array   # (3,) int32 leaf strides
-    off: jax.Array      # (3,) the top cell's corner (grid coordinates)
+    off: jax.Array      # (3,) where the sub-grid lies: leaf coordinates are
+    scale: jax.Array    # (3,)   (grid coordinates - off) * scale
     base: jax.Array     # () int32 its first leaf
 
 
@@ -419,20 +426,19 @@ class _State2(NamedTuple):
     stats: jax.Array
 
 
-def _sub_frustum(grid, s: _Setup, cxyz, top, best, any_hit) -> _Sub:
+def _sub_frustum(grid, s: _Setup, top, best, any_hit) -> _Sub:
     m = grid.sub_res[top]
     mf = m.astype(jnp.float32)
-    off = cxyz.astype(jnp.float32)
-    og = (s.og - off) * mf                       # as the build computes leaf coordinates
-    dg = s.dg * mf
-    tin, tout, inside = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
-    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)
-    live = s.live & inside & open_ & (m[0] > 0)
+    off, scale = grid.sub_off[top], grid.sub_scale[top]
+    og = (s.og - off) * scale                    # as the build computes leaf coordinates
+    dg = s.dg * scale
+    tin, tout, _ = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
+    live = _crossing(grid, s, top, best, any_hit)
     f = _frustum(og, dg, tin, tout, live, s.K, s.U, s.V, s.sgn, mf)
     return _Sub(tin=f["tin"], tout=f["tout"], kin=f["kin"], inv_dk=f["inv_dk"], live=live,
                 j_first=f["j_first"].astype(jnp.int32), j_last=f["j_last"].astype(jnp.int32),
                 box=f["box"], foot=f["foot"], n=m, stride=jnp.stack([1, m[0], m[0] * m[1]]),
-                off=off, base=grid.sub_base[top])
+                off=off, scale=scale, base=grid.sub_base[top])
 
 
 def _sub_setup(s: _Setup, sub: _Sub) -> _Setup:
@@ -441,9 +447,23 @@ def _sub_setup(s: _Setup, sub: _Sub) -> _Setup:
                       foot=sub.foot, n=sub.n, stride=sub.stride)
 
 
+def _crossing(grid, s: _Setup, top, best, any_hit):
+    """``(..., R)``: the live rays that cross the bounds of top cell ``top``'s sub-grid
+    and may still find a closer hit there (clipped as `_sub_frustum` clips them)."""
+    m = grid.sub_res[top]
+    off, scale = grid.sub_off[top], grid.sub_scale[top]
+    og = (s.og - off[..., None, :]) * scale[..., None, :]
+    dg = s.dg * scale[..., None, :]
+    tin, _, inside = clip_to_grid(og, dg, s.tmin, s.tmax, m[..., None, :].astype(jnp.float32))
+    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)
+    return s.live & inside & open_ & (m[..., None, 0] > 0)
+
+
 def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
-    """The first occupied top cell from the cursor ``(j, g)`` on, among the next
-    ``window``: ``(j, g, found, cell id, cell xyz)``; not found: the cursor past them."""
+    """The first top cell from the cursor ``(j, g)`` on, among the next ``window``, whose
+    contents the packet's frustum reaches: ``(j, g, found, cell id)``; not found: the
+    cursor past them. Empty cells, and cells whose contents lie outside the frustum's box
+    in their slice, are passed over."""
     S, W = cfg.lookahead, cfg.window
     nK = s.n[s.K]
     js = j + jnp.arange(S, dtype=jnp.int32)
@@ -458,12 +478,18 @@ def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
     uc, vc = u0[swc] + gw % nu_w, v0[swc] + gw // nu_w
     kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
     top = jnp.where(in_win, kreal * s.stride[s.K] + uc * s.stride[s.U] + vc * s.stride[s.V], 0)
-    occupied = in_win[:W] & (grid.sub_res[top[:W], 0] > 0)
+    # the frustum's box in the cell's slice must overlap the bounds of the cell's contents
+    t = top[:W]
+    blo = grid.sub_off[t]
+    bhi = blo + jnp.maximum(grid.sub_res[t], 1).astype(jnp.float32) / grid.sub_scale[t]
+    fu0, fu1, fv0, fv1 = (x[swc[:W]] for x in _slice_spans(s, js))
+    pick = lambda b, a: jnp.take(b, a, axis=1)                   # noqa: E731
+    occupied = (in_win[:W] & (grid.sub_res[t, 0] > 0)
+                & (pick(bhi, s.U) >= fu0) & (pick(blo, s.U) <= fu1)
+                & (pick(bhi, s.V) >= fv0) & (pick(blo, s.V) <= fv1))
     found = jnp.any(occupied)
     p = jnp.where(found, jnp.argmax(occupied), W)
-    axis = jnp.arange(3)
-    cxyz = jnp.where(axis == s.K, kreal[p], jnp.where(axis == s.U, uc[p], vc[p]))
-    return (jnp.where(in_win[p], j + sw[p], j + S), gw[p], found, top[p], cxyz)
+    return jnp.where(in_win[p], j + sw[p], j + S), gw[p], found, top[p]
 
 
 def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
@@ -474,7 +500,7 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     ss = _sub_setup(s, st.sub)
     win = _window(grid, cfg, ss, st.sj, st.sg, st.sr, st.sub.base)
     tri, fetched = _fetch(grid, cfg, win)
-    culled = _cull(grid, cfg, ss, st.best, tri, fetched, st.sub.off, st.sub.n.astype(jnp.float32))
+    culled = _cull(grid, cfg, ss, st.best, tri, fetched, st.sub.off, st.sub.scale)
     mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
     cand = fetched & ~culled & ~mailboxed
     buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
@@ -485,9 +511,9 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     sj, sg, sr, wstar = _advance(cfg, st.sj, st.sr, win, cut)
     sub_done = _packet_finished(ss, best, sj, cfg.any_hit)
     scan = ~st.in_sub | sub_done
-    tj, tg, found, top, cxyz = _top_scan(grid, cfg, s, st.j,
-                                         st.g + (st.in_sub & sub_done).astype(jnp.int32))
-    nsub = _sub_frustum(grid, s, cxyz, top, best, cfg.any_hit)
+    tj, tg, found, top = _top_scan(grid, cfg, s, st.j,
+                                   st.g + (st.in_sub & sub_done).astype(jnp.int32))
+    nsub = _sub_frustum(grid, s, top, best, cfg.any_hit)
     keep = lambda a, b: jnp.where(scan, a, b)                    # noqa: E731
     sub = jax.tree.map(keep, nsub, st.sub)
     j, g = keep(tj, st.j), keep(tg, st.g)
@@ -508,8 +534,8 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
 
 def _init_state2(grid, cfg: CGTConfig, s: _Setup, R: int) -> _State2:
     st = _init_state(cfg, s, R)
-    empty = _sub_frustum(grid, s._replace(live=jnp.zeros_like(s.live)), jnp.zeros(3, jnp.int32),
-                         jnp.int32(0), st.best, cfg.any_hit)
+    empty = _sub_frustum(grid, s._replace(live=jnp.zeros_like(s.live)), jnp.int32(0),
+                         st.best, cfg.any_hit)
     return _State2(j=st.j, g=st.g, in_sub=jnp.bool_(False), sub=empty, sj=jnp.int32(0),
                    sg=jnp.int32(0), sr=jnp.int32(0), mail=st.mail, best=st.best,
                    done=st.done, stats=st.stats)

@@ -122,22 +122,30 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
     d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
-    def enter(cell, t):
-        """Sub-grid of top cell ``cell`` entered at ``t``: ``(m, base, leaf xyz, tnext)``."""
+    def enter(cell, t, t_exit):
+        """Sub-grid of top cell ``cell`` for the ray's part ``[t, t_exit]`` in it: ``(m,
+        base, leaf xyz, its exit t's, sub-grid origin and 1 / direction)``; ``m`` is 0
+        when the cell is empty or the ray misses the bounds its sub-grid spans."""
         c = cell[0] + nx * (cell[1] + ny * cell[2])
         m = grid.sub_res[c]
         mf = jnp.maximum(m, 1).astype(og.dtype)
-        sp = (og + t * dg - cell.astype(og.dtype)) * mf
-        sub = jnp.clip(jnp.floor(sp), 0, mf - 1).astype(jnp.int32)
-        bound = cell.astype(og.dtype) + (sub + pos.astype(jnp.int32)).astype(og.dtype) / mf
-        stn = jnp.where(nzd, (bound - og) * inv, jnp.inf)
-        return m, grid.sub_base[c], sub, stn
+        scale = grid.sub_scale[c]
+        os_ = (og - grid.sub_off[c]) * scale             # as the build computes leaves
+        ds = dg * scale
+        inv_s = jnp.where(nzd, 1.0 / jnp.where(nzd, ds, 1.0), 0.0)
+        tb0, _, hit_box = clip_to_grid(os_, ds, t, t_exit, mf)
+        m = jnp.where(hit_box, m, 0)
+        tb = jnp.where(hit_box, tb0, t)
+        sub = jnp.clip(jnp.floor(os_ + tb * ds), 0, mf - 1).astype(jnp.int32)
+        stn = jnp.where(nzd, ((sub + pos.astype(jnp.int32)).astype(og.dtype) - os_) * inv_s,
+                        jnp.inf)
+        return m, grid.sub_base[c], sub, stn, os_, inv_s
 
     def cond(s):
         return ~s[-2]
 
     def body(s):
-        cell, tnext, m, base, sub, stn, cursor, best, done, iters = s
+        cell, tnext, m, base, sub, stn, os_, inv_s, cursor, best, done, iters = s
         leaf = base + sub[0] + m[0] * (sub[1] + m[1] * sub[2])
         empty = m[0] == 0
         start = jnp.where(empty, 0, grid.cell_start[jnp.where(empty, 0, leaf)])
@@ -160,15 +168,15 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
         # next leaf in this top cell, or the next top cell's entry leaf
         sa = jnp.arange(3) == jnp.argmin(stn)
         nsub = sub + jnp.where(sa, step, 0)
-        mf = jnp.maximum(m, 1).astype(og.dtype)
-        bound = cell.astype(og.dtype) + (nsub + pos.astype(jnp.int32)).astype(og.dtype) / mf
-        nstn = jnp.where(nzd, (bound - og) * inv, jnp.inf)       # from the boundary: no drift
+        nstn = jnp.where(nzd, ((nsub + pos.astype(jnp.int32)).astype(og.dtype) - os_) * inv_s,
+                         jnp.inf)                                # from the boundary: no drift
         leave = empty | jnp.any((nsub < 0) | (nsub >= m)) | (jnp.min(stn) >= t_top)
         ta = jnp.arange(3) == jnp.argmin(tnext)
         ncell = cell + jnp.where(ta, step, 0)
         ntnext = tnext + jnp.where(ta, tdelta, 0.0)
         out = jnp.any((ncell < 0) | (ncell >= n))
-        em, ebase, esub, estn = enter(jnp.clip(ncell, 0, n - 1), t_top)
+        em, ebase, esub, estn, eos, einv = enter(jnp.clip(ncell, 0, n - 1), t_top,
+                                                 jnp.min(ntnext))
         advance = leaf_done & ~finished
         top_step = advance & leave
         done = finished | (leaf_done & leave & out)
@@ -176,11 +184,11 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
         cell, tnext = pick(ncell, cell, cell), pick(ntnext, tnext, tnext)
         m, base = pick(em, m, m), pick(ebase, base, base)
         sub, stn = pick(esub, nsub, sub), pick(estn, nstn, stn)
+        os_, inv_s = pick(eos, os_, os_), pick(einv, inv_s, inv_s)
         cursor = jnp.where(leaf_done, 0, cursor + chunk)
-        return cell, tnext, m, base, sub, stn, cursor, best, done, iters + 1
+        return cell, tnext, m, base, sub, stn, os_, inv_s, cursor, best, done, iters + 1
 
-    m0, base0, sub0, stn0 = enter(cell, t_start)
-    init = (cell, tnext, m0, base0, sub0, stn0, jnp.int32(0),
+    init = (cell, tnext, *enter(cell, t_start, jnp.min(tnext)), jnp.int32(0),
             (jnp.float32(jnp.inf), jnp.int32(-1)), ~alive, jnp.int32(0))
     out = lax.while_loop(cond, body, init)
     return out[-3], out[-1]

@@ -33,7 +33,7 @@ CELL_EPS = 1e-3
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
                                 "tris", "normals", "tri_order", "tri_valid", "sub_res",
-                                "sub_base", "sub_need"],
+                                "sub_base", "sub_off", "sub_scale", "sub_need"],
                    meta_fields=["resolution", "top_capacity"])
 @dataclasses.dataclass(frozen=True)
 class Grid:
@@ -52,9 +52,12 @@ class Grid:
     A two-level grid (Kalojanov et al. 2011) also has ``sub_res (ncells, 3) int32``, the
     resolution of each top cell's sub-grid (0 for an empty top cell), ``sub_base (ncells +
     1,) int32``, the first leaf of each top cell (leaf ``sub_base[c] + x + mx * (y + my *
-    z)``), and ``sub_need (2,) int32``, the top references and leaves its build needed
-    (static bounds: ``top_capacity`` and ``leaf_capacity``). Then ``cell_start`` and
-    ``tri_ids`` are the CSR lists of the leaves. For a uniform grid all three are None.
+    z)``), ``sub_off``, ``sub_scale (ncells, 3) float32``, where the sub-grid lies (it spans
+    the bounds of what the cell holds, not the whole cell: leaf coordinates are ``(grid
+    coordinates - sub_off) * sub_scale``), and ``sub_need (2,) int32``, the top references
+    and leaves its build needed (static bounds: ``top_capacity`` and ``leaf_capacity``).
+    Then ``cell_start`` and ``tri_ids`` are the CSR lists of the leaves. For a uniform grid
+    all of these are None.
     """
 
     lo: jax.Array
@@ -70,6 +73,8 @@ class Grid:
     resolution: tuple
     sub_res: jax.Array | None = None
     sub_base: jax.Array | None = None
+    sub_off: jax.Array | None = None
+    sub_scale: jax.Array | None = None
     sub_need: jax.Array | None = None
     top_capacity: int = 0
 
@@ -128,7 +133,7 @@ def grid_resolution(lo, hi, num_triangles: int, density: float = 4.0,
     return tuple(int(a) for a in n)
 
 
-def _bounds(tris, valid):
+def padded_bounds(tris, valid):
     """Padded world bounds of the valid triangles (all triangles when none is valid)."""
     any_valid = jnp.any(valid)
     use = jnp.where(any_valid, valid, True)[:, None, None]
@@ -143,7 +148,7 @@ def _bounds(tris, valid):
     return center - half, center + half
 
 
-def _cell_ranges(tris, valid, lo, inv_cell, res):
+def cell_ranges(tris, valid, lo, inv_cell, res):
     """Inclusive integer cell boxes ``(F, 3)`` of each triangle and its reference count."""
     n = jnp.asarray(res, jnp.int32)
     g = (tris - lo) * inv_cell                                   # grid coordinates
@@ -161,13 +166,13 @@ def _cell_ranges(tris, valid, lo, inv_cell, res):
 def count_references(tris, resolution):
     """Number of references a build at ``resolution`` needs (no capacity involved)."""
     valid = triangle_valid(tris)
-    lo, hi = _bounds(tris, valid)
+    lo, hi = padded_bounds(tris, valid)
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
-    _, _, count = _cell_ranges(tris, valid, lo, inv, resolution)
+    _, _, count = cell_ranges(tris, valid, lo, inv, resolution)
     return jnp.sum(count)
 
 
-def _plane_overlaps(g_tri, cell_xyz):
+def plane_overlaps(g_tri, cell_xyz):
     """Conservative triangle-plane vs unit cell box test (one SAT axis), grid coordinates."""
     e1 = g_tri[:, 1] - g_tri[:, 0]
     e2 = g_tri[:, 2] - g_tri[:, 0]
@@ -240,16 +245,16 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") ->
     if sort == "packed" and not packed_fits:
         raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
     valid = triangle_valid(tris)
-    lo, hi = _bounds(tris, valid)
+    lo, hi = padded_bounds(tris, valid)
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
-    cmin, ext, count = _cell_ranges(tris, valid, lo, inv, resolution)
+    cmin, ext, count = cell_ranges(tris, valid, lo, inv, resolution)
 
     owner, cxyz, keep, total = expand_boxes(cmin, ext, count, capacity)
     tri = owner
     cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
     if tighten:
         g_tri = (tris[tri] - lo) * inv
-        keep = keep & _plane_overlaps(g_tri, cxyz)
+        keep = keep & plane_overlaps(g_tri, cxyz)
     cell = jnp.where(keep, cell, ncells)                          # sentinel sorts last
     cell_start, tri_ids = sort_into_csr(cell, tri, ncells, tri_bits,
                                         packed_fits and sort != "keyed")

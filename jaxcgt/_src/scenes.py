@@ -74,8 +74,30 @@ def _marbles(n_side: int = 3, subdivisions: int = 2, seed: int = 0):
     return np.concatenate(vs), np.concatenate(fs)
 
 
+def _cluster(n: int = 40, seed: int = 0):
+    """A teapot in a stadium: a 400 x 400 floor (2 triangles) and ``n`` small spheres
+    (320 triangles each) clustered in a 3 x 2 x 3 box in its middle."""
+    rng = np.random.default_rng(seed)
+    verts = [np.array([[-200, 0, -200], [200, 0, -200], [200, 0, 200], [-200, 0, 200]],
+                      np.float64)]
+    faces = [np.array([[0, 2, 1], [0, 3, 2]])]
+    k = 4
+    for _ in range(n):
+        v, f = icosphere(2, float(rng.uniform(0.15, 0.35)),
+                         rng.uniform([-1.5, 0.35, -1.5], [1.5, 2.0, 1.5]))
+        verts.append(np.asarray(v, np.float64))
+        faces.append(np.asarray(f) + k)
+        k += len(v)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.int32)
+
+
+#: (eye, target) of the built-in scenes whose bounds are mostly empty space
+VIEWS = {"cluster": ((4.5, 3.0, 5.5), (0.0, 1.0, 0.0))}
+
+
 BUILTIN_SCENES = {
     "marbles": lambda: _marbles(),
+    "cluster": lambda: _cluster(),
     "icosphere": lambda: icosphere(4),
 }
 
@@ -86,6 +108,16 @@ def builtin_scene(name: str) -> Mesh:
         raise ValueError(f"unknown built-in scene {name!r}; choose from {sorted(BUILTIN_SCENES)}")
     v, f = BUILTIN_SCENES[name]()
     return Mesh(vertices=v, faces=f)
+
+
+def scene_camera(name: str, mesh: Mesh, fov: float = 40.0) -> Camera:
+    """The camera a built-in scene is seen with: its view in `VIEWS` (framing what is there
+    rather than the bounds), else `default_camera`."""
+    if name not in VIEWS:
+        return default_camera(mesh, fov)
+    eye, target = (np.asarray(x, np.float32) for x in VIEWS[name])
+    return Camera(eye=eye, target=target, up=np.array([0, 1, 0], np.float32),
+                  fov=np.float32(fov))
 
 
 def default_camera(mesh: Mesh, fov: float = 40.0) -> Camera:

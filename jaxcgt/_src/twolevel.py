@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .grid import (CELL_EPS, Grid, _bounds, _cell_ranges, _plane_overlaps, expand_boxes,
+from .grid import (CELL_EPS, Grid, padded_bounds, cell_ranges, plane_overlaps, expand_boxes,
                    grid_resolution, sort_into_csr)
 from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
@@ -44,29 +44,52 @@ def top_resolution(lo, hi, num_triangles: int, density: float = TOP_DENSITY) -> 
 
 def _top_level(tris, resolution, top_capacity, density, max_sub):
     valid = triangle_valid(tris)
-    lo, hi = _bounds(tris, valid)
+    lo, hi = padded_bounds(tris, valid)
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
     nx, ny, nz = resolution
     ncells = nx * ny * nz
-    cmin, ext, count = _cell_ranges(tris, valid, lo, inv, resolution)
+    cmin, ext, count = cell_ranges(tris, valid, lo, inv, resolution)
     tri, cxyz, keep, total_top = expand_boxes(cmin, ext, count, top_capacity)
     cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
-    top_count = jnp.zeros((ncells,), jnp.int32).at[jnp.where(keep, cell, ncells)].add(
-        1, mode="drop")
-    # per top cell: n_axis = extent_axis * cbrt(density * N / volume), in world units
-    cell_ext = 1.0 / inv
-    scale = jnp.cbrt(density * top_count.astype(jnp.float32) / jnp.prod(cell_ext))
-    m = jnp.clip(jnp.round(cell_ext[None, :] * scale[:, None]), 1, max_sub).astype(jnp.int32)
-    m = jnp.where(top_count[:, None] > 0, m, 0)                # empty top cell: no leaves
+    seg = jnp.where(keep, cell, ncells)
+    top_count = jnp.zeros((ncells,), jnp.int32).at[seg].add(1, mode="drop")
+    # each sub-grid spans the bounds of its references' boxes clipped to the cell (padded),
+    # so a cluster much smaller than its top cell still gets fine leaves
+    g = (tris[tri] - lo) * inv
+    c0 = cxyz.astype(g.dtype)
+    rlo = jnp.clip(jnp.min(g, axis=1), c0, c0 + 1.0)
+    rhi = jnp.clip(jnp.max(g, axis=1), c0, c0 + 1.0)
+    blo = jnp.full((ncells, 3), jnp.inf).at[seg].min(rlo, mode="drop")
+    bhi = jnp.full((ncells, 3), -jnp.inf).at[seg].max(rhi, mode="drop")
+    occupied = top_count > 0
+    blo = jnp.where(occupied[:, None], blo, 0.0) - CELL_EPS
+    bhi = jnp.where(occupied[:, None], bhi, 1.0) + CELL_EPS
+    bext = bhi - blo                                              # top cells, >= 2 CELL_EPS
+    m = _leaf_resolution(bext / inv, density * top_count.astype(jnp.float32), max_sub)
+    m = jnp.where(occupied[:, None], m, 0)                     # empty top cell: no leaves
+    sub_scale = jnp.maximum(m, 1).astype(jnp.float32) / bext
     sub_base = jnp.concatenate([jnp.zeros((1,), jnp.int32),
                                 jnp.cumsum(jnp.prod(m, axis=1))]).astype(jnp.int32)
-    return valid, lo, hi, inv, tri, cxyz, keep, cell, total_top, m, sub_base
+    return (valid, lo, hi, inv, tri, g, keep, cell, total_top, m, sub_base, blo, sub_scale)
 
 
-def _leaf_ranges(tris, lo, inv, tri, cxyz, keep, mc):
+def _leaf_resolution(ext, cells, max_sub):
+    """Resolution ``(C, 3)`` of boxes ``ext (C, 3)`` (world units) with about ``cells (C,)``
+    cubic cells of side ``h``: ``n_axis = extent_axis / h``, the uniform heuristic, except
+    that an axis thinner than ``h`` gets one cell and ``h`` comes from the other axes (a
+    flat box's leaves follow its area, not its vanishing volume)."""
+    flat = jnp.zeros(ext.shape, bool)
+    for _ in range(3):
+        k = jnp.maximum(jnp.sum(~flat, axis=1), 1).astype(ext.dtype)
+        spread = jnp.prod(jnp.where(flat, 1.0, ext), axis=1)
+        h = (spread / jnp.maximum(cells, 1e-30)) ** (1.0 / k)
+        flat = ext < h[:, None]
+    return jnp.clip(jnp.round(ext / h[:, None]), 1, max_sub).astype(jnp.int32)
+
+
+def _leaf_ranges(g, keep, mc, off, scale):
     """Inclusive leaf boxes of each (top cell, triangle) reference, in sub-grid cells."""
-    g = (tris[tri] - lo) * inv                                    # top grid coordinates
-    sub = (g - cxyz[:, None, :].astype(g.dtype)) * mc[:, None, :].astype(g.dtype)
+    sub = (g - off[:, None, :]) * scale[:, None, :]
     top = jnp.maximum(mc - 1, 0).astype(g.dtype)
     smin = jnp.clip(jnp.floor(jnp.min(sub, axis=1) - CELL_EPS), 0, top).astype(jnp.int32)
     smax = jnp.clip(jnp.floor(jnp.max(sub, axis=1) + CELL_EPS), 0, top).astype(jnp.int32)
@@ -77,9 +100,9 @@ def _leaf_ranges(tris, lo, inv, tri, cxyz, keep, mc):
 
 def _sizes(tris, resolution, top_capacity, density, max_sub):
     out = _top_level(tris, resolution, top_capacity, density, max_sub)
-    _, lo, _, inv, tri, cxyz, keep, cell, total_top, m, sub_base = out
-    mc = m[jnp.where(keep, cell, 0)]
-    _, _, _, count = _leaf_ranges(tris, lo, inv, tri, cxyz, keep, mc)
+    _, _, _, _, _, g, keep, cell, total_top, m, sub_base, off, scale = out
+    safe = jnp.where(keep, cell, 0)
+    _, _, _, count = _leaf_ranges(g, keep, m[safe], off[safe], scale[safe])
     return jnp.stack([total_top, sub_base[-1], jnp.sum(count)]).astype(jnp.int32)
 
 
@@ -102,15 +125,15 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
     if int(np.prod(resolution)) >= (1 << 31) - 1 or leaf_capacity >= (1 << 31) - 1:
         raise ValueError(f"resolution {resolution} has too many cells for int32 offsets")
     out = _top_level(tris, resolution, top_capacity, density, max_sub)
-    valid, lo, hi, inv, tri, cxyz, keep, cell, total_top, m, sub_base = out
+    valid, lo, hi, inv, tri, g, keep, cell, total_top, m, sub_base, sub_off, sub_scale = out
     safe = jnp.where(keep, cell, 0)
     mc = m[safe]
-    sub, smin, ext, count = _leaf_ranges(tris, lo, inv, tri, cxyz, keep, mc)
+    sub, smin, ext, count = _leaf_ranges(g, keep, mc, sub_off[safe], sub_scale[safe])
     owner, sxyz, keep2, total = expand_boxes(smin, ext, count, capacity)
     mo = mc[owner]
     leaf = sub_base[safe[owner]] + sxyz[:, 0] + mo[:, 0] * (sxyz[:, 1] + mo[:, 1] * sxyz[:, 2])
     if tighten:
-        keep2 = keep2 & _plane_overlaps(sub[owner], sxyz)
+        keep2 = keep2 & plane_overlaps(sub[owner], sxyz)
     keep2 = keep2 & (leaf < leaf_capacity)
     leaf = jnp.where(keep2, leaf, leaf_capacity)
     tri_bits = max(1, int(num_tris - 1).bit_length())
@@ -120,7 +143,7 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
                 num_refs=total.astype(jnp.int32), tris=canon, normals=world_normals(canon),
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution),
-                sub_res=m, sub_base=sub_base,
+                sub_res=m, sub_base=sub_base, sub_off=sub_off, sub_scale=sub_scale,
                 sub_need=jnp.stack([total_top, sub_base[-1]]).astype(jnp.int32),
                 top_capacity=int(top_capacity))
 
@@ -152,7 +175,8 @@ def ray_cost(grid: Grid) -> float:
         m = np.asarray(grid.sub_res, np.float64)
         nleaf = np.prod(m, axis=1)
         occupied = nleaf > 0
-        leaf_area = float(np.sum(nleaf[occupied] * area(cell[None] / m[occupied])))
+        leaf = cell[None] / np.asarray(grid.sub_scale, np.float64)[occupied]   # world units
+        leaf_area = float(np.sum(nleaf[occupied] * area(leaf)))
         steps = (ncells * float(area(cell)) + leaf_area) / root
     occupancy = float(np.sum(refs ** 2) / max(np.sum(refs), 1.0))
     return CELL_COST * steps + HIT_CELLS * occupancy

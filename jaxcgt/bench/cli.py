@@ -27,6 +27,8 @@ def main(argv=None):
     p.add_argument("--methods", default="cgt,dda")
     p.add_argument("--runs", type=int)
     p.add_argument("--build-scaling", action="store_true", help="also time builds up to 1M tris")
+    p.add_argument("--levels", default="auto",
+                   help="comma-separated grid structures to run each scene with (1,2,auto)")
     p.add_argument("--tighten", action="store_true",
                    help="build grids with the triangle-plane/cell overlap test")
     p.add_argument("--animated", nargs="?", const="default",
@@ -62,14 +64,16 @@ def main(argv=None):
     methods = a.methods.split(",")
     result = {"machine": machine(), "devices": None, "packets": packets, "scenes": [],
               "local_devices": len(jax.local_devices())}
+    levels = [x if x == "auto" else int(x) for x in a.levels.split(",")]
     for name in scenes:
-        r = bench_scene(name, w, h, packets, methods, runs, a.tighten)
-        if r is None:
-            print(f"skipped {name}: shared scene not found (under {shared_dir()})",
-                  file=sys.stderr)
-            continue
-        result["scenes"].append(r)
-        print(f"done {name}", file=sys.stderr, flush=True)
+        for lv in levels:
+            r = bench_scene(name, w, h, packets, methods, runs, a.tighten, lv)
+            if r is None:
+                print(f"skipped {name}: shared scene not found (under {shared_dir()})",
+                      file=sys.stderr)
+                break
+            result["scenes"].append(r)
+            print(f"done {name} (levels={lv})", file=sys.stderr, flush=True)
     if not a.quick and "hand" in scenes:
         result["devices"] = bench_devices("hand", w, h, runs)
     if a.build_scaling:

@@ -21,6 +21,7 @@ from .._src.scenes import (BUILTIN_ANIMATIONS, builtin_scene, icosphere, shared_
 #: scene name -> (paper scene, file under shared/scenes or None for built-in)
 SCENES = {
     "marbles": ("Marbles (8.8K)", None),
+    "cluster": (None, None),
     "hand": ("Hand (16K)", ("utah_hand", "hand_00.obj")),
     "toasters": ("Toys (11K)", ("utah_toasters", "Toasters004.obj")),
     "ben": ("Poser (78K)", ("utah_ben", "ben_00_quantized.ply")),

@@ -9,9 +9,9 @@ import time
 import jax
 import numpy as np
 
-from .._src.grid import build_grid, build_grid_static
 from .._src.query import intersect
-from .._src.scenes import default_camera
+from .._src.build import build_checked, build_grid, grid_buckets
+from .._src.scenes import scene_camera
 from .common import load_mesh_named, time_runs
 
 def _peer_embree(v, f, o, d, runs):
@@ -83,15 +83,16 @@ def bench_peers(name, width, height, runs, packet=8):
         return None
     v = np.asarray(mesh.vertices, np.float32)
     f = np.asarray(mesh.faces, np.int32)
-    cam = default_camera(mesh)
+    cam = scene_camera(name, mesh)
     o, d = (np.asarray(a) for a in cam.rays(width, height, packet))
     n = len(o)
     grid = jax.block_until_ready(build_grid(mesh))
-    _, build = time_runs(lambda: build_grid_static(mesh.triangles, grid.resolution, grid.capacity),
-                     runs)
+    same = grid_buckets(grid)
+    _, build = time_runs(lambda: build_checked(mesh.vertices, mesh.faces, **same), runs)
     _, cast = time_runs(lambda: intersect(grid, o, d, packet_size=packet).t, runs)
     ours = np.asarray(intersect(grid, o, d, packet_size=packet).prim)
-    rows = [{"tracer": f"jaxcgt CGT {packet}x{packet}", "build_ms": 1e3 * build,
+    rows = [{"tracer": f"jaxcgt CGT {packet}x{packet} ({grid.levels} level"
+                       f"{'s' if grid.levels > 1 else ''})", "build_ms": 1e3 * build,
              "cast_ms": 1e3 * cast, "mrays_s": n / cast / 1e6, "agree": 1.0}]
     for peer, fn in PEERS.items():
         try:

@@ -14,12 +14,13 @@ from .._src.animate import AnimationRenderer
 from .._src.config import TILES
 from .._src.devices import device_loads
 from .._src.farm import farm
-from .._src.grid import build_grid, build_grid_static
+from .._src.grid import build_grid_static
 from .._src.query import intersect
-from .._src.scenes import default_camera, icosphere
+from .._src.build import build_checked, build_grid, grid_buckets
+from .._src.scenes import default_camera, icosphere, scene_camera
 from .common import ANIMATED, SCENES, load_animation_named, load_mesh_named, time_runs, validate
 
-def bench_scene(name, width, height, packets, methods, runs, tighten=False):
+def bench_scene(name, width, height, packets, methods, runs, tighten=False, levels="auto"):
     mesh = load_mesh_named(name)
     if mesh is None:
         return None
@@ -27,14 +28,16 @@ def bench_scene(name, width, height, packets, methods, runs, tighten=False):
     out = {"scene": name, "paper_scene": paper, "triangles": mesh.num_triangles,
            "width": width, "height": height}
     t0 = time.perf_counter()
-    grid = jax.block_until_ready(build_grid(mesh, tighten=tighten))   # compiles the build
-    first = time.perf_counter() - t0
-    tris = mesh.triangles
-    _, med = time_runs(lambda: build_grid_static(tris, grid.resolution, grid.capacity, tighten),
-                   runs)
-    out.update(tighten=tighten, stored_refs=int(grid.cell_start[-1]),resolution=list(grid.resolution), refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
+    grid = jax.block_until_ready(build_grid(mesh, tighten=tighten, levels=levels))
+    first = time.perf_counter() - t0                             # choice and compilation
+    same = grid_buckets(grid)
+    _, med = time_runs(lambda: build_checked(mesh.vertices, mesh.faces, tighten=tighten,
+                                             **same), runs)
+    out.update(tighten=tighten, stored_refs=int(grid.cell_start[-1]),
+               resolution=list(grid.resolution), levels_asked=levels, levels=grid.levels,
+               refs_per_tri=int(grid.num_refs) / mesh.num_triangles,
                capacity=grid.capacity, build_compile_s=first - med, build_ms=1e3 * med)
-    cam = default_camera(mesh)
+    cam = scene_camera(name, mesh)
     mismatches = 0
     nrays = width * height
     if "dda" in methods:
