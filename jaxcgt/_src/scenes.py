@@ -10,7 +10,7 @@ from .animation import (Keyframes, RigidMotion, compose, flying_objects, load_an
                         rotation)
 from .camera import Camera
 from .mesh import Mesh, load_mesh
-from .scene import Material, point_lights
+from .scene import Material, headlight, point_lights
 
 __all__ = ["icosphere", "builtin_scene", "BUILTIN_SCENES", "default_camera"]
 
@@ -468,8 +468,12 @@ def animation_by_name(name: str):
     if name in BUILTIN_ANIMATIONS:
         return BUILTIN_ANIMATIONS[name]()
     if name in BUILTIN_SCENES:
-        return compose([(builtin_scene(name), Material(specular=(0.3, 0.3, 0.3)), None)],
-                       name=name)
+        mesh = builtin_scene(name)
+        view = {}
+        if name in VIEWS:                    # framed on what is there, lit for its size
+            cam = scene_camera(name, mesh)
+            view = {"camera": cam, "lights": headlight(cam, 4.0)}
+        return compose([(mesh, Material(specular=(0.3, 0.3, 0.3)), None)], name=name, **view)
     if os.path.exists(name):
         return load_animation(name)
     if name in SHARED_ANIMATIONS:
