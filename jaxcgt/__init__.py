@@ -36,7 +36,8 @@ from ._src.scene import (Frame, Lights, Material, Materials, Scene, headlight, l
                          make_scene, point_lights)
 from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
                           animation_by_name, builtin_animation, builtin_scene, checker_texture,
-                          default_camera, icosphere, shared_animation, shared_root)
+                          default_camera, icosphere, scene_camera, shared_animation,
+                          shared_root)
 from ._src.shading import Surface, shade, shadow_rays, surface, texture_lookup
 from ._src.triangle import intersect_triangles
 
@@ -64,5 +65,5 @@ __all__ = [
     # built-in scenes
     "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",
     "builtin_animation", "shared_animation", "shared_root", "checker_texture", "default_camera",
-    "icosphere",
+    "scene_camera", "icosphere",
 ]

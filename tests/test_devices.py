@@ -52,11 +52,12 @@ def test_host_devices_are_an_explicit_call_and_late_calls_say_so():
     assert r.stdout.split() == ["None", "2"]        # a count in the environment wins
 
 
-@pytest.mark.parametrize("method", ["cgt", "dda"])
-def test_sharded_equals_single_device_bit_for_bit(method):
-    mesh = jaxcgt.builtin_scene("marbles")
-    grid = jaxcgt.build_grid(mesh)
-    o, d = jaxcgt.default_camera(mesh).rays(72, 40, 8)
+@pytest.mark.parametrize("method, levels", [("cgt", 1), ("dda", 1), ("cgt", 2), ("dda", 2)])
+def test_sharded_equals_single_device_bit_for_bit(method, levels):
+    name = "marbles" if levels == 1 else "cluster"
+    mesh = jaxcgt.builtin_scene(name)
+    grid = jaxcgt.build_grid(mesh, levels=levels)
+    o, d = jaxcgt.scene_camera(name, mesh).rays(72, 40, 8)
     one = jaxcgt.intersect(grid, o, d, method=method, devices=1)
     for tiles in TILES:
         many = jaxcgt.intersect(grid, o, d, method=method, tiles=tiles)

@@ -1,7 +1,7 @@
 """Host-level grid builds: choose the structure, size the buckets, grow them, never drop.
 
 `build_grid` picks a uniform grid (`grid`) or a two-level grid (`twolevel`), by default
-from the cost model `twolevel.ray_cost` (``levels="auto"``). The jitted builds have static
+with `twolevel.prefers_two_levels` (``levels="auto"``). The jitted builds have static
 resolutions and buckets; here the buckets are sized from exact counts, checked against
 the memory budget before anything is allocated, and grown (then rebuilt) when a build
 reports that it needed more. `grid_buckets` gives what a later frame needs to reuse the same
@@ -18,17 +18,13 @@ from .errors import MemoryBudgetError, memory_budget
 from .grid import Grid, build_grid_static, count_references, grid_resolution
 from .mesh import Mesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
-from .twolevel import TOP_DENSITY, build_two_level_static, ray_cost, two_level_sizes
+from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
 
 __all__ = ["build_grid", "build_checked", "grid_buckets", "default_resolution", "build_bytes",
-           "LEVELS", "AUTO_MARGIN"]
+           "LEVELS"]
 
 #: what ``levels=`` accepts
 LEVELS = (1, 2, "auto")
-
-#: ``"auto"`` takes the two-level grid only when the cost model puts it this many times
-#: cheaper than the uniform grid (the two-level traversal's overhead per cell is higher)
-AUTO_MARGIN = 2.0
 
 #: smallest bucket (references, leaves, top references)
 MIN_BUCKET = 1024
@@ -85,8 +81,8 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
       faces: ``(F, 3)`` int vertex indices.
       levels: ``1`` (a uniform grid), ``2`` (a two-level grid: a coarse top level whose
         occupied cells hold sub-grids sized by their reference counts) or ``"auto"`` (the
-        default: the cheaper by `twolevel.ray_cost`, which prefers two levels only where
-        references per cell are very uneven, a small dense object in a large space).
+        default: `twolevel.prefers_two_levels`, which takes two levels only where a small
+        dense object sits in a large sparse space, the case they are measured to pay in).
         ``"auto"`` with an explicit ``resolution`` or ``capacity``, or under a
         transformation, is ``1``.
       resolution: ``(nx, ny, nz)`` (of the top level when ``levels=2``); by default
@@ -151,7 +147,7 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
                                 tighten, memory_budget, traced)
     one = _build_uniform(tris, None, cells_per_triangle, None, tighten, memory_budget, False)
     two = _build_two_level(tris, None, None, None, None, tighten, memory_budget, False)
-    return two if AUTO_MARGIN * ray_cost(two) < ray_cost(one) else one
+    return two if prefers_two_levels(one, two) else one
 
 
 def _bucket(n) -> int:

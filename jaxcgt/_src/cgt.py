@@ -20,6 +20,10 @@ sign differs from the packet's, or too shallow for a finite frustum, are traced 
 single-ray DDA instead (counted as fallback rays), and so are all rays of an incoherent
 packet, whose frustum would cover more cells than its rays pass through one by one
 (`INCOHERENT`).
+
+Over a two-level grid the packet walks the top level the same way, one top cell at a time,
+and walks each occupied top cell's sub-grid with the same machinery, using the frustum of
+the rays that cross that cell's contents (`_step2`).
 """
 
 from __future__ import annotations
@@ -169,9 +173,8 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
                       lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
                       lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
                       lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
-    return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "p_in": p_in,
-            "p_out": p_out, "j_first": j_first, "j_last": j_last, "box": box, "foot": foot,
-            "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
+    return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "j_first": j_first,
+            "j_last": j_last, "box": box, "foot": foot, "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
 
 
 def _slice_spans(s: _Setup, j):

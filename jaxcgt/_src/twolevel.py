@@ -27,7 +27,7 @@ from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
 
 __all__ = ["build_two_level_static", "two_level_sizes", "top_resolution", "TOP_DENSITY",
-           "LEAF_DENSITY", "MAX_SUB", "ray_cost"]
+           "LEAF_DENSITY", "MAX_SUB", "ray_cost", "unevenness", "prefers_two_levels"]
 
 #: top cells per triangle (coarse: a top cell holds about 1 / TOP_DENSITY triangles)
 TOP_DENSITY = 1.0 / 16.0
@@ -180,3 +180,30 @@ def ray_cost(grid: Grid) -> float:
         steps = (ncells * float(area(cell)) + leaf_area) / root
     occupancy = float(np.sum(refs ** 2) / max(np.sum(refs), 1.0))
     return CELL_COST * steps + HIT_CELLS * occupancy
+
+
+#: ``"auto"``: the two-level grid must be this many times cheaper by `ray_cost` ...
+AUTO_MARGIN = 2.0
+#: ... and the uniform grid's dense cells must be a concentrated tail: its reference-
+#: weighted occupancy this many times the 99th percentile of its occupied cells
+AUTO_TAIL = 16.0
+
+
+def unevenness(grid: Grid) -> float:
+    """Reference-weighted mean occupancy of a (concrete) uniform grid's cells over the 99th
+    percentile of its occupied cells: about 1 when references are spread evenly, in the
+    hundreds for a small dense object in a large sparse space."""
+    refs = np.diff(np.asarray(grid.cell_start, np.int64)).astype(np.float64)
+    occ = refs[refs > 0]
+    if occ.size == 0:
+        return 0.0
+    return float(np.sum(occ ** 2) / np.sum(occ) / max(np.percentile(occ, 99), 1.0))
+
+
+def prefers_two_levels(uniform: Grid, two: Grid) -> bool:
+    """``levels="auto"``'s choice. Measured (BENCHMARKS.md): the two-level traversal pays
+    where a concentrated cluster dominates (3.7-4.2x on the clustered scene) and costs
+    where dense cells are spread over a mesh (Ben 0.5x, Horse 0.9x) even though the cost
+    model alone favours it there, hence the second condition."""
+    return (AUTO_MARGIN * ray_cost(two) < ray_cost(uniform)
+            and unevenness(uniform) > AUTO_TAIL)
