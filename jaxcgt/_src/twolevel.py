@@ -1,16 +1,18 @@
 """Two-level grid (Kalojanov, Billeter, Slusallek 2011), rebuilt from scratch every frame.
 
-A coarse uniform top level; every top cell with references gets its own uniform sub-grid
-whose resolution follows from its reference count (the uniform heuristic, per cell); the
-leaves hold CSR triangle lists. A small dense object in a large space (a teapot in a
+A coarse uniform top level; every top cell with references gets its own uniform sub-grid,
+over the bounds of what the cell holds, whose resolution follows from its reference count
+(the uniform heuristic, per cell, made aware of flat bounds); the leaves hold CSR triangle
+lists. A small dense object in a large space (a teapot in a
 stadium) then gets fine cells where its triangles are and the empty space stays coarse.
 
 The build is two passes of the uniform build's machinery: expand each triangle into its
 top cells, count per top cell, size the sub-grids, expand each (top cell, triangle) pair
 into its leaves, and sort the (leaf, triangle) keys into CSR once. Static: the top
 resolution and three buckets (top references, leaves, leaf references); each grows on the
-host when exceeded, never dropping a triangle. ``"auto"`` (`choose_levels`) compares the
-expected cost per ray of the two structures (Kalojanov et al.'s SAH-style cost model).
+host when exceeded, never dropping a triangle. ``"auto"`` (`prefers_two_levels`) compares
+the expected cost per ray of the two structures (`ray_cost`, after Kalojanov et al.) and
+how concentrated the uniform grid's dense cells are (`unevenness`).
 """
 
 from __future__ import annotations
@@ -21,12 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .grid import (CELL_EPS, Grid, padded_bounds, cell_ranges, plane_overlaps, expand_boxes,
-                   grid_resolution, sort_into_csr)
+from .grid import (CELL_EPS, Grid, cell_ranges, expand_boxes, padded_bounds, plane_overlaps,
+                   sort_into_csr)
 from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
 
-__all__ = ["build_two_level_static", "two_level_sizes", "top_resolution", "TOP_DENSITY",
+__all__ = ["build_two_level_static", "two_level_sizes", "TOP_DENSITY",
            "LEAF_DENSITY", "MAX_SUB", "ray_cost", "unevenness", "prefers_two_levels"]
 
 #: top cells per triangle (coarse: a top cell holds about 1 / TOP_DENSITY triangles)
@@ -35,11 +37,6 @@ TOP_DENSITY = 1.0 / 16.0
 LEAF_DENSITY = 2.0
 #: largest sub-grid resolution along an axis
 MAX_SUB = 64
-
-
-def top_resolution(lo, hi, num_triangles: int, density: float = TOP_DENSITY) -> tuple:
-    """The top level's resolution: the uniform heuristic at ``density`` cells per triangle."""
-    return grid_resolution(lo, hi, num_triangles, density)
 
 
 def _top_level(tris, resolution, top_capacity, density, max_sub):
