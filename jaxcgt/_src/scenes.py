@@ -12,7 +12,8 @@ from .camera import Camera
 from .mesh import Mesh, load_mesh
 from .scene import Material, headlight, point_lights
 
-__all__ = ["icosphere", "builtin_scene", "BUILTIN_SCENES", "default_camera", "scene_camera", "VIEWS"]
+__all__ = ["icosphere", "builtin_scene", "BUILTIN_SCENES", "default_camera", "scene_camera",
+           "VIEWS"]
 
 
 def icosphere(subdivisions: int = 2, radius: float = 1.0, center=(0.0, 0.0, 0.0)):

@@ -92,7 +92,8 @@ def bench_peers(name, width, height, runs, packet=8):
     _, cast = time_runs(lambda: intersect(grid, o, d, packet_size=packet).t, runs)
     ours = np.asarray(intersect(grid, o, d, packet_size=packet).prim)
     rows = [{"tracer": f"jaxcgt CGT {packet}x{packet}", "levels": grid.levels,
-             "build_ms": 1e3 * build, "cast_ms": 1e3 * cast, "mrays_s": n / cast / 1e6, "agree": 1.0}]
+             "build_ms": 1e3 * build, "cast_ms": 1e3 * cast, "mrays_s": n / cast / 1e6,
+             "agree": 1.0}]
     for peer, fn in PEERS.items():
         try:
             pb, pc, prim, idx = fn(v, f, o, d, runs)

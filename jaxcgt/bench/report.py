@@ -21,7 +21,8 @@ def markdown(result):
         dda_cell = f"{dda['mrays_s']:.2f}" if dda else "-"
         lines.append(
             f"| {s['scene']} | {s['paper_scene'] or '-'} | {s['triangles']} | "
-            f"{'x'.join(map(str, s['resolution']))}{' (2 levels)' if s.get('levels') == 2 else ''}"
+            f"{'x'.join(map(str, s['resolution']))}"
+            f"{' (2 levels)' if s.get('levels') == 2 else ''}"
             f"{' auto' if s.get('levels_asked') == 'auto' else ''} | {s['refs_per_tri']:.2f} | "
             f"{s['build_ms']:.1f} | {dda_cell} | "
             + " | ".join(f"{cg[str(P)]['mrays_s']:.2f} ({cg[str(P)]['fps']:.2f})"
