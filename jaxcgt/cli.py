@@ -74,7 +74,8 @@ def _render(args):
         n = jax.local_device_count()
         where = (f"{jax.device_count()} devices in {jax.process_count()} processes"
                  if jax.process_count() > 1 else f"{min(r.devices or n, n)} device(s)")
-        print(f"{anim.name}: {anim.scene.num_triangles} triangles, grid {r.resolution}, "
+        two = " (2 levels)" if r.buckets["levels"] == 2 else ""
+        print(f"{anim.name}: {anim.scene.num_triangles} triangles, grid {r.resolution}{two}, "
               f"{args.width}x{args.height} {args.mode} on {where}, {ms:.0f} ms including "
               f"compilation -> {args.output}")
     if args.num_processes > 1:
