@@ -362,32 +362,48 @@ def _advance(cfg: CGTConfig, j, r, win: _Window, cut):
     return j_new, g_new, r_new, wstar
 
 
-def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
-    """One loop iteration of a packet: window, fetch, cull, mailbox, compact, test,
-    advance. The cursor only moves past references it consumed, so none is dropped."""
+def _walk(grid, cfg: CGTConfig, s: _Setup, rays: _Setup, mail, best, j, g, r, base=0,
+          off=0.0, scale=1.0):
+    """One window of a walk through a grid's or a sub-grid's cells (frustum ``s``, cell
+    ids from ``base``, coordinates ``(grid coordinates - off) * scale``): window, fetch,
+    cull, mailbox, compact, test against the packet's ``rays``, advance. The cursor only
+    moves past references it consumed, so none is dropped. Returns ``(best, mail, (j, g,
+    r), counts)``, ``counts`` the stat increments after the first two (None without stats)."""
     M, T, W = cfg.mailbox_size, cfg.test, cfg.window
-    win = _window(grid, cfg, s, st.j, st.g, st.r)
+    win = _window(grid, cfg, s, j, g, r, base)
     tri, fetched = _fetch(grid, cfg, win)
-    culled = _cull(grid, cfg, s, st.best, tri, fetched)
-    mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
+    culled = _cull(grid, cfg, s, best, tri, fetched, off, scale)
+    mailboxed = _mailbox(cfg, mail, tri, fetched & ~culled)
     cand = fetched & ~culled & ~mailboxed
     buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
-    mail = st.mail
     if cfg.mailbox:
         mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
-    best = _test(grid, cfg, s, st.best, buf)
-    j_new, g_new, r_new, wstar = _advance(cfg, st.j, st.r, win, cut)
-    done = _packet_finished(s, best, j_new, cfg.any_hit)
-
-    stats = st.stats
+    best = _test(grid, cfg, rays, best, buf)
+    j, g, r, wstar = _advance(cfg, j, r, win, cut)
+    counts = None
     if cfg.stats:
-        i32 = lambda x: jnp.sum(x).astype(jnp.int32)
+        i32 = lambda x: jnp.sum(x).astype(jnp.int32)             # noqa: E731
         ntest = i32(cand & used)
-        stats = stats + jnp.stack([
-            jnp.int32(1), j_new - st.j, i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)),
-            cut, i32(culled & used), i32(mailboxed & used), ntest,
-            ntest * i32(s.live), jnp.int32(0)])
-    return _State(j=j_new, g=g_new, r=r_new, mail=mail, best=best, done=done, stats=stats)
+        counts = jnp.stack([i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)), cut,
+                            i32(culled & used), i32(mailboxed & used), ntest,
+                            ntest * i32(rays.live)])
+    return best, mail, (j, g, r), counts
+
+
+def _count(cfg: CGTConfig, stats, slices, counts):
+    """``stats`` plus one iteration that advanced ``slices`` slices (see `STAT_NAMES`)."""
+    if not cfg.stats:
+        return stats
+    return stats + jnp.concatenate([jnp.stack([jnp.int32(1), slices]), counts,
+                                    jnp.zeros((1,), jnp.int32)])
+
+
+def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
+    """One loop iteration of a packet: one window of its walk (`_walk`)."""
+    best, mail, (j, g, r), counts = _walk(grid, cfg, s, s, st.mail, st.best, st.j, st.g, st.r)
+    done = _packet_finished(s, best, j, cfg.any_hit)
+    return _State(j=j, g=g, r=r, mail=mail, best=best, done=done,
+                  stats=_count(cfg, st.stats, j - st.j, counts))
 
 
 # ---- two-level grids -------------------------------------------------------------------
@@ -435,8 +451,9 @@ def _sub_frustum(grid, s: _Setup, top, best, any_hit) -> _Sub:
     off, scale = grid.sub_off[top], grid.sub_scale[top]
     og = (s.og - off) * scale                    # as the build computes leaf coordinates
     dg = s.dg * scale
-    tin, tout, _ = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
-    live = _crossing(grid, s, top, best, any_hit)
+    tin, tout, inside = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
+    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)   # may still get closer
+    live = s.live & inside & open_ & (m[0] > 0)
     f = _frustum(og, dg, tin, tout, live, s.K, s.U, s.V, s.sgn, mf)
     return _Sub(tin=f["tin"], tout=f["tout"], kin=f["kin"], inv_dk=f["inv_dk"], live=live,
                 j_first=f["j_first"].astype(jnp.int32), j_last=f["j_last"].astype(jnp.int32),
@@ -448,18 +465,6 @@ def _sub_setup(s: _Setup, sub: _Sub) -> _Setup:
     return s._replace(tin=sub.tin, tout=sub.tout, kin=sub.kin, inv_dk=sub.inv_dk,
                       live=sub.live, j_first=sub.j_first, j_last=sub.j_last, box=sub.box,
                       foot=sub.foot, n=sub.n, stride=sub.stride)
-
-
-def _crossing(grid, s: _Setup, top, best, any_hit):
-    """``(..., R)``: the live rays that cross the bounds of top cell ``top``'s sub-grid
-    and may still find a closer hit there (clipped as `_sub_frustum` clips them)."""
-    m = grid.sub_res[top]
-    off, scale = grid.sub_off[top], grid.sub_scale[top]
-    og = (s.og - off[..., None, :]) * scale[..., None, :]
-    dg = s.dg * scale[..., None, :]
-    tin, _, inside = clip_to_grid(og, dg, s.tmin, s.tmax, m[..., None, :].astype(jnp.float32))
-    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)
-    return s.live & inside & open_ & (m[..., None, 0] > 0)
 
 
 def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
@@ -497,21 +502,12 @@ def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
 
 def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     """One iteration over a two-level grid: a window of the current top cell's sub-grid
-    (fetch, cull, mailbox, compact, test, advance, as `_step`); when that walk is over,
-    the scan to the next occupied top cell and its frustum."""
-    M, T, W = cfg.mailbox_size, cfg.test, cfg.window
+    (`_walk`); when that walk is over, the scan to the next occupied top cell and its
+    frustum."""
     ss = _sub_setup(s, st.sub)
-    win = _window(grid, cfg, ss, st.sj, st.sg, st.sr, st.sub.base)
-    tri, fetched = _fetch(grid, cfg, win)
-    culled = _cull(grid, cfg, ss, st.best, tri, fetched, st.sub.off, st.sub.scale)
-    mailboxed = _mailbox(cfg, st.mail, tri, fetched & ~culled)
-    cand = fetched & ~culled & ~mailboxed
-    buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
-    mail = st.mail
-    if cfg.mailbox:
-        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
-    best = _test(grid, cfg, s, st.best, buf)
-    sj, sg, sr, wstar = _advance(cfg, st.sj, st.sr, win, cut)
+    best, mail, (sj, sg, sr), counts = _walk(grid, cfg, ss, s, st.mail, st.best, st.sj,
+                                             st.sg, st.sr, st.sub.base, st.sub.off,
+                                             st.sub.scale)
     sub_done = _packet_finished(ss, best, sj, cfg.any_hit)
     scan = ~st.in_sub | sub_done
     tj, tg, found, top = _top_scan(grid, cfg, s, st.j,
@@ -521,18 +517,9 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     sub = jax.tree.map(keep, nsub, st.sub)
     j, g = keep(tj, st.j), keep(tg, st.g)
     done = _packet_finished(s, best, j, cfg.any_hit)
-
-    stats = st.stats
-    if cfg.stats:
-        i32 = lambda x: jnp.sum(x).astype(jnp.int32)             # noqa: E731
-        ntest = i32(cand & used)
-        stats = stats + jnp.stack([
-            jnp.int32(1), j - st.j, i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)),
-            cut, i32(culled & used), i32(mailboxed & used), ntest,
-            ntest * i32(s.live), jnp.int32(0)])
     return _State2(j=j, g=g, in_sub=keep(found, st.in_sub), sub=sub, sj=keep(sub.j_first, sj),
                    sg=keep(0, sg), sr=keep(0, sr), mail=mail, best=best, done=done,
-                   stats=stats)
+                   stats=_count(cfg, st.stats, j - st.j, counts))
 
 
 def _init_state2(grid, cfg: CGTConfig, s: _Setup, R: int) -> _State2:

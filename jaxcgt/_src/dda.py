@@ -36,6 +36,29 @@ def clip_to_grid(og, dg, tmin, tmax, res):
     return tin, tout, alive
 
 
+def _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk):
+    """``test(start, end, cursor, best) -> (best, done)``: one ray against references
+    ``start + cursor ..`` (up to ``chunk`` of them, below ``end``) of a cell's list, in the
+    ray's own shear frame; ``done`` when the list is used up."""
+    fr = ray_frame(d)
+    o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
+    sh = split_xyz(fr.s)
+    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
+    lane = jnp.arange(chunk, dtype=jnp.int32)
+
+    def test(start, end, cursor, best):
+        idx = start + cursor + lane
+        ok = idx < end
+        ids = jnp.where(ok, grid.tri_ids[jnp.where(ok, idx, 0)], 0)
+        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
+        tri_p = frame_tris(grid.tris[ids], fr.perm)
+        n_p = frame_normals(grid.normals[ids], fr.perm)
+        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
+        t = jnp.where(ok, t, jnp.inf)
+        return merge(*best, *closest(t, ids)), start + cursor + chunk >= end
+    return test
+
+
 def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     n = jnp.asarray(grid.resolution, jnp.int32)
     res = n.astype(jnp.float32)
@@ -51,11 +74,7 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     tnext = jnp.where(nzd, ((cell + (dg > 0).astype(jnp.int32)).astype(og.dtype) - og) * inv,
                       jnp.inf)
     tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
-    fr = ray_frame(d)
-    o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
-    sh = split_xyz(fr.s)
-    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
-    lane = jnp.arange(chunk, dtype=jnp.int32)
+    test = _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk)
 
     def cond(s):
         return ~s[4]
@@ -63,17 +82,7 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
     def body(s):
         cell, tnext, cursor, best, done, iters = s
         c = cell[0] + nx * (cell[1] + ny * cell[2])
-        start, end = grid.cell_start[c], grid.cell_start[c + 1]
-        idx = start + cursor + lane
-        m = idx < end
-        ids = jnp.where(m, grid.tri_ids[jnp.where(m, idx, 0)], 0)
-        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
-        tri_p = frame_tris(grid.tris[ids], fr.perm)
-        n_p = frame_normals(grid.normals[ids], fr.perm)
-        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
-        t = jnp.where(m, t, jnp.inf)
-        best = merge(*best, *closest(t, ids))
-        cell_done = start + cursor + chunk >= end
+        best, cell_done = test(grid.cell_start[c], grid.cell_start[c + 1], cursor, best)
         texit = jnp.min(tnext)
         finished = cell_done & ((best[0] <= texit) | (texit >= tout))
         if any_hit:
@@ -116,11 +125,7 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
     tnext = jnp.where(nzd, ((cell + pos.astype(jnp.int32)).astype(og.dtype) - og) * inv,
                       jnp.inf)
     tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
-    fr = ray_frame(d)
-    o_p = split_xyz(jnp.take_along_axis(o, fr.perm, axis=-1))
-    sh = split_xyz(fr.s)
-    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)))
-    lane = jnp.arange(chunk, dtype=jnp.int32)
+    test = _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk)
 
     def enter(cell, t, t_exit):
         """Sub-grid of top cell ``cell`` for the ray's part ``[t, t_exit]`` in it: ``(m,
@@ -150,16 +155,7 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
         empty = m[0] == 0
         start = jnp.where(empty, 0, grid.cell_start[jnp.where(empty, 0, leaf)])
         end = jnp.where(empty, 0, grid.cell_start[jnp.where(empty, 0, leaf + 1)])
-        idx = start + cursor + lane
-        ok = idx < end
-        ids = jnp.where(ok, grid.tri_ids[jnp.where(ok, idx, 0)], 0)
-        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
-        tri_p = frame_tris(grid.tris[ids], fr.perm)
-        n_p = frame_normals(grid.normals[ids], fr.perm)
-        t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
-        t = jnp.where(ok, t, jnp.inf)
-        best = merge(*best, *closest(t, ids))
-        leaf_done = start + cursor + chunk >= end
+        best, leaf_done = test(start, end, cursor, best)
         t_top = jnp.min(tnext)
         texit = jnp.minimum(jnp.min(stn), t_top)
         finished = leaf_done & ((best[0] <= texit) | (texit >= tout))
