@@ -14,14 +14,13 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 from ._src import distributed
 from ._src.animate import AnimationRenderer, animate
 from ._src.config import METHODS, MODES, PACKET_SIZES, TILES, RenderConfig
 from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.farm import farm
-from ._src.image import save_image
+from ._src.image import check_image_path, check_video_path, save_image
 from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
 
 
@@ -60,17 +59,19 @@ def _render(args):
             raise SystemExit("jaxcgt: --num-processes needs --coordinator HOST:PORT")
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                local_devices=args.devices)
+    check_image_path(args.output)          # before any work: no render ends in a bad name
     anim = _animation(args.scene)
     r = AnimationRenderer(anim, args.width, args.height, config=_config(args))
+    if jax.process_index() == 0:
+        print(f"jaxcgt: rendering {anim.name} (a first run compiles for up to a minute; "
+              "later runs load the programs from the compilation cache)", file=sys.stderr,
+              flush=True)
     t0 = time.perf_counter()
     img, timing = r.render(args.time)
     jax.block_until_ready(img)
     ms = 1e3 * (time.perf_counter() - t0)
     if jax.process_index() == 0:
-        if args.output.lower().endswith(".npy"):
-            np.save(args.output, np.asarray(img, np.float32))
-        else:
-            save_image(args.output, img)
+        save_image(args.output, img)
         n = jax.local_device_count()
         where = (f"{jax.device_count()} devices in {jax.process_count()} processes"
                  if jax.process_count() > 1 else f"{min(r.devices or n, n)} device(s)")
@@ -83,6 +84,9 @@ def _render(args):
 
 
 def _animate(args):
+    check_video_path(args.output)
+    if args.frames_dir:
+        check_image_path("frame.png")
     anim = _animation(args.scene)
     stats = animate(anim, args.output, frames=args.frames, width=args.width,
                     height=args.height, config=_config(args), fps=args.fps,
@@ -103,6 +107,8 @@ def _animate(args):
 def _farm(args):
     if args.scheduler is None and args.workers < 1:
         raise SystemExit(f"jaxcgt: --workers must be positive, got {args.workers}")
+    check_video_path(args.output)
+    _animation(args.scene)                   # a bad name fails here, not in every worker
     try:
         report = farm(args.scene, args.frames_dir, frames=args.frames, width=args.width,
                       height=args.height, config=_config(args), workers=args.workers,
@@ -120,12 +126,14 @@ def _farm(args):
 
 def _common(p, default_mode):
     p.add_argument("scene", help="built-in or shared scene name, .npz bake or mesh path")
-    p.add_argument("--width", type=int, default=512)
-    p.add_argument("--height", type=int, default=512)
+    p.add_argument("--width", type=int, default=512, help="image width in pixels")
+    p.add_argument("--height", type=int, default=512, help="image height in pixels")
     d = RenderConfig()
-    p.add_argument("--mode", default=default_mode, choices=MODES)
-    p.add_argument("--method", default=d.method, choices=METHODS)
-    p.add_argument("--packet", type=int, default=d.packet_size, choices=PACKET_SIZES)
+    p.add_argument("--mode", default=default_mode, choices=MODES,
+                   help="full: shading, textures, shadows; raycast: eye-light grey")
+    p.add_argument("--method", default=d.method, choices=METHODS, help="traversal")
+    p.add_argument("--packet", type=int, default=d.packet_size, choices=PACKET_SIZES,
+                   help="CGT packet side (rays per packet: its square)")
     p.add_argument("--tiles", default=d.tiles, choices=TILES,
                    help="how each frame's tiles are dealt to devices")
     p.add_argument("--no-shadows", action="store_true", help="full mode without shadow rays")
@@ -135,24 +143,28 @@ def _common(p, default_mode):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="jaxcgt", description=__doc__)
+    fmt = {"formatter_class": argparse.ArgumentDefaultsHelpFormatter}
+    p = argparse.ArgumentParser(prog="jaxcgt", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("render", help="render one frame of a scene to an image")
+    r = sub.add_parser("render", help="render one frame of a scene to an image", **fmt)
     _common(r, "full")
-    r.add_argument("-o", "--output", default="out.png", help=".png (or .npy: float32 radiance)")
+    r.add_argument("-o", "--output", default="out.png",
+                   help=".png, .jpg, ... (sRGB), or linear radiance: .exr, .hdr, .npy")
     r.add_argument("--time", type=float, default=0.0, help="animation time in seconds")
     r.add_argument("--coordinator", default=None,
                    help="HOST:PORT of process 0, to render one frame over many processes")
-    r.add_argument("--num-processes", type=int, default=1)
-    r.add_argument("--process-id", type=int, default=0)
-    a = sub.add_parser("animate", help="render an animation to a GIF or MP4")
+    r.add_argument("--num-processes", type=int, default=1, help="processes of one frame")
+    r.add_argument("--process-id", type=int, default=0, help="this process's rank")
+    a = sub.add_parser("animate", help="render an animation to a GIF or MP4", **fmt)
     _common(a, "full")
     a.add_argument("-o", "--output", default="out.gif", help=".gif or .mp4")
     a.add_argument("--frames", type=int, default=None, help="default: duration x fps")
-    a.add_argument("--fps", type=float, default=None)
+    a.add_argument("--fps", type=float, default=None, help="default: the animation's")
     a.add_argument("--frames-dir", default=None, help="also write PNG frames here")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
-    f = sub.add_parser("farm", help="render an animation's frames on Dask workers (resumable)")
+    f = sub.add_parser("farm", help="render an animation's frames on Dask workers (resumable)",
+                       **fmt)
     _common(f, "full")
     f.add_argument("--frames-dir", required=True, help="frame_0000.png, ... go here")
     f.add_argument("--workers", type=int, default=2, help="local worker processes")
@@ -160,7 +172,7 @@ def main(argv=None):
                    help="address of a running Dask scheduler (instead of local workers)")
     f.add_argument("-o", "--output", default=None, help="also assemble a .gif or .mp4")
     f.add_argument("--frames", type=int, default=None, help="default: duration x fps")
-    f.add_argument("--fps", type=float, default=None)
+    f.add_argument("--fps", type=float, default=None, help="default: the animation's")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("bench", help="run the benchmark suite (see python -m jaxcgt.bench -h)",
                    add_help=False)

@@ -199,7 +199,7 @@ def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="sc
         if camera is None:
             anim.camera = cam
         if lights is None:
-            anim.lights = headlight(cam, float(np.linalg.norm(hi - lo)))
+            anim.lights = headlight(cam, float(np.linalg.norm(hi - lo)), bounds=(lo, hi))
     return anim
 
 
@@ -330,6 +330,6 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
     cam = orbit_camera(lo, hi)
 
     def lights(t):
-        return headlight(cam(t), float(np.linalg.norm(hi - lo)))
+        return headlight(cam(t), float(np.linalg.norm(hi - lo)), bounds=(lo, hi))
     return Animation(scene=scene, vertices=lambda t: v, camera=cam, lights=lights,
                      duration=4.0, fps=fps, name=os.path.splitext(os.path.basename(path))[0])

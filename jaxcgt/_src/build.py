@@ -10,13 +10,15 @@ compiled build.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .errors import MemoryBudgetError, memory_budget
 from .grid import Grid, build_grid_static, count_references, grid_resolution
-from .mesh import Mesh, triangle_valid, validate_mesh_arrays
+from .mesh import Mesh, is_trimesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_pow2
 from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
 
@@ -77,7 +79,8 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
     """Build a `Grid` over a mesh; grows its buckets instead of dropping triangles.
 
     Args:
-      vertices: ``(V, 3)`` float positions, or a `Mesh` (then ``faces`` is omitted).
+      vertices: ``(V, 3)`` float positions, or a `Mesh` or ``trimesh.Trimesh`` (then
+        ``faces`` is omitted).
       faces: ``(F, 3)`` int vertex indices.
       levels: ``1`` (a uniform grid), ``2`` (a two-level grid: a coarse top level whose
         occupied cells hold sub-grids sized by their reference counts) or ``"auto"`` (the
@@ -97,6 +100,8 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
         allocating (`build_bytes` is the estimate).
     """
+    if faces is None and is_trimesh(vertices):
+        vertices = Mesh(vertices)
     if isinstance(vertices, Mesh):
         if faces is not None:
             raise ValueError("pass either a Mesh or (vertices, faces), not both")
@@ -126,7 +131,37 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
     if not cells_per_triangle > 0:
         raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
     traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
-    tris = jnp.asarray(vertices, jnp.float32)[jnp.asarray(faces, jnp.int32)]
+    if traced and (resolution is None or capacity is None):
+        primal = _primal(vertices), _primal(faces)
+        if all(x is not None for x in primal):
+            # under an eager grad / jacfwd the values are known: size the buckets from
+            # them (the grid the primal builds), then build with the derivatives
+            buckets = grid_buckets(build_checked(
+                *primal, levels=levels, resolution=resolution,
+                cells_per_triangle=cells_per_triangle, capacity=capacity,
+                leaf_capacity=leaf_capacity, top_capacity=top_capacity, tighten=tighten,
+                memory_budget=memory_budget))
+            return build_checked(vertices, faces, tighten=tighten,
+                                 memory_budget=memory_budget, **buckets)
+    vertices = jnp.asarray(vertices, jnp.float32)
+    faces = jnp.asarray(faces, jnp.int32)
+    return dataclasses.replace(
+        _build(vertices[faces], traced, levels, resolution,
+               cells_per_triangle, capacity, leaf_capacity, top_capacity, tighten,
+               memory_budget), vertices=vertices, faces=faces)
+
+
+def _primal(x):
+    """The value of ``x`` where it is known on the host (an array, or a tracer of an eager
+    grad / jacfwd, whose primal is concrete); None under jit / vmap."""
+    if not isinstance(x, jax.core.Tracer):
+        return x
+    p = jax.lax.stop_gradient(x)
+    return None if isinstance(p, jax.core.Tracer) else p
+
+
+def _build(tris, traced, levels, resolution, cells_per_triangle,
+           capacity, leaf_capacity, top_capacity, tighten, memory_budget):
     if resolution is not None:
         resolution = tuple(int(r) for r in resolution)
         if len(resolution) != 3 or min(resolution) < 1:
@@ -135,8 +170,9 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
                    or (levels == 2 and (leaf_capacity is None or top_capacity is None))):
         need = ("resolution=, capacity=" if levels != 2 else
                 "resolution=, capacity=, leaf_capacity= and top_capacity=")
-        raise ValueError(f"build_grid under a transformation (jit, grad, vmap) needs static "
-                         f"{need} (see jaxcgt.grid_buckets: they come from a grid built outside)")
+        raise ValueError(f"build_grid under jit or vmap (where vertex values are unknown) "
+                         f"needs static {need} (see jaxcgt.grid_buckets: they come from a "
+                         "grid built outside)")
     if levels == "auto" and (traced or resolution is not None or capacity is not None):
         levels = 1
     if levels == 1:

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit",
+__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit", "did_you_mean",
            "MemoryBudgetError", "memory_budget", "COORD_MAX", "tiny_directions"]
 
 ERRORS = ("raise", "return")
@@ -119,6 +119,14 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
 def _raise_callback(code):
     check(code)
     return np.zeros(np.shape(code), np.int32)
+
+
+def did_you_mean(name: str, choices) -> str:
+    """``"; did you mean 'x'?"`` for the closest of ``choices`` (or ``""``)."""
+    import difflib
+
+    close = difflib.get_close_matches(str(name), list(choices), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 def raise_in_jit(code, outputs):

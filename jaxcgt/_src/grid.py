@@ -33,7 +33,7 @@ CELL_EPS = 1e-3
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
                                 "tris", "normals", "tri_order", "tri_valid", "sub_res",
-                                "sub_base", "sub_off", "sub_scale", "sub_need"],
+                                "sub_base", "sub_off", "sub_scale", "sub_need", "vertices", "faces"],
                    meta_fields=["resolution", "top_capacity"])
 @dataclasses.dataclass(frozen=True)
 class Grid:
@@ -58,6 +58,10 @@ class Grid:
     and leaves its build needed (static bounds: ``top_capacity`` and ``leaf_capacity``).
     Then ``cell_start`` and ``tri_ids`` are the CSR lists of the leaves. For a uniform grid
     all of these are None.
+
+    ``vertices (V, 3)`` and ``faces (F, 3)``: the mesh the grid was built from (`build_grid`
+    keeps references to them, no copy), for what needs its topology: interpolated normals of
+    a query's ``surface=True``. None for a grid of a triangle soup (`build_grid_static`).
     """
 
     lo: jax.Array
@@ -77,6 +81,8 @@ class Grid:
     sub_scale: jax.Array | None = None
     sub_need: jax.Array | None = None
     top_capacity: int = 0
+    vertices: jax.Array | None = None
+    faces: jax.Array | None = None
 
     @property
     def levels(self) -> int:

@@ -1,4 +1,5 @@
-"""The hit record: four 32-bit values per ray, as in pbrt and tinybvh."""
+"""The hit record: four 32-bit values per ray, as in pbrt and tinybvh, and the surface
+(points, normals) when a query asks for it."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["Hits", "closest", "merge", "BIG_ID"]
 
@@ -19,17 +21,34 @@ class Hits:
       t: ``(N,) float32`` ray parameter of the hit, ``inf`` on a miss.
       prim: ``(N,) int32`` triangle index, ``-1`` on a miss.
       u, v: ``(N,) float32`` barycentric weights of the triangle's vertices 1 and 2.
+      point, geometric_normal, normal: ``(N, 3)`` hit point, the face's unit normal (by
+        its winding, not turned towards the ray) and the normal interpolated from the
+        mesh's area-weighted vertex normals (same side), ``0`` at a miss; None unless the
+        query was made with ``surface=True``.
+
+    A query of a single ``(3,)`` ray gives scalars (and ``(3,)`` vectors).
     """
 
     t: jax.Array
     prim: jax.Array
     u: jax.Array
     v: jax.Array
+    point: jax.Array | None = None
+    geometric_normal: jax.Array | None = None
+    normal: jax.Array | None = None
 
     @property
     def hit(self):
         """``(N,) bool`` True where the ray hit something."""
         return self.prim >= 0
+
+    def numpy(self) -> dict:
+        """The record as NumPy arrays: ``{"t", "prim", "u", "v", "hit"}`` and, when
+        computed, ``"point"``, ``"geometric_normal"`` and ``"normal"``."""
+        out = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
+               if getattr(self, f.name) is not None}
+        out["hit"] = out["prim"] >= 0
+        return out
 
 
 BIG_ID = 1 << 30

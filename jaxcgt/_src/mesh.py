@@ -23,7 +23,7 @@ from .errors import COORD_MAX
 #: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
 EXTENT_MIN = 1e-15
 
-__all__ = ["Mesh", "load_mesh", "read_trimesh", "check_file", "validate_mesh_arrays",
+__all__ = ["Mesh", "load_mesh", "as_mesh", "is_trimesh", "read_trimesh", "check_file", "validate_mesh_arrays",
            "check_vertices", "check_faces", "triangle_valid"]
 
 
@@ -109,15 +109,41 @@ def _is_concrete(x) -> bool:
     return isinstance(x, (np.ndarray, jax.Array, list, tuple))
 
 
+def is_trimesh(obj) -> bool:
+    """True for a ``trimesh.Trimesh`` or ``trimesh.Scene`` (without importing trimesh)."""
+    return type(obj).__module__.startswith("trimesh") and type(obj).__name__ in (
+        "Trimesh", "Scene")
+
+
+def _trimesh_arrays(obj):
+    """``(vertices, faces)`` of a trimesh mesh, or of a scene's geometry with its
+    transforms applied (all of it, as one mesh)."""
+    if type(obj).__name__ == "Scene":
+        if not obj.geometry:
+            raise ValueError("empty mesh: the trimesh.Scene has no geometry")
+        obj = obj.to_mesh()
+    return (np.asarray(obj.vertices, np.float32), np.asarray(obj.faces, np.int32))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Mesh:
-    """A triangle mesh. ``vertices (V, 3) float32`` per frame, ``faces (F, 3) int32`` static."""
+    """A triangle mesh. ``vertices (V, 3) float32`` per frame, ``faces (F, 3) int32`` static.
+
+    ``Mesh(trimesh_mesh)`` takes a ``trimesh.Trimesh`` (or a ``trimesh.Scene``, flattened)
+    as it is."""
 
     vertices: jax.Array
-    faces: jax.Array
+    faces: jax.Array = None
 
     def __post_init__(self):
+        if self.faces is None and is_trimesh(self.vertices):
+            v, f = _trimesh_arrays(self.vertices)
+            object.__setattr__(self, "vertices", v)
+            object.__setattr__(self, "faces", f)
+        elif self.faces is None and _is_concrete(self.vertices):
+            raise TypeError("Mesh(vertices, faces): faces are missing (or pass a "
+                            "trimesh.Trimesh)")
         v, f = self.vertices, self.faces
         if not (_is_concrete(v) and _is_concrete(f)):
             return  # unflattened inside a transformation: leaves are tracers or placeholders
@@ -137,6 +163,15 @@ class Mesh:
     def with_vertices(self, vertices) -> "Mesh":
         """Same topology, new positions (an animation frame)."""
         return Mesh(vertices=vertices, faces=self.faces)
+
+
+def as_mesh(obj, what: str = "mesh") -> Mesh:
+    """``obj`` as a `Mesh`: a Mesh itself, or a trimesh ``Trimesh`` / ``Scene``."""
+    if isinstance(obj, Mesh):
+        return obj
+    if is_trimesh(obj):
+        return Mesh(obj)
+    raise TypeError(f"{what} must be a jaxcgt.Mesh or a trimesh.Trimesh, got {type(obj)}")
 
 
 def _read_obj_lenient(text: str):

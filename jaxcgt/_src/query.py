@@ -9,6 +9,7 @@ device as a `ResultCode` (see `errors`), raised when the computation runs or ret
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,8 +25,9 @@ from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, memory_bu
                      raise_in_jit, result_code)
 from .grid import Grid
 from .hits import Hits
+from .record import differentiable_hits
 
-__all__ = ["intersect", "occluded", "trace", "METHODS", "PACKET_SIZES"]
+__all__ = ["intersect", "occluded", "trace", "ray_bucket", "METHODS", "PACKET_SIZES"]
 
 
 def _concrete(x) -> bool:
@@ -45,38 +47,70 @@ def _check_ray_budget(n: int) -> None:
                                 "raise JAXCGT_MEMORY_BUDGET)")
 
 
+#: a concrete batch is padded to the next of these sizes (``1`` and ``1.5`` times a power
+#: of two, at least `MIN_RAYS`), so batches of varying length reuse compiled programs; the
+#: padding rays have empty intervals and cost next to nothing
+MIN_RAYS = 256
+
+
+def ray_bucket(n: int) -> int:
+    """The padded length of a batch of ``n`` rays (see `MIN_RAYS`)."""
+    b = MIN_RAYS
+    while b < n:
+        b = b * 3 // 2 if b & (b - 1) == 0 else (b // 3) * 4
+    return b
+
+
+def _rays_in(origins, directions):
+    """``(o, d, single)``: a single ``(3,)`` ray becomes a batch of one."""
+    single = np.ndim(origins) == 1 and np.ndim(directions) == 1
+    if single:
+        origins, directions = origins[None], directions[None]
+    return origins, directions, single
+
+
 def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
     """Static checks (always raise), then value checks: on the host for concrete inputs
     with ``errors="raise"``, else a result code computed with the query. Returns the rays
     (all replaced by empty-interval dummies when the code fails, so a bad batch costs
-    nothing and returns misses) and the code (None when checked on the host)."""
+    nothing and returns misses), the code (None when checked on the host) and the batch's
+    length (concrete batches come back padded to `ray_bucket`)."""
     if errors not in ERRORS:
         raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a jaxcgt.Grid (see build_grid), got {type(grid)}")
-    o = jnp.asarray(origins)
-    d = jnp.asarray(directions)
-    for name, a in (("origins", o), ("directions", d)):
-        if a.ndim != 2 or a.shape[-1] != 3:
-            raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-        if not jnp.issubdtype(a.dtype, jnp.floating):
-            raise ValueError(f"{name} must be floating point, got dtype {a.dtype}")
-    if o.shape != d.shape:
-        raise ValueError(f"origins {o.shape} and directions {d.shape} differ in shape")
-    n = o.shape[0]
+    for name, a in (("origins", origins), ("directions", directions)):
+        shape, dtype = np.shape(a), jnp.result_type(a)
+        if len(shape) != 2 or shape[-1] != 3:
+            raise ValueError(f"{name} must have shape (N, 3) or (3,), got {shape}")
+        if not jnp.issubdtype(dtype, jnp.floating):
+            raise ValueError(f"{name} must be floating point, got dtype {dtype}")
+    if np.shape(origins) != np.shape(directions):
+        raise ValueError(f"origins {np.shape(origins)} and directions {np.shape(directions)} "
+                         "differ in shape")
+    n = np.shape(origins)[0]
     _check_ray_budget(n)
-    o = o.astype(jnp.float32)
-    d = d.astype(jnp.float32)
-    t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))
-    t1 = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), (n,))
-    if errors == "return" or not all(_concrete(x) for x in (o, d, t0, t1, grid.num_refs)):
+    concrete = all(_concrete(x) for x in (origins, directions, tmin, tmax, grid.num_refs))
+    if errors == "return" or not concrete:
+        o = jnp.asarray(origins).astype(jnp.float32)
+        d = jnp.asarray(directions).astype(jnp.float32)
+        t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))
+        t1 = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), (n,))
         code = result_code(grid, o, d, t0, t1)
         ok = code == 0
         o = jnp.where(ok, o, 0.0)
         d = jnp.where(ok, d, 1.0)
         t0, t1 = jnp.where(ok, t0, 1.0), jnp.where(ok, t1, 0.0)
-        return o, d, t0, t1, code
-    on, dn, t0n, t1n = (np.asarray(x) for x in (o, d, t0, t1))
+        return o, d, t0, t1, code, n
+    # on the host, in NumPy: no compiled program depends on the batch's length
+    on = np.asarray(origins, np.float32)
+    dn = np.asarray(directions, np.float32)
+    try:
+        t0n = np.broadcast_to(np.asarray(tmin, np.float32), (n,))
+        t1n = np.broadcast_to(np.asarray(tmax, np.float32), (n,))
+    except ValueError:
+        raise ValueError(f"tmin {np.shape(tmin)} and tmax {np.shape(tmax)} must be scalars "
+                         f"or ({n},)") from None
     if not np.all(np.isfinite(on)):
         raise ValueError("origins contain NaN or inf")
     if not np.all(np.isfinite(dn)):
@@ -95,10 +129,21 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
         raise ValueError("tmin/tmax contain NaN")
     if np.any(t0n > t1n):
         raise ValueError(f"tmin > tmax for {int(np.sum(t0n > t1n))} rays")
-    if _concrete(grid.num_refs) and bool(grid.overflowed):
+    if bool(grid.overflowed):
         raise ValueError(f"grid overflowed its reference capacity ({int(grid.num_refs)} > "
                          f"{grid.capacity}); rebuild it with jaxcgt.build_grid")
-    return o, d, t0, t1, None
+    pad = ray_bucket(n) - n
+    fill = lambda a, v: np.concatenate([a, np.full((pad,) + a.shape[1:], v, a.dtype)])  # noqa: E731
+    rays = fill(on, 0.0), fill(dn, 1.0), fill(t0n, 1.0), fill(t1n, 0.0)
+    return (*(jax.device_put(r) for r in rays), None, n)
+
+
+def _trim(tree, n: int, per: int = 1):
+    """The first ``n`` rays' rows of padded per-ray arrays (``per = 1``) or per-packet ones
+    (``per`` rays each); on the host, so no program depends on ``n``."""
+    k = -(-n // per)
+    return jax.tree.map(lambda a: a[:k] if isinstance(a, jax.core.Tracer)
+                        else jax.device_put(np.asarray(a)[:k].copy()), tree)
 
 
 def _check_devices(code, errors, devices):
@@ -209,18 +254,59 @@ def _cgt_fn(grid, o, d, t0, t1, cfg):
     return trace_cgt(grid, o, d, t0, t1, cfg)
 
 
+def _differentiated(*trees) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
+           surface=False):
+    """Shared by `intersect` and `occluded`: checks, the traversal on non-differentiated
+    inputs, the winners re-intersected where derivatives (or the surface) are wanted, the
+    padding trimmed. Returns ``(hits, stats, code, n)``."""
+    origins, directions, single = _rays_in(origins, directions)
+    o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
+    _check_devices(code, errors, config.devices)
+    sg = lax.stop_gradient
+    search_grid = dataclasses.replace(jax.tree.map(sg, grid), vertices=None, faces=None)
+    hits, st, bad_t = trace(search_grid, sg(o), sg(d), sg(t0), sg(t1), config,
+                            any_hit=any_hit, stats=stats)
+    code = _t_range(code, bad_t)
+    if code is not None:                   # a failed batch is all misses
+        hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
+                    u=jnp.where(bad_t, 0.0, hits.u), v=jnp.where(bad_t, 0.0, hits.v))
+    if not any_hit and (surface or _differentiated(grid, o, d)):
+        hits = _refine(grid, o, d, hits, surface)
+    if o.shape[0] != n:                                      # padded on the host
+        hits = _trim(hits, n)
+        if st is not None:
+            st = _trim(st, n, 1 if config.method == "dda" else config.packet_size ** 2)
+    if single:
+        hits = jax.tree.map(lambda a: a[0], hits)
+    return hits, st, code
+
+
+@functools.partial(jax.jit, static_argnames="surface")
+def _refine(grid, o, d, hits, surface):
+    return differentiable_hits(grid, o, d, hits, surface)
+
+
 def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
-              stats: bool = False, errors: str = "raise", config: TraceConfig | None = None,
-              method: str | None = None, packet_size: int | None = None,
-              devices: int | str | None = None, tiles: str | None = None,
-              mailbox: bool | None = None, cull: bool | None = None):
+              surface: bool = False, stats: bool = False, errors: str = "raise",
+              config: TraceConfig | None = None, method: str | None = None,
+              packet_size: int | None = None, devices: int | str | None = None,
+              tiles: str | None = None, mailbox: bool | None = None,
+              cull: bool | None = None):
     """Closest hits of rays against the grid's triangles.
 
     Args:
       grid: from `jaxcgt.build_grid`.
-      origins, directions: ``(N, 3)`` float rays (directions need not be unit length; ``t``
-        is in units of the given direction).
+      origins, directions: ``(N, 3)`` float rays, or one ``(3,)`` ray (then every output
+        is a scalar); directions need not be unit length (``t`` is in units of the given
+        direction). Any ``N``: a concrete batch is padded to one of a few sizes
+        (`ray_bucket`), so batches of other lengths reuse what was compiled.
       tmin, tmax: scalars or ``(N,)``: only hits with ``tmin <= t <= tmax`` count.
+      surface: also compute the hit ``point``, ``geometric_normal`` and interpolated
+        ``normal`` (see `Hits`).
       stats: also return traversal counters (CGT: per packet, see `jaxcgt.STAT_NAMES`;
         DDA: loop iterations per ray).
       errors: ``"raise"`` (default): bad values raise a ValueError naming the problem (on
@@ -244,18 +330,21 @@ def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
       mailbox, cull: switch CGT's mailboxing / frustum culling (they never change hits);
         the other `jaxcgt.CGTConfig` knobs are set through ``config.cgt``.
     Returns:
-      `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)``;
-      ``(Hits, dict)`` when ``stats``; the code appended when ``errors="return"``.
+      `Hits` with ``t (N,)`` (inf on a miss), ``prim (N,) int32`` (-1), ``u, v (N,)`` (and
+      the surface when asked); ``(Hits, dict)`` when ``stats``; the code appended when
+      ``errors="return"``.
+
+    Differentiable in both modes (``jax.grad``, ``jax.jacfwd``, under ``jit`` and ``vmap``)
+    with respect to origins, directions and the grid's vertices (a grid built inside the
+    differentiated function): the traversal finds the winners without derivatives, and
+    each winner is re-intersected with plain arithmetic (`record.differentiable_hits`);
+    ``t``, ``u``, ``v`` and the surface keep the traversal's values. Which triangle is hit
+    is piecewise constant and has no derivative.
     """
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
-    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, errors)
-    _check_devices(code, errors, config.devices)
-    hits, st, bad_t = trace(grid, o, d, t0, t1, config, stats=stats)
-    code = _t_range(code, bad_t)
-    if code is not None:                   # a failed batch is all misses
-        hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
-                    u=jnp.where(bad_t, 0.0, hits.u), v=jnp.where(bad_t, 0.0, hits.v))
+    hits, st, code = _query(grid, origins, directions, tmin, tmax, errors, config, False,
+                            stats, surface)
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 
@@ -264,15 +353,16 @@ def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
              method: str | None = None, packet_size: int | None = None,
              devices: int | str | None = None, tiles: str | None = None,
              mailbox: bool | None = None, cull: bool | None = None):
-    """``(N,) bool``: True where a ray hits any triangle with ``tmin <= t <= tmax``.
+    """``(N,) bool`` (a scalar for one ``(3,)`` ray): True where a ray hits any triangle
+    with ``tmin <= t <= tmax``.
 
     Same traversal as `intersect`, with any-hit termination (for shadow rays: a segment
     between a surface point and a light, ``t`` in ``[0, 1]``). The other arguments as in
-    `intersect`.
+    `intersect`; it has no derivative (and stops none).
     """
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
-    o, d, t0, t1, code = _prepare(grid, origins, directions, tmin, tmax, errors)
-    _check_devices(code, errors, config.devices)
-    hits, _, _ = trace(grid, o, d, t0, t1, config, any_hit=True)
+    hits, _, code = _query(grid, origins, directions, tmin, tmax, errors, config, True)
+    if code is None and not _differentiated(hits.prim):     # on the host: no program per N
+        return jax.device_put(np.asarray(hits.prim) >= 0)
     return _finish(code, errors, hits.prim >= 0)

@@ -1,18 +1,25 @@
 """Hit records: the winning triangle's barycentrics, computed once per ray.
 
 Traversals only track ``(t, prim)``; ``u, v`` are recomputed here for the winner (pbrt builds
-its surface record once, for the winning hit, for the same reason).
+its surface record once, for the winning hit, for the same reason). `differentiable_hits`
+re-intersects the winner once more with plain arithmetic, so a query's outputs carry
+derivatives (both modes) while the traversal stays outside the differentiated path, and adds
+hit points and normals when asked.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
+from jax import lax
 
 from .hits import Hits
+from .numerics import safe_normalize
 from .triangle import (intersect_canonical, original_barycentrics, permute_xyz, ray_dir,
                        ray_frame, split_tris, split_xyz, frame_normals)
 
-__all__ = ["finish_hits", "frame_tris"]
+__all__ = ["finish_hits", "frame_tris", "winner_triangles", "differentiable_hits"]
 
 
 def frame_tris(tris, perm):
@@ -41,3 +48,84 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),
                 u=jnp.where(hit, u, 0.0), v=jnp.where(hit, v, 0.0))
+
+
+def winner_triangles(grid, prim):
+    """``(N, 3, 3)`` vertices of triangle ``prim`` in the mesh's own order (the grid keeps
+    them sorted, `triangle.canonical_triangles`); triangle 0's for ``prim = -1``."""
+    p = jnp.maximum(prim, 0)
+    canon, order = grid.tris[p], grid.tri_order[p]
+    pick = order[:, :, None] == jnp.arange(3)                   # (N, sorted j, original i)
+    return jnp.sum(jnp.where(pick[..., None], canon[:, :, None, :], 0.0), axis=1)
+
+
+#: a well-conditioned stand-in for the rays that miss: what is computed there is thrown
+#: away, and computing it on constants keeps every derivative there zero and finite
+_DUMMY_TRI = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+_DUMMY_RAY = ((0.25, 0.25, 1.0), (0.0, 0.0, -1.0))
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def _straight_through(exact, smooth):
+    """``exact``'s value with ``smooth``'s derivatives (their difference, zero in value,
+    is dropped where rounding made it non-finite)."""
+    delta = smooth - lax.stop_gradient(smooth)
+    return exact + jnp.where(jnp.isfinite(delta), delta, 0.0)
+
+
+def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = False) -> Hits:
+    """``hits`` (found by a traversal on non-differentiated inputs) with ``t, u, v``
+    differentiable with respect to ``origins``, ``directions`` and the grid's vertices, by
+    re-intersecting each winner (Moller-Trumbore): the values stay the traversal's
+    exactly, the derivatives are the re-intersection's. With ``surface``, also the hit
+    ``point`` (``o + t d``), the unit ``geometric_normal`` (``e1 x e2`` of the face's own
+    vertex order) and the ``normal`` interpolated from area-weighted vertex normals (when
+    the grid knows its mesh's faces; else the geometric one), all ``0`` at a miss, where
+    every derivative is ``0``."""
+    from .shading import vertex_normals                  # shading builds on hit records
+
+    hit = hits.hit
+    h3 = hit[:, None]
+    tri = jnp.where(hit[:, None, None], winner_triangles(grid, hits.prim),
+                    jnp.asarray(_DUMMY_TRI, jnp.float32))
+    o = jnp.where(h3, origins, jnp.asarray(_DUMMY_RAY[0], jnp.float32))
+    d = jnp.where(h3, directions, jnp.asarray(_DUMMY_RAY[1], jnp.float32))
+    # directions scaled to about unit length by a power of two (exact): nothing below
+    # overflows for the magnitudes a query accepts
+    scale = lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1))
+    k = jnp.exp2(-jnp.floor(jnp.log2(jnp.where(scale > 0, scale, 1.0))))
+    ds = d * k[:, None]
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    e1, e2 = v1 - v0, v2 - v0
+    pvec = jnp.cross(ds, e2)
+    det = _dot(e1, pvec)
+    inv = 1.0 / jnp.where(det != 0, det, 1.0)
+    tvec = o - v0
+    qvec = jnp.cross(tvec, e1)
+    u_s = _dot(tvec, pvec) * inv
+    v_s = _dot(ds, qvec) * inv
+    t_s = _dot(e2, qvec) * inv * k
+    t = jnp.where(hit, _straight_through(hits.t, t_s), jnp.inf)
+    u = jnp.where(hit, _straight_through(hits.u, u_s), 0.0)
+    v = jnp.where(hit, _straight_through(hits.v, v_s), 0.0)
+    out = dataclasses.replace(hits, t=t, u=u, v=v)
+    if not surface:
+        return out
+    tt = jnp.where(hit, t, 0.0)[:, None]
+    point = jnp.where(h3, o + tt * d, 0.0)
+    ng = safe_normalize(jnp.cross(e1, e2))
+    if grid.faces is not None and grid.vertices is not None:
+        vn = vertex_normals(grid.vertices, grid.faces)
+        corner = vn[grid.faces[jnp.maximum(hits.prim, 0)]]            # (N, 3, 3)
+        corner = jnp.where(hit[:, None, None], corner, ng[:, None, :])
+        w = jnp.stack([1.0 - u, u, v], axis=-1)[..., None]
+        raw = jnp.sum(w * corner, axis=1)
+        flat = jnp.sum(raw * raw, axis=-1) < 1e-12
+        ns = jnp.where(flat[:, None], ng, safe_normalize(raw))
+    else:
+        ns = ng
+    return dataclasses.replace(out, point=point, geometric_normal=jnp.where(h3, ng, 0.0),
+                               normal=jnp.where(h3, ns, 0.0))

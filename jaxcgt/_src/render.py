@@ -29,7 +29,7 @@ from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise
                      result_code)
 from .build import build_checked, build_grid
 from .grid import Grid
-from .mesh import Mesh, check_vertices
+from .mesh import Mesh, check_vertices, is_trimesh
 from .query import intersect, trace
 from .scene import Frame, Material, Scene, check_lights, headlight, make_scene
 from .shading import (shade, shade_eye_light, shade_eye_light_scene, shadow_rays, surface,
@@ -274,7 +274,8 @@ def _mesh_frame(mesh: Mesh, camera: Camera, lights):
     scene, v = make_scene([(mesh, Material())])
     if lights is None:
         vv = np.asarray(v)
-        lights = headlight(camera, float(np.linalg.norm(vv.max(0) - vv.min(0))))
+        lo, hi = vv.min(0), vv.max(0)
+        lights = headlight(camera, float(np.linalg.norm(hi - lo)), bounds=(lo, hi))
     return scene, Frame(vertices=v, camera=camera, lights=lights)
 
 
@@ -286,11 +287,14 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
 
     ``render(scene, frame, W, H)`` renders a `Scene` with a `Frame` (default
     ``mode="full"``, see `render_frame` for the keyword arguments);
-    ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` or `Grid` with a grey
+    ``render(mesh_or_grid, camera, W, H)`` renders a bare `Mesh` (or ``trimesh.Trimesh``)
+    or `Grid` with a grey
     eye-light (default ``mode="raycast"`` when neither ``config`` nor ``mode`` is given;
     ``"full"`` on a `Mesh` adds ``lights``, by default a `headlight`, and shadows).
     ``config`` and the options as in `render_frame`.
     """
+    if is_trimesh(subject):
+        subject = Mesh(subject)
     if mode is None and config is None:
         mode = "full" if isinstance(subject, Scene) else "raycast"
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,

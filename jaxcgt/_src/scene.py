@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
-from .mesh import Mesh, load_mesh, read_trimesh, validate_mesh_arrays
+from .mesh import Mesh, is_trimesh, load_mesh, read_trimesh, validate_mesh_arrays
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
            "point_lights", "check_lights", "headlight"]
@@ -105,13 +105,26 @@ def check_lights(lights) -> None:
         raise ValueError("light intensities must be non-negative")
 
 
-def headlight(camera: Camera, extent: float, strength: float = 1.0) -> Lights:
-    """One white point light above and right of the eye, bright enough for a scene of size
-    ``extent`` seen from that camera (intensity scaled by the squared distance)."""
+def headlight(camera: Camera, extent: float, strength: float = 1.0, bounds=None) -> Lights:
+    """One white point light that sees what the camera sees, for a scene of size ``extent``
+    (the diagonal of its bounds).
+
+    Seen from outside: above and right of the eye, its intensity chosen so a surface facing
+    it at the near side of the scene's bounding sphere gets about 0.8 of its albedo (it
+    does not blow out a close-up). With ``bounds = (lo, hi)`` and the eye inside them (an
+    interior: a room, a cathedral), the light sits at the eye, where it lights every
+    surface the camera sees, however near the walls are."""
     right, up, fwd = camera.basis()
     dist = jnp.linalg.norm(camera.target - camera.eye)
+    near = jnp.maximum(dist - 0.5 * extent, 0.25 * dist)
     pos = camera.eye + 0.3 * dist * (right + up)
-    return point_lights(pos, strength * 1.2 * (dist * dist + (0.5 * extent) ** 2))
+    power = strength * 0.8 * near * dist
+    if bounds is not None:
+        lo, hi = (jnp.asarray(b, jnp.float32) for b in bounds)
+        inside = jnp.all(camera.eye > lo) & jnp.all(camera.eye < hi)
+        pos = jnp.where(inside, camera.eye, pos)
+        power = jnp.where(inside, strength * (0.3 * extent) ** 2, power)
+    return point_lights(pos, power)
 
 
 @jax.tree_util.register_dataclass
@@ -202,6 +215,8 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
     for k, part in enumerate(parts):
         mesh, material = part[0], part[1]
         uv = part[2] if len(part) > 2 else None
+        if is_trimesh(mesh):
+            mesh = Mesh(mesh)
         if isinstance(mesh, Mesh):                 # checked when it was made
             v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         else:

@@ -9,6 +9,7 @@ import numpy as np
 from .animation import (Keyframes, RigidMotion, compose, flying_objects, load_animation,
                         rotation)
 from .camera import Camera
+from .errors import did_you_mean
 from .mesh import Mesh, load_mesh
 from .scene import Material, headlight, point_lights
 
@@ -122,11 +123,13 @@ def scene_camera(name: str, mesh: Mesh, fov: float = 40.0) -> Camera:
 
 
 def default_camera(mesh: Mesh, fov: float = 40.0) -> Camera:
-    """A camera looking at the mesh's bounding box from the front-right-above diagonal."""
-    v = np.asarray(mesh.vertices, np.float64)
+    """A camera looking at the mesh from the front-right-above diagonal, framing its
+    bounding sphere (centred on the bounding box, through the farthest vertex) with a 5%
+    margin. ``mesh``: a `Mesh`, a ``trimesh.Trimesh`` or ``(V, 3)`` vertices."""
+    v = np.asarray(getattr(mesh, "vertices", mesh), np.float64).reshape(-1, 3)
     lo, hi = v.min(0), v.max(0)
     c = 0.5 * (lo + hi)
-    r = 0.5 * np.linalg.norm(hi - lo)
+    r = max(float(np.sqrt(np.max(np.sum((v - c) ** 2, axis=1)))), 1e-30)
     dist = r / np.sin(np.deg2rad(fov) / 2) * 1.05
     direction = np.array([0.25, 0.3, 1.0])
     eye = c + dist * direction / np.linalg.norm(direction)
@@ -481,4 +484,5 @@ def animation_by_name(name: str):
         return shared_animation(name)
     names = sorted(set(BUILTIN_ANIMATIONS) | set(BUILTIN_SCENES))
     raise ValueError(f"{name!r} is neither a built-in scene ({', '.join(names)}), "
-                     f"a shared scene ({', '.join(SHARED_ANIMATIONS)}) nor a file")
+                     f"a shared scene ({', '.join(SHARED_ANIMATIONS)}) nor a file"
+                     + did_you_mean(name, names + list(SHARED_ANIMATIONS)))

@@ -9,15 +9,26 @@ import sys
 import jax
 
 from .._src.runtime import configure_host_devices
-from .common import ANIMATED, BUILD_SCALING, SCENES, machine, save_and_check, shared_dir
+from .._src.errors import did_you_mean
+from .common import (ANIMATED, BUILD_SCALING, EXTRA_MESHES, SCENES, machine, save_and_check,
+                     shared_dir)
 from .peers import bench_peers
 from .report import (markdown, markdown_animated, markdown_peers, markdown_scale,
                      markdown_watertight)
 from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_scale,
                      bench_scene, bench_watertight)
 
+def _check_names(p, what, names, choices):
+    """Unknown names fail before anything is compiled, with a did-you-mean."""
+    for n in names:
+        if n not in choices:
+            p.error(f"unknown {what} {n!r} (choose from {', '.join(choices)})"
+                    + did_you_mean(n, choices))
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="jaxcgt bench", description="jaxcgt benchmark suite")
+    p = argparse.ArgumentParser(prog="jaxcgt bench", description="jaxcgt benchmark suite",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small sizes, for CI (a smoke test)")
     p.add_argument("--json", help="write every figure to this JSON file")
     p.add_argument("--scenes", help="comma-separated: " + ",".join(SCENES))
@@ -44,6 +55,11 @@ def main(argv=None):
                    help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
                         "workers (comma-separated animated scenes; --frames: farm frames)")
     a = p.parse_args(argv)
+    if a.scenes:
+        _check_names(p, "scene", a.scenes.split(","), list(SCENES) + list(EXTRA_MESHES))
+    for opt in (a.animated, a.scale):
+        if opt and opt != "default":
+            _check_names(p, "animated scene", opt.split(","), list(ANIMATED))
     configure_host_devices()       # one XLA device per core, before JAX starts
     if a.watertight:
         rows = bench_watertight(a.watertight, a.runs or 2)
