@@ -29,7 +29,7 @@ from ._src.build import LEVELS, build_grid, grid_buckets
 from ._src.grid import Grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
-from ._src.query import METHODS, PACKET_SIZES, intersect, occluded
+from ._src.query import METHODS, PACKET_SIZES, intersect, occluded, ray_bucket
 from ._src.image import save_image
 from ._src.render import MODES, render, render_buffers, render_frame
 from ._src.scene import (Frame, Lights, Material, Materials, Scene, headlight, load_scene,
@@ -47,7 +47,8 @@ __all__ = [
     # meshes, grids, queries
     "Mesh", "load_mesh", "Grid", "build_grid", "build_grid_static", "grid_resolution",
     "grid_buckets", "LEVELS",
-    "Hits", "intersect", "occluded", "intersect_triangles", "METHODS", "PACKET_SIZES",
+    "Hits", "intersect", "occluded", "ray_bucket", "intersect_triangles", "METHODS",
+    "PACKET_SIZES",
     "TraceConfig", "RenderConfig", "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
     "MemoryBudgetError",
     # scenes, frames, shading, rendering

@@ -145,10 +145,11 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
                                  memory_budget=memory_budget, **buckets)
     vertices = jnp.asarray(vertices, jnp.float32)
     faces = jnp.asarray(faces, jnp.int32)
-    return dataclasses.replace(
-        _build(vertices[faces], traced, levels, resolution,
-               cells_per_triangle, capacity, leaf_capacity, top_capacity, tighten,
-               memory_budget), vertices=vertices, faces=faces)
+    with jax.enable_x64(False):         # 32 bits inside, as the traversals (a float64
+        grid = _build(vertices[faces], traced, levels, resolution,      # gradient check)
+                      cells_per_triangle, capacity, leaf_capacity, top_capacity,
+                      tighten, memory_budget)
+    return dataclasses.replace(grid, vertices=vertices, faces=faces)
 
 
 def _primal(x):

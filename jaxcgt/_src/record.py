@@ -55,7 +55,7 @@ def winner_triangles(grid, prim):
     them sorted, `triangle.canonical_triangles`); triangle 0's for ``prim = -1``."""
     p = jnp.maximum(prim, 0)
     canon, order = grid.tris[p], grid.tri_order[p]
-    pick = order[:, :, None] == jnp.arange(3)                   # (N, sorted j, original i)
+    pick = order[:, :, None] == jnp.arange(3, dtype=order.dtype)  # (N, sorted j, original i)
     return jnp.sum(jnp.where(pick[..., None], canon[:, :, None, :], 0.0), axis=1)
 
 
@@ -121,7 +121,7 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
         vn = vertex_normals(grid.vertices, grid.faces)
         corner = vn[grid.faces[jnp.maximum(hits.prim, 0)]]            # (N, 3, 3)
         corner = jnp.where(hit[:, None, None], corner, ng[:, None, :])
-        w = jnp.stack([1.0 - u, u, v], axis=-1)[..., None]
+        w = jnp.stack([1.0 - u - v, u, v], axis=-1)[..., None]
         raw = jnp.sum(w * corner, axis=1)
         flat = jnp.sum(raw * raw, axis=-1) < 1e-12
         ns = jnp.where(flat[:, None], ng, safe_normalize(raw))

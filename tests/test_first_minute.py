@@ -1,0 +1,290 @@
+"""A user's first minute (issue 20): batches of any length without recompiling, one ray,
+meshes as trimesh has them, hit points and normals, gradients through `intersect` in both
+modes (issue 21), and bad names caught before any compilation."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import jaxcgt
+from conftest import assert_hits_match, count_compiles
+from reference import reference_intersect
+from scenes_gen import make_rays, make_scene
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    return tm, jaxcgt.build_grid(tm)
+
+
+def _rays(n, seed=0):
+    rng = np.random.default_rng(seed)
+    o = (rng.normal(size=(n, 3)) * 3).astype(np.float32)
+    d = (-o + rng.normal(size=(n, 3)) * 0.4).astype(np.float32)
+    return o, d
+
+
+@pytest.mark.parametrize("method", ["cgt", "dda", "brute"])
+def test_batches_of_other_lengths_reuse_compiled_code(sphere, method):
+    tm, grid = sphere
+    jaxcgt.intersect(grid, *_rays(1000), method=method)
+    jaxcgt.occluded(grid, *_rays(1000), method=method)
+    with count_compiles() as compiles:
+        for n in (1001, 1017, 1024):                  # one bucket: 1024
+            o, d = _rays(n, seed=n)
+            hits = jaxcgt.intersect(grid, o, d, method=method)
+            blocked = jaxcgt.occluded(grid, o, d, method=method)
+            assert hits.t.shape == (n,) and blocked.shape == (n,)
+            assert_hits_match(hits, tm.triangles, o, d, label=f"{method}/{n}")
+            np.testing.assert_array_equal(np.asarray(blocked), np.asarray(hits.prim) >= 0)
+    assert compiles[0] == 0
+
+
+def test_ray_buckets_are_few_and_tight():
+    sizes = {jaxcgt.ray_bucket(n) for n in range(1, 100_000, 7)}
+    assert len(sizes) <= 2 * 10 + 1                   # two per octave above 256
+    for n in (1, 255, 256, 257, 4097, 100_003, 1 << 20):
+        b = jaxcgt.ray_bucket(n)
+        assert n <= b <= max(256, 1.5 * n)
+    assert jaxcgt.ray_bucket(1 << 20) == 1 << 20      # camera batches are not padded
+
+
+def test_stats_of_a_padded_batch_cover_its_own_packets(sphere):
+    _, grid = sphere
+    o, d = _rays(300)
+    _, st = jaxcgt.intersect(grid, o, d, packet_size=8, stats=True)
+    assert all(v.shape == (5,) for v in st.values())           # ceil(300 / 64)
+    _, st = jaxcgt.intersect(grid, o, d, method="dda", stats=True)
+    assert st["iterations"].shape == (300,)
+
+
+def test_a_single_ray_gives_scalars(sphere):
+    _, grid = sphere
+    o, d = _rays(8)
+    batch = jaxcgt.intersect(grid, o, d, surface=True)
+    one = jaxcgt.intersect(grid, o[3], d[3], surface=True)
+    assert one.t.shape == () and one.prim.shape == () and one.point.shape == (3,)
+    for f in ("t", "prim", "u", "v", "point", "normal", "geometric_normal"):
+        np.testing.assert_array_equal(np.asarray(getattr(one, f)),
+                                      np.asarray(getattr(batch, f))[3])
+    assert jaxcgt.occluded(grid, o[3], d[3]).shape == ()
+
+
+def test_trimesh_meshes_and_scenes_are_taken_as_they_are(sphere):
+    tm, grid = sphere
+    mesh = jaxcgt.Mesh(tm)
+    np.testing.assert_array_equal(np.asarray(mesh.faces), tm.faces)
+    np.testing.assert_array_equal(np.asarray(grid.tris),
+                                  np.asarray(jaxcgt.build_grid(mesh).tris))
+    cam = jaxcgt.default_camera(tm)
+    a = jaxcgt.render(tm, cam, 24, 24)
+    b = jaxcgt.render(mesh, cam, 24, 24)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    box = trimesh.creation.box()
+    box.apply_translation((3.0, 0.0, 0.0))
+    scene = trimesh.Scene([tm, box])
+    assert jaxcgt.Mesh(scene).num_triangles == len(tm.faces) + len(box.faces)
+    assert jaxcgt.make_scene([(tm, jaxcgt.Material())])[0].faces.shape == tm.faces.shape
+    with pytest.raises(TypeError, match="faces are missing"):
+        jaxcgt.Mesh(np.zeros((3, 3), np.float32))
+
+
+def _vertex_normals64(v, f):
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    acc = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(acc, f[:, k], fn)
+    return acc / np.linalg.norm(acc, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("kind", ["icosphere", "room"])
+def test_hit_points_and_normals_match_the_reference(kind):
+    if kind == "icosphere":                         # shared vertices: smooth normals
+        tm = trimesh.creation.icosphere(subdivisions=3)
+        v, f = np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int32)
+        (o, d), t0, t1 = _rays(512, seed=2), 0.0, np.inf
+    else:
+        v, f = make_scene(5, kind, 200)
+        o, d, t0, t1 = make_rays(5, "incoherent", v, f, n=512)
+    grid = jaxcgt.build_grid(v, f)
+    hits = jaxcgt.intersect(grid, o, d, tmin=t0, tmax=t1, surface=True)
+    assert_hits_match(hits, v[f], o, d, t0, t1, label=kind)
+    out = hits.numpy()
+    hit = out["hit"]
+    assert hit.any() and set(out) >= {"point", "normal", "geometric_normal", "hit"}
+    v64, o64, d64 = (np.asarray(x, np.float64) for x in (v, o, d))
+    p = out["prim"][hit]
+    tri = v64[f[p]]
+    rt, _ = reference_intersect(v64[f], o64, d64, t0, t1)
+    np.testing.assert_allclose(out["point"][hit], o64[hit] + rt[hit, None] * d64[hit],
+                               atol=1e-4 * (np.abs(v64).max() + np.abs(o64).max()))
+    ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ng /= np.linalg.norm(ng, axis=1, keepdims=True)
+    np.testing.assert_allclose(out["geometric_normal"][hit], ng, atol=2e-4)
+    vn = _vertex_normals64(v64, np.asarray(f))[f[p]]
+    w = np.stack([1 - out["u"][hit] - out["v"][hit], out["u"][hit], out["v"][hit]], axis=1)
+    raw = np.einsum("nk,nkc->nc", w, vn)
+    ok = np.linalg.norm(raw, axis=1) > 1e-3
+    np.testing.assert_allclose(out["normal"][hit][ok],
+                               (raw / np.linalg.norm(raw, axis=1, keepdims=True))[ok],
+                               atol=2e-3)
+    for name in ("point", "normal", "geometric_normal"):
+        assert np.all(out[name][~hit] == 0)
+
+
+def _per_ray(h):
+    """A value per ray from every differentiable output (0 at a miss)."""
+    t = jnp.where(h.hit, h.t, 0.0)
+    return (t + h.u - h.v + h.point.sum(-1) + (h.normal ** 2 * jnp.arange(3.0)).sum(-1)
+            + h.geometric_normal[:, 0])
+
+
+def test_intersect_reverse_mode_equals_forward_mode_and_finite_differences(sphere):
+    """With respect to origins, directions and vertex positions (a grid built inside the
+    differentiated function, without `resolution`: the eager grad knows the values).
+    Finite differences are compared ray by ray where the step keeps the hit triangle."""
+    tm, _ = sphere
+    V = jnp.asarray(tm.vertices, jnp.float32)
+    F = jnp.asarray(tm.faces, jnp.int32)
+    o, d = (jnp.asarray(x) for x in _rays(100, seed=3))
+    rng = np.random.default_rng(1)
+    query = {
+        "origins": (lambda x: jaxcgt.intersect(jaxcgt.build_grid(V, F), x, d, surface=True), o),
+        "directions": (lambda x: jaxcgt.intersect(jaxcgt.build_grid(V, F), o, x,
+                                                  surface=True), d),
+        "vertices": (lambda x: jaxcgt.intersect(jaxcgt.build_grid(x, F), o, d,
+                                                surface=True), V),
+    }
+    for name, (q, x) in query.items():
+        f = lambda x: _per_ray(q(x))                    # noqa: E731
+        e = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+        h = 1e-3
+        hp, hm = q(x + h * e), q(x - h * e)
+        keep = np.asarray((hp.prim == hm.prim) & hp.hit & (q(x).prim == hp.prim))
+        assert keep.sum() > 20, name
+        fwd = np.asarray(jax.jvp(f, (x,), (e,))[1])
+        _, pull = jax.vjp(f, x)
+        rev = float(jnp.sum(pull(jnp.asarray(keep, jnp.float32))[0] * e))
+        np.testing.assert_allclose(rev, fwd[keep].sum(), rtol=1e-4, atol=1e-4, err_msg=name)
+        fd = np.asarray((_per_ray(hp) - _per_ray(hm)) / (2 * h))
+        np.testing.assert_allclose(fwd[keep], fd[keep], rtol=2e-2, atol=2e-2, err_msg=name)
+
+
+def test_intersect_gradients_under_jit_and_vmap(sphere):
+    tm, grid = sphere
+    F = jnp.asarray(tm.faces, jnp.int32)
+    V = jnp.asarray(tm.vertices, jnp.float32)
+    buckets = jaxcgt.grid_buckets(grid)
+    o, d = (jnp.asarray(x) for x in _rays(64, seed=4))
+    f = lambda v: jaxcgt.intersect(jaxcgt.build_grid(v, F, **buckets), o, d).t.sum()  # noqa: E731
+    g_jit = jax.jit(jax.grad(f))(V)
+    np.testing.assert_allclose(np.asarray(g_jit), np.asarray(jax.grad(f)(V)), atol=1e-5)
+    per_ray = jax.vmap(jax.grad(lambda o1, d1: jaxcgt.intersect(grid, o1, d1).t))(o, d)
+    h = jaxcgt.intersect(grid, o, d)
+    # d t / d o = -n / (n . d) for the hit plane: its component along d is -1 / |d|^2 * d.d
+    hit = np.asarray(h.hit)
+    along = np.sum(np.asarray(per_ray) * np.asarray(d), axis=1)
+    np.testing.assert_allclose(along[hit], -1.0, atol=1e-4)
+    assert np.all(np.asarray(per_ray)[~hit] == 0)
+
+
+def test_all_miss_and_degenerate_face_zero_give_zero_gradients(sphere):
+    tm, _ = sphere
+    V = jnp.asarray(tm.vertices, jnp.float32)
+    F = np.asarray(tm.faces, np.int32).copy()
+    F[0] = (F[0, 0], F[0, 0], F[0, 1])                        # face 0: degenerate
+    o, d = _rays(64)
+    away = (jnp.asarray(o) + 50.0, -jnp.asarray(d))           # every ray misses
+    for rays in (away, (jnp.asarray(o), jnp.asarray(d))):
+        def f(v, rays=rays):
+            h = jaxcgt.intersect(jaxcgt.build_grid(v, F), *rays, surface=True)
+            keep = jnp.where(h.hit, 0.0, 1.0)[:, None]         # only what misses
+            return (keep * (h.point + h.normal + h.geometric_normal)).sum() + \
+                jnp.where(h.hit, 0.0, h.u + h.v).sum()
+        g = jax.grad(f)(V)
+        assert bool(jnp.all(g == 0))
+
+
+def test_build_grid_under_jit_still_names_what_it_needs(sphere):
+    tm, _ = sphere
+    with pytest.raises(ValueError, match="under jit or vmap"):
+        jax.jit(lambda v: jaxcgt.build_grid(v, tm.faces).tris)(jnp.asarray(tm.vertices))
+
+
+def test_linear_images_keep_their_values(tmp_path):
+    img = np.random.default_rng(0).random((5, 7, 3)).astype(np.float32) * 4
+    jaxcgt.save_image(tmp_path / "a.npy", img)
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), img)
+    jaxcgt.save_image(tmp_path / "a.hdr", img)
+    data = (tmp_path / "a.hdr").read_bytes()
+    header, pixels = data.split(b"-Y 5 +X 7\n")
+    assert header.startswith(b"#?RADIANCE")
+    rgbe = np.frombuffer(pixels, np.uint8).reshape(5, 7, 4).astype(np.float64)
+    back = (rgbe[..., :3] + 0.5) / 256 * np.exp2(rgbe[..., 3:] - 128)
+    np.testing.assert_allclose(back, img, rtol=1e-2, atol=1e-2)
+    with pytest.raises(ValueError, match="cannot write images as '.xyz'"):
+        jaxcgt.save_image(tmp_path / "a.xyz", img)
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["render", "marbles", "-o", "x.xyz"], "cannot write images"),
+    (["render", "marbls"], "did you mean 'marbles'"),
+    (["animate", "marbles", "-o", "x.png"], "must end in .gif or .mp4"),
+    (["farm", "marbles", "--frames-dir", "fd", "-o", "x.avi"], "must end in .gif or .mp4"),
+    (["farm", "marbls", "--frames-dir", "fd"], "did you mean 'marbles'"),
+])
+def test_cli_refuses_bad_names_before_compiling(argv, reason, tmp_path, monkeypatch, capsys):
+    from jaxcgt.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    with count_compiles() as compiles, pytest.raises(SystemExit) as err:
+        main(argv)
+    assert reason in str(err.value) and str(err.value).startswith("jaxcgt: ")
+    assert compiles[0] == 0 and not list(tmp_path.iterdir())
+
+
+def test_bench_refuses_unknown_scenes_with_a_suggestion(capsys):
+    from jaxcgt.cli import main
+
+    with count_compiles() as compiles, pytest.raises(SystemExit):
+        main(["bench", "--scenes", "marbls"])
+    assert "did you mean 'marbles'" in capsys.readouterr().err and compiles[0] == 0
+
+
+def test_help_shows_defaults(capsys):
+    from jaxcgt.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["render", "--help"])
+    out = capsys.readouterr().out
+    assert "(default: 512)" in out and "(default: cgt)" in out
+
+
+def test_default_camera_frames_the_bounding_sphere():
+    tm = trimesh.creation.box(extents=(8.0, 0.5, 0.5))          # long and thin
+    cam = jaxcgt.default_camera(tm)
+    right, up, fwd = (np.asarray(x) for x in cam.basis())
+    rel = np.asarray(tm.vertices) - np.asarray(cam.eye)
+    z = rel @ fwd
+    half = np.tan(np.deg2rad(float(cam.fov)) / 2)
+    ndc = np.abs(np.stack([rel @ right, rel @ up], 1) / (z[:, None] * half))
+    assert ndc.max() <= 1.0 and ndc.max() > 0.6            # inside, and not lost in the middle
+
+
+def test_default_light_of_an_interior_sees_what_the_camera_sees():
+    room = trimesh.creation.box(extents=(10.0, 4.0, 8.0))
+    room.invert()                                           # a closed room, faces inward
+    cam = jaxcgt.Camera(eye=np.array([1.0, 0.5, 2.0], np.float32),
+                        target=np.array([-3.0, 0.0, -3.0], np.float32), fov=60.0)
+    img = np.asarray(jaxcgt.render(room, cam, 32, 32, mode="full"))
+    ambient_only = jaxcgt.render(room, cam, 32, 32, mode="full",
+                                 lights=jaxcgt.point_lights([0.0, 50.0, 0.0], 0.0))
+    assert np.mean(img) > 2 * np.mean(np.asarray(ambient_only))
+    lights = jaxcgt.headlight(cam, 14.0, bounds=(room.bounds[0], room.bounds[1]))
+    np.testing.assert_allclose(np.asarray(lights.position)[0], np.asarray(cam.eye))
