@@ -266,6 +266,8 @@ def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
     _check_devices(code, errors, config.devices)
+    if config.devices is None and _differentiated(grid, o, d, t0, t1):
+        config = dataclasses.replace(config, devices=1)   # inside a caller's trace
     sg = lax.stop_gradient
     search_grid = dataclasses.replace(jax.tree.map(sg, grid), vertices=None, faces=None)
     hits, st, bad_t = trace(search_grid, sg(o), sg(d), sg(t0), sg(t1), config,
