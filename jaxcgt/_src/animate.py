@@ -125,19 +125,29 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
     Returns:
       list of `FrameTiming`, one per frame (the first includes compilation).
     """
+    check_video_path(output)                           # before any work
     r = AnimationRenderer(animation, width, height, **renderer_kw)
     times = animation.times(frames)
     fps = float(fps or animation.fps)
-    check_video_path(output)
     if frames_dir is not None:
         os.makedirs(frames_dir, exist_ok=True)
     images, stats = [], []
-    for k, t in enumerate(tqdm(times, desc=animation.name, unit="frame", disable=not progress)):
+    # the first frame compiles: it is shown apart, and left out of the bar's rate and ETA
+    bar = tqdm(total=1, desc=f"{animation.name}: compiling frame 1", unit="frame",
+               disable=not progress)
+    for k, t in enumerate(times):
         img, timing = r.render(t)
         stats.append(timing)
         images.append(to_uint8(img))
         if frames_dir is not None:
             save_image(os.path.join(frames_dir, f"frame_{k:04d}.png"), img)
+        if k == 0:
+            bar.update(1)
+            bar.reset(total=len(times) - 1)
+            bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
+        else:
+            bar.update(1)
+    bar.close()
     if output is not None:
         write_video(output, images, fps)
     return stats

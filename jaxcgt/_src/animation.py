@@ -292,14 +292,33 @@ def _read_bake(path: str, fps: float):
     return keys.astype(np.float32), faces.astype(np.int32), times
 
 
+def _sibling_texture(path, num_vertices):
+    """The glTF beside a bake whose UVs fit its vertices (the file it was baked from), or
+    None."""
+    folder = os.path.dirname(os.path.abspath(path))
+    for name in sorted(os.listdir(folder)):
+        if not name.lower().endswith((".glb", ".gltf")):
+            continue
+        try:
+            tm = read_trimesh(os.path.join(folder, name))
+        except ValueError:
+            continue
+        uv = getattr(getattr(tm, "visual", None), "uv", None) if not isinstance(tm, tuple) \
+            else None
+        if uv is not None and len(uv) == num_vertices:
+            return os.path.join(folder, name)
+    return None
+
+
 def load_animation(path, material: Material | None = None, fps: float = 24.0,
-                   texture_from=None) -> Animation:
+                   texture_from="auto") -> Animation:
     """An `Animation` from a file.
 
     - ``.npz`` bake (``faces (F, 3)``, ``vertices (K, V, 3)``, optional ``times (K,)``):
       keyframes, looped; without ``times`` the keys are ``1 / fps`` apart. ``texture_from``:
       a mesh file with the same vertex order whose UVs and texture to use (e.g. the glTF the
-      bake came from).
+      bake came from); ``"auto"`` (default): a ``.glb`` / ``.gltf`` beside the bake whose UVs
+      fit its vertices, if there is one; None: untextured.
     - any mesh file (OBJ/PLY/GLB/glTF, textures where trimesh finds them): static geometry
       seen by a camera orbiting it.
     """
@@ -314,6 +333,8 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
         uv = None
+        if isinstance(texture_from, str) and texture_from == "auto":
+            texture_from = _sibling_texture(path, len(keys[0]))
         if texture_from is not None:
             tm = read_trimesh(os.fspath(texture_from))
             if isinstance(tm, tuple):

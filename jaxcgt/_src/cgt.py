@@ -634,23 +634,15 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     best = jax.tree.map(lambda a: a.reshape(-1), best)
     fallback = fallback.reshape(-1)
 
-    # rays the frustum cannot carry: compact them and trace them with the DDA, chunk by chunk
+    # rays the frustum cannot carry: compact them and trace them with the DDA's persistent
+    # lanes (the first nfb of the compacted list; nothing is traced when there are none)
     o_all, d_all, t0_all, t1_all = (a.reshape((npad,) + a.shape[3:]) for a in args[:4])
-    nfb = jnp.sum(fallback)
-    B = cfg.dda_batch
-    idx = jnp.nonzero(fallback, size=-(-npad // B) * B, fill_value=0)[0]
-
-    def chunk_body(carry):
-        k, best = carry
-        sel = lax.dynamic_slice(idx, (k * B,), (B,))
-        ok = (k * B + jnp.arange(B)) < nfb
-        h, _ = dda_search(grid, o_all[sel], d_all[sel], t0_all[sel],
-                      jnp.where(ok, t1_all[sel], -1.0), any_hit=cfg.any_hit, batch=B)
-        tgt = jnp.where(ok, sel, npad)
-        best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
-        return k + 1, best
-
-    _, best = lax.while_loop(lambda c: c[0] * B < nfb, chunk_body, (jnp.int32(0), best))
+    nfb = jnp.sum(fallback.astype(jnp.int32))
+    idx = jnp.nonzero(fallback, size=npad, fill_value=0)[0]
+    h, _ = dda_search(grid, o_all[idx], d_all[idx], t0_all[idx], t1_all[idx],
+                      any_hit=cfg.any_hit, batch=cfg.dda_batch, count=nfb)
+    tgt = jnp.where(jnp.arange(npad) < nfb, idx, npad)
+    best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
     best = finish_hits(grid, origins, directions, best[0][:n], best[1][:n])
     if not cfg.stats:
         return best, None

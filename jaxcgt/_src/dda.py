@@ -60,6 +60,9 @@ def _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk):
 
 
 def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
+    """``(init_state, step)`` of one ray's DDA over a uniform grid: ``step`` is one loop
+    iteration (up to ``chunk`` references of the current cell, then the next cell); the
+    state's ``done`` says when the ray is finished, ``best`` is its ``(t, prim)``."""
     n = jnp.asarray(grid.resolution, jnp.int32)
     res = n.astype(jnp.float32)
     nx, ny = grid.resolution[0], grid.resolution[1]
@@ -75,9 +78,6 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
                       jnp.inf)
     tdelta = jnp.where(nzd, jnp.abs(inv), jnp.inf)
     test = _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk)
-
-    def cond(s):
-        return ~s[4]
 
     def body(s):
         cell, tnext, cursor, best, done, iters = s
@@ -101,15 +101,15 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
 
     init = (cell, tnext, jnp.int32(0), (jnp.float32(jnp.inf), jnp.int32(-1)), ~alive,
             jnp.int32(0))
-    _, _, _, best, _, iters = lax.while_loop(cond, body, init)
-    return best, iters
+    return init, body
 
 
 def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
     """The DDA over a two-level grid: a DDA over the top level and, in each occupied top
     cell, one over its sub-grid, as one loop: an iteration tests up to ``chunk``
     references of the current leaf, then steps to the next leaf, or out of the top cell
-    to the next occupied one's entry leaf. Empty top cells cost one step each."""
+    to the next occupied one's entry leaf. Empty top cells cost one step each. Returns
+    ``(init_state, step)`` like `_dda_ray`."""
     n = jnp.asarray(grid.resolution, jnp.int32)
     res = n.astype(jnp.float32)
     nx, ny = grid.resolution[0], grid.resolution[1]
@@ -145,9 +145,6 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
         stn = jnp.where(nzd, ((sub + pos.astype(jnp.int32)).astype(og.dtype) - os_) * inv_s,
                         jnp.inf)
         return m, grid.sub_base[c], sub, stn, os_, inv_s
-
-    def cond(s):
-        return ~s[-2]
 
     def body(s):
         cell, tnext, m, base, sub, stn, os_, inv_s, cursor, best, done, iters = s
@@ -186,22 +183,91 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
 
     init = (cell, tnext, *enter(cell, t_start, jnp.min(tnext)), jnp.int32(0),
             (jnp.float32(jnp.inf), jnp.int32(-1)), ~alive, jnp.int32(0))
-    out = lax.while_loop(cond, body, init)
-    return out[-3], out[-1]
+    return init, body
 
 
-def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
+#: a ray's state: ``(..., best, done, iters)`` (best is ``(t, prim)``), so these are fixed
+_BEST, _DONE, _ITERS = -3, -2, -1
+
+#: refill lanes once this share of them has finished (a refill costs about one step)
+REFILL_SHARE = 8
+
+
+def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512,
+               count=None):
     """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray
-    (over either structure of `jaxcgt.Grid`)."""
+    (over either structure of `jaxcgt.Grid`); only the first ``count`` rays (default all,
+    may be traced) are traced, the rest come back as misses.
+
+    Persistent lanes: ``batch`` rays are in flight, one per lane of one vmapped
+    `lax.while_loop`; when an eighth of them has finished, their lanes take the next rays.
+    So a batch costs about its rays' total steps over ``batch``, not its slowest ray's
+    steps times the number of batches: random rays at a mesh vary 50-fold in their steps
+    (mean 49, max 229 on the Stanford bunny), and a batch that waited for its slowest ray
+    spent 3.3 times the steps its rays needed."""
     n = origins.shape[0]
-    nb = -(-n // batch) * batch
-    pad = lambda a, v: jnp.concatenate(
-        [a, jnp.full((nb - n,) + a.shape[1:], v, a.dtype)]).reshape((-1, batch) + a.shape[1:])
-    args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 1.0), pad(tmax, 0.0))
+    count = jnp.int32(n) if count is None else jnp.minimum(jnp.asarray(count, jnp.int32), n)
+    lanes = max(1, min(batch, n))
     ray = _dda_ray if grid.levels == 1 else _dda_ray2
-    fn = jax.vmap(lambda o, d, t0, t1: ray(grid, o, d, t0, t1, any_hit, chunk))
-    best, iters = lax.map(lambda a: fn(*a), args)
-    return jax.tree.map(lambda a: a.reshape(-1)[:n], (best, iters))
+    rays = (origins, directions, tmin, tmax)
+
+    def start(idx):
+        ok = idx < count
+        o, d, t0, t1 = (r[jnp.where(ok, idx, 0)] for r in rays)
+        s = jax.vmap(lambda o, d, t0, t1: ray(grid, o, d, t0, t1, any_hit, chunk)[0])(
+            o, d, t0, t1)
+        return _with_done(s, s[_DONE] | ~ok)
+
+    def step(s, o, d, t0, t1):
+        _, body = ray(grid, o, d, t0, t1, any_hit, chunk)
+        new = body(s)
+        return jax.tree.map(lambda a, b: jnp.where(s[_DONE], a, b), s, new)
+
+    def cond(c):
+        return jnp.any(c[1] < count)
+
+    def body(c):
+        s, idx, nxt, out = c
+        safe = jnp.where(idx < count, idx, 0)
+        s = jax.vmap(step)(s, *(r[safe] for r in rays))
+        fin = s[_DONE] & (idx < count)
+        tgt = jnp.where(fin, idx, n)
+        t_out, p_out, it_out = out
+        out = (t_out.at[tgt].set(s[_BEST][0], mode="drop"),
+               p_out.at[tgt].set(s[_BEST][1], mode="drop"),
+               it_out.at[tgt].set(s[_ITERS], mode="drop"))
+        idx = jnp.where(fin, n, idx)                              # lane free
+        free = idx >= count
+
+        def refill(args):
+            s, idx, nxt = args
+            rank = jnp.cumsum(free.astype(jnp.int32)) - 1
+            new = jnp.where(free, nxt + rank, idx)
+            take = free & (new < count)
+            fresh = start(jnp.where(take, new, n))
+            s = jax.tree.map(lambda a, b: jnp.where(_lanes(take, a), b, a), s, fresh)
+            return s, jnp.where(take, new, idx), nxt + jnp.sum(take.astype(jnp.int32))
+
+        want = (jnp.sum(free.astype(jnp.int32)) * REFILL_SHARE >= lanes) | ~jnp.any(idx < count)
+        s, idx, nxt = lax.cond(want & (nxt < count), refill, lambda a: a, (s, idx, nxt))
+        return s, idx, nxt, out
+
+    idx0 = jnp.arange(lanes, dtype=jnp.int32)
+    out0 = (jnp.full((n,), jnp.inf, jnp.float32), jnp.full((n,), -1, jnp.int32),
+            jnp.zeros((n,), jnp.int32))
+    idx0 = jnp.where(idx0 < count, idx0, n)
+    c = (start(idx0), idx0, jnp.minimum(jnp.int32(lanes), count), out0)
+    _, _, _, (t, p, iters) = lax.while_loop(cond, body, c)
+    return (t, p), iters
+
+
+def _with_done(s, done):
+    return s[:_DONE] + (done,) + s[_DONE + 1:]
+
+
+def _lanes(mask, a):
+    """``mask (L,)`` broadcast against a lane-major array ``a (L, ...)``."""
+    return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))

@@ -7,14 +7,15 @@ import os
 import sys
 
 import jax
+from tqdm import tqdm
 
 from .._src.runtime import configure_host_devices
 from .._src.errors import did_you_mean
 from .common import (ANIMATED, BUILD_SCALING, EXTRA_MESHES, SCENES, machine, save_and_check,
                      shared_dir)
-from .peers import bench_peers
-from .report import (markdown, markdown_animated, markdown_peers, markdown_scale,
-                     markdown_watertight)
+from .peers import bench_incoherent, bench_peers
+from .report import (markdown, markdown_animated, markdown_incoherent, markdown_peers,
+                     markdown_scale, markdown_watertight)
 from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_scale,
                      bench_scene, bench_watertight)
 
@@ -51,6 +52,9 @@ def main(argv=None):
     p.add_argument("--watertight", nargs="?", type=int, const=1_000_000,
                    help="only the watertightness run: N rays (default 1M) from inside a "
                         "closed icosphere; --quick runs 20K of them after the scenes")
+    p.add_argument("--incoherent", nargs="?", type=int, const=100_003,
+                   help="only a batch of N random rays at the Stanford bunny (hit points and "
+                        "normals), jaxcgt next to Embree and Open3D on the same rays")
     p.add_argument("--scale", nargs="?", const="default",
                    help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
                         "workers (comma-separated animated scenes; --frames: farm frames)")
@@ -69,6 +73,15 @@ def main(argv=None):
         return save_and_check({"machine": machine(), "watertight": rows}, a.json, rows)
     if a.scale:
         return _main_scale(a)
+    if a.incoherent:
+        res = bench_incoherent((a.scenes or "bunny").split(",")[0], a.incoherent, a.runs or 3)
+        if res is None:
+            raise SystemExit("jaxcgt bench: --incoherent needs the shared scenes")
+        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+              f"{len(jax.local_devices())} XLA devices\n")
+        print(markdown_incoherent(res))
+        return save_and_check({"machine": machine(), "incoherent": res}, a.json,
+                              [r for r in res["rows"] if "mismatches" in r])
     if a.animated:
         return _main_animated(a)
     scenes = (a.scenes.split(",") if a.scenes else
@@ -81,15 +94,19 @@ def main(argv=None):
     result = {"machine": machine(), "devices": None, "packets": packets, "scenes": [],
               "local_devices": len(jax.local_devices())}
     levels = [x if x == "auto" else int(x) for x in a.levels.split(",")]
-    for name in scenes:
-        for lv in levels:
-            r = bench_scene(name, w, h, packets, methods, runs, a.tighten, lv)
-            if r is None:
-                print(f"skipped {name}: shared scene not found (under {shared_dir()})",
-                      file=sys.stderr)
-                break
-            result["scenes"].append(r)
-            print(f"done {name} (levels={lv})", file=sys.stderr, flush=True)
+    try:
+        for name in tqdm(scenes, desc="scenes", file=sys.stderr):
+            for lv in levels:
+                r = bench_scene(name, w, h, packets, methods, runs, a.tighten, lv)
+                if r is None:
+                    print(f"skipped {name}: shared scene not found (under {shared_dir()})",
+                          file=sys.stderr)
+                    break
+                result["scenes"].append(r)
+                print(f"\n{name} (levels={lv}):\n" + markdown(
+                    {**result, "scenes": [r], "devices": None}), file=sys.stderr, flush=True)
+    except KeyboardInterrupt:                  # keep (and save) what is done
+        print(f"interrupted: {len(result['scenes'])} runs done", file=sys.stderr)
     if not a.quick and "hand" in scenes:
         result["devices"] = bench_devices("hand", w, h, runs)
     if a.build_scaling:
@@ -133,15 +150,17 @@ def _main_animated(a):
     packet = int(a.packet) if a.packet else 8
     result = {"machine": machine(), "local_devices": len(jax.local_devices()),
               "animated": []}
-    for name in names:
-        if name not in ANIMATED:
-            raise SystemExit(f"unknown animated scene {name!r}; choose from {list(ANIMATED)}")
-        r = bench_animated(name, w, h, frames, packet)
-        if r is None:
-            print(f"skipped {name}: shared scenes not found", file=sys.stderr)
-            continue
-        result["animated"].append(r)
-        print(f"done {name}", file=sys.stderr, flush=True)
+    try:
+        for name in tqdm(names, desc="animated scenes", file=sys.stderr):
+            r = bench_animated(name, w, h, frames, packet)
+            if r is None:
+                print(f"skipped {name}: shared scenes not found", file=sys.stderr)
+                continue
+            result["animated"].append(r)
+            print("\n" + markdown_animated([r]), file=sys.stderr, flush=True)  # as it is done
+    except KeyboardInterrupt:                  # keep (and save) what is done
+        print(f"interrupted: {len(result['animated'])} of {len(names)} scenes done",
+              file=sys.stderr)
     m = result["machine"]
     print(f"Machine: {m['cpu']}, {m['cores']} cores; jax {m['jax']}; {m['date']}; "
           f"{result['local_devices']} XLA devices; {w}x{h}, {frames} frames, packets {packet}\n")

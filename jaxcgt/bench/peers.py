@@ -1,5 +1,7 @@
-"""Peers on the same rays: Embree (embreex, through trimesh), trimesh's own ray test and
-Mitsuba 3's LLVM backend, each skipped with a hint when it is not installed."""
+"""Peers on the same rays: Embree (embreex, through trimesh), Open3D's RaycastingScene,
+trimesh's own ray test and Mitsuba 3's LLVM backend, each skipped with a hint when it is not
+installed. `bench_peers` casts camera rays; `bench_incoherent` casts a user's batch of random
+rays at a mesh ("cast rays, get hit points and normals")."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 from .._src.query import intersect
 from .._src.build import build_checked, build_grid, grid_buckets
 from .._src.scenes import scene_camera
-from .common import load_mesh_named, time_runs
+from .common import load_mesh_named, time_runs, validate
 
 def _peer_embree(v, f, o, d, runs):
     import trimesh
@@ -71,8 +73,26 @@ def _peer_mitsuba(v, f, o, d, runs):
     return build, statistics.median(ts[1:]), prim, None
 
 
-PEERS = {"embree (embreex, via trimesh)": _peer_embree, "trimesh ray_triangle": _peer_trimesh,
-         "mitsuba 3 llvm_ad_rgb": _peer_mitsuba}
+def _peer_open3d(v, f, o, d, runs):
+    import open3d as o3d
+    t0 = time.perf_counter()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f.astype(np.uint32)))
+    rays = o3d.core.Tensor(np.concatenate([o, d], axis=1).astype(np.float32))
+    scene.cast_rays(rays[:1])                               # builds its BVH
+    build = time.perf_counter() - t0
+    ts, out = [], None
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        out = scene.cast_rays(rays)       # t_hit, primitive_ids, uvs, normals
+        ts.append(time.perf_counter() - t0)
+    t = out["t_hit"].numpy()
+    prim = np.where(np.isfinite(t), out["primitive_ids"].numpy().astype(np.int64), -1)
+    return build, statistics.median(ts), prim, None
+
+
+PEERS = {"embree (embreex, via trimesh)": _peer_embree, "open3d RaycastingScene": _peer_open3d,
+         "trimesh ray_triangle": _peer_trimesh, "mitsuba 3 llvm_ad_rgb": _peer_mitsuba}
 
 
 def bench_peers(name, width, height, runs, packet=8):
@@ -111,3 +131,60 @@ def bench_peers(name, width, height, runs, packet=8):
             r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
     return {"scene": name, "triangles": mesh.num_triangles, "width": width, "height": height,
             "rows": rows}
+
+
+def incoherent_rays(mesh, n, seed=0):
+    """``n`` rays from random points on a sphere of twice the mesh's bounding radius
+    towards random points in its bounding box: every ray a different origin and direction
+    (about 60% of them hit the Stanford bunny)."""
+    v = np.asarray(mesh.vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    c, r = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    o = c + 2 * r * u / np.linalg.norm(u, axis=1, keepdims=True)
+    d = lo + rng.random((n, 3)) * (hi - lo) - o
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def bench_incoherent(name="bunny", n=100_003, runs=3):
+    """A user's batch of ``n`` incoherent rays at a mesh: jaxcgt's CGT (which hands the
+    packets it cannot carry to the DDA) and DDA, with hit points and normals
+    (``surface=True``), first call (compilation included) apart from later calls, next to
+    the peers on the same rays."""
+    mesh = load_mesh_named(name)
+    if mesh is None:
+        return None
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.faces, np.int32)
+    o, d = incoherent_rays(mesh, n)
+    first_build, build = time_runs(lambda: build_grid(mesh).tri_ids, runs)
+    grid = build_grid(mesh)
+    rows, ours = [], None
+    for method in ("cgt", "dda"):
+        first, cast = time_runs(lambda: intersect(grid, o, d, method=method,
+                                                  surface=True).t, runs)
+        hits = intersect(grid, o, d, method=method, surface=True)
+        ours = np.asarray(hits.prim) if ours is None else ours
+        rows.append({"tracer": f"jaxcgt {method.upper()}", "levels": grid.levels,
+                     "build_ms": 1e3 * build, "first_build_ms": 1e3 * first_build,
+                     "first_cast_ms": 1e3 * first, "cast_ms": 1e3 * cast,
+                     "mrays_s": n / cast / 1e6,
+                     "agree": float(np.mean(np.asarray(hits.prim) == ours)),
+                     "hit_share": float(np.mean(np.asarray(hits.prim) >= 0)),
+                     "mismatches": validate(grid, o, d, hits, f"{name}/incoherent/{method}")})
+    for peer, fn in PEERS.items():
+        try:
+            pb, pc, prim, idx = fn(v, f, o, d, runs)
+        except ImportError as err:
+            rows.append({"tracer": peer, "skipped": f"not installed ({err.name})"})
+            continue
+        mine = ours if idx is None else ours[idx]
+        rows.append({"tracer": peer, "build_ms": 1e3 * pb, "cast_ms": 1e3 * pc,
+                     "mrays_s": n / pc / 1e6, "agree": float(np.mean(prim == mine)),
+                     "rays_timed": n if idx is None else len(idx)})
+    for r in rows[1:]:
+        if "mrays_s" in r:
+            r["jaxcgt_over_peer"] = rows[0]["mrays_s"] / r["mrays_s"]
+            r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
+    return {"scene": name, "triangles": mesh.num_triangles, "rays": n, "rows": rows}

@@ -147,3 +147,21 @@ def markdown_watertight(rows):
                    f"{r['misses']} | {r['run_s']:.2f} | {r['mrays_s']:.2f} | "
                    f"{r['compile_s']:.1f} |")
     return "\n".join(out)
+
+
+def markdown_incoherent(res):
+    """The incoherent-ray table: first call (with compilation) and later calls apart."""
+    lines = [f"{res['rays']} incoherent rays at {res['scene']} ({res['triangles']} triangles), "
+             "hit points and normals", "",
+             "| tracer | build ms (first) | cast ms (first) | cast ms | Mrays/s | "
+             "jaxcgt CGT / peer | same triangle |", "|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        if "skipped" in r:
+            lines.append(f"| {r['tracer']} | skipped: {r['skipped']} | | | | | |")
+            continue
+        fb = f" ({r['first_build_ms']:.0f})" if "first_build_ms" in r else ""
+        fc = f"{r['first_cast_ms']:.0f}" if "first_cast_ms" in r else "-"
+        ratio = f"{r['jaxcgt_over_peer']:.3f}x" if "jaxcgt_over_peer" in r else "-"
+        lines.append(f"| {r['tracer']} | {r['build_ms']:.1f}{fb} | {fc} | {r['cast_ms']:.1f} | "
+                     f"{r['mrays_s']:.2f} | {ratio} | {100 * r['agree']:.2f}% |")
+    return "\n".join(lines)
