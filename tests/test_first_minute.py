@@ -266,7 +266,7 @@ def test_help_shows_defaults(capsys):
     assert "(default: 512)" in out and "(default: cgt)" in out
 
 
-def test_default_camera_frames_the_bounding_sphere():
+def test_default_cameras_frame_what_is_there():
     tm = trimesh.creation.box(extents=(8.0, 0.5, 0.5))          # long and thin
     cam = jaxcgt.default_camera(tm)
     right, up, fwd = (np.asarray(x) for x in cam.basis())
@@ -275,6 +275,14 @@ def test_default_camera_frames_the_bounding_sphere():
     half = np.tan(np.deg2rad(float(cam.fov)) / 2)
     ndc = np.abs(np.stack([rel @ right, rel @ up], 1) / (z[:, None] * half))
     assert ndc.max() <= 1.0 and ndc.max() > 0.6            # inside, and not lost in the middle
+    # an animation's camera: as near as it can be with every vertex in view
+    lo, hi = tm.bounds
+    for points in (None, np.asarray(tm.vertices)):
+        cam = jaxcgt.view_camera(lo, hi, direction=(0.1, 0.2, 1.0), points=points)
+        right, up, fwd = (np.asarray(x) for x in cam.basis())
+        rel = np.asarray(tm.vertices) - np.asarray(cam.eye)
+        ndc = np.abs(np.stack([rel @ right, rel @ up], 1) / ((rel @ fwd)[:, None] * half))
+        assert 0.9 < ndc.max() <= 1.0
 
 
 def test_default_light_of_an_interior_sees_what_the_camera_sees():

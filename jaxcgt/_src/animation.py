@@ -195,7 +195,9 @@ def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="sc
                      duration=duration, fps=fps, name=name)
     if camera is None or lights is None:
         lo, hi = anim.bounds()
-        cam = view_camera(lo, hi)
+        pts = np.concatenate([np.asarray(anim.vertices(t)) for t in
+                              np.linspace(0, anim.duration, 4, endpoint=False)])
+        cam = view_camera(lo, hi, points=pts)
         if camera is None:
             anim.camera = cam
         if lights is None:
@@ -203,14 +205,27 @@ def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="sc
     return anim
 
 
-def view_camera(lo, hi, direction=(0.25, 0.3, 1.0), fov=40.0, up=(0.0, 1.0, 0.0)) -> Camera:
-    """A camera that frames the box ``[lo, hi]`` from ``direction``."""
+def view_camera(lo, hi, direction=(0.25, 0.3, 1.0), fov=40.0, up=(0.0, 1.0, 0.0),
+                points=None) -> Camera:
+    """A camera looking at the centre of the box ``[lo, hi]`` from ``direction``, as near
+    as it can be with all eight corners in view (a 5% margin), or all of ``points (P, 3)``
+    when given (the scene's vertices: a long, thin object seen end-on is framed by what is
+    there, not by its box): a flat or long scene fills the picture, where framing the box's
+    circumscribed sphere left it small."""
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     c = 0.5 * (lo + hi)
-    r = 0.5 * np.linalg.norm(hi - lo)
-    dist = r / np.sin(np.deg2rad(fov) / 2) * 1.05
     direction = np.asarray(direction, np.float64)
-    eye = c + dist * direction / np.linalg.norm(direction)
+    back = direction / np.linalg.norm(direction)                 # from the target to the eye
+    right = np.cross(-back, np.asarray(up, np.float64))
+    right = right / max(np.linalg.norm(right), 1e-30)
+    cam_up = np.cross(right, -back)
+    corners = (np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
+               if points is None else np.asarray(points, np.float64).reshape(-1, 3)) - c
+    half = np.tan(np.deg2rad(fov) / 2) / 1.05
+    spread = np.maximum(np.abs(corners @ right), np.abs(corners @ cam_up))
+    dist = float(np.max(spread / half + corners @ back))
+    dist = max(dist, 1e-3 * float(np.linalg.norm(hi - lo)) + 1e-30)
+    eye = c + dist * back
     return Camera(eye=eye.astype(np.float32), target=c.astype(np.float32),
                   up=np.asarray(up, np.float32), fov=np.float32(fov))
 
