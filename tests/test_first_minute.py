@@ -2,8 +2,6 @@
 meshes as trimesh has them, hit points and normals, gradients through `intersect` in both
 modes (issue 21), and bad names caught before any compilation."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -230,6 +228,10 @@ def test_linear_images_keep_their_values(tmp_path):
     np.testing.assert_allclose(back, img, rtol=1e-2, atol=1e-2)
     with pytest.raises(ValueError, match="cannot write images as '.xyz'"):
         jaxcgt.save_image(tmp_path / "a.xyz", img)
+    img[2, 3, 1] = np.nan
+    for ext in ("npy", "hdr"):
+        with pytest.raises(ValueError, match="1 NaN pixels"):
+            jaxcgt.save_image(tmp_path / f"b.{ext}", img)
 
 
 @pytest.mark.parametrize("argv, reason", [

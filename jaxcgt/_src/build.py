@@ -86,8 +86,9 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         occupied cells hold sub-grids sized by their reference counts) or ``"auto"`` (the
         default: `twolevel.prefers_two_levels`, which takes two levels only where a small
         dense object sits in a large sparse space, the case they are measured to pay in).
-        ``"auto"`` with an explicit ``resolution`` or ``capacity``, or under a
-        transformation, is ``1``.
+        ``"auto"`` with an explicit ``resolution`` or ``capacity``, or under ``jit`` /
+        ``vmap``, is ``1``. Under an eager ``jax.grad`` / ``jax.jacfwd`` the vertex values
+        are known, and the build sizes itself from them as it does outside.
       resolution: ``(nx, ny, nz)`` (of the top level when ``levels=2``); by default
         `grid_resolution` with ``cells_per_triangle`` (the heuristic's lambda, about 3 to
         5; ``density`` is an alias), or `twolevel.TOP_DENSITY` for a top level. Pass it (and

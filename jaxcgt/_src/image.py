@@ -19,13 +19,17 @@ def to_uint8(img, gamma: bool = True) -> np.ndarray:
     a = np.asarray(img, np.float32)
     if a.ndim != 3 or a.shape[-1] not in (3, 4):
         raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
-    if np.isnan(a).any():
-        raise ValueError(f"image has {int(np.isnan(a).any(axis=-1).sum())} NaN pixels (a "
-                         "failed render is NaN on purpose: check its result code)")
+    _check_nan(a)
     a = np.clip(a, 0.0, 1.0)
     if gamma:
         a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055)
     return (a * 255 + 0.5).astype(np.uint8)
+
+
+def _check_nan(a) -> None:
+    if np.isnan(a).any():
+        raise ValueError(f"image has {int(np.isnan(a).any(axis=-1).sum())} NaN pixels (a "
+                         "failed render is NaN on purpose: check its result code)")
 
 
 def save_image(path, img, gamma: bool = True) -> None:
@@ -39,6 +43,7 @@ def save_image(path, img, gamma: bool = True) -> None:
         a = np.asarray(img, np.float32)
         if a.ndim != 3 or a.shape[-1] not in (3, 4):
             raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
+        _check_nan(a)
         path = _prepare_path(path)
         if ext == ".npy":
             np.save(path, a)

@@ -262,7 +262,7 @@ def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats
            surface=False):
     """Shared by `intersect` and `occluded`: checks, the traversal on non-differentiated
     inputs, the winners re-intersected where derivatives (or the surface) are wanted, the
-    padding trimmed. Returns ``(hits, stats, code, n)``."""
+    padding trimmed. Returns ``(hits, stats, code)``."""
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
     _check_devices(code, errors, config.devices)
