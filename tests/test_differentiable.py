@@ -189,3 +189,40 @@ def test_inverse_problem_recovers_light_and_translation():
     assert history[0] / history[-1] >= 100
     np.testing.assert_allclose(np.asarray(found["light"]), np.asarray(true["light"]), atol=0.15)
     np.testing.assert_allclose(np.asarray(found["shift"]), np.asarray(true["shift"]), atol=0.15)
+
+
+@pytest.mark.parametrize("view", ["away", "half"])
+@pytest.mark.parametrize("degenerate_face_0", [False, True])
+def test_buffers_at_misses_are_zero_with_zero_gradient(view, degenerate_face_0):
+    """Every buffer is 0 at a pixel that hits nothing (t and depth inf) and passes no
+    gradient to the scene from there (issue 21): a loss over all pixels of a frame that
+    misses everything has gradient 0, whatever face 0 is."""
+    v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    if degenerate_face_0:
+        f = np.concatenate([[[0, 0, 1]], f]).astype(np.int32)
+    scene, verts = jaxcgt.make_scene([((v, f), jaxcgt.Material())])
+    target = (0.0, 0.0, 5.0) if view == "away" else (1.2, 0.0, 0.0)
+    cam = jaxcgt.Camera(eye=np.array([0.0, 0.0, 3.0], np.float32),
+                        target=np.array(target, np.float32), fov=50.0)
+    lights = jaxcgt.point_lights([0.0, 0.5, 3.0], 4.0)
+    keys = ("position", "normal", "geometric", "uv", "rgb")
+
+    def loss(vv, key, only_hits):
+        b = jaxcgt.render_buffers(scene, jaxcgt.Frame(vertices=vv, camera=cam, lights=lights),
+                                  16, 16, mode="full")
+        x = jnp.where(b["hit"][..., None], b[key], 0.0) if only_hits else b[key]
+        return jnp.sum(x), b
+
+    _, b = loss(verts, "rgb", False)
+    miss = ~np.asarray(b["hit"])
+    assert miss.all() if view == "away" else 0 < miss.sum() < miss.size
+    for key in keys[:-1]:
+        assert np.all(np.asarray(b[key])[miss] == 0), key
+    for key in keys:
+        every_pixel = jax.grad(lambda vv: loss(vv, key, False)[0])(verts)
+        hits_only = jax.grad(lambda vv: loss(vv, key, True)[0])(verts)
+        assert bool(jnp.all(jnp.isfinite(every_pixel))), key
+        np.testing.assert_array_equal(np.asarray(every_pixel), np.asarray(hits_only), key)
+        if view == "away":
+            assert bool(jnp.all(every_pixel == 0)), key

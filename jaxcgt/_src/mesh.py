@@ -18,12 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import COORD_MAX
+from .numerics import safe_normalize
 
 #: smallest extent of a mesh: products of two coordinate differences must stay normal
 #: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
 EXTENT_MIN = 1e-15
 
-__all__ = ["Mesh", "load_mesh", "as_mesh", "is_trimesh", "read_trimesh", "check_file", "validate_mesh_arrays",
+__all__ = ["Mesh", "load_mesh", "as_mesh", "is_trimesh", "vertex_normals", "read_trimesh", "check_file", "validate_mesh_arrays",
            "check_vertices", "check_faces", "triangle_valid"]
 
 
@@ -101,6 +102,14 @@ def triangle_valid(tris):
     n2 = jnp.sum(n * n, axis=-1)
     scale = jnp.sum(e1 * e1, axis=-1) * jnp.sum(e2 * e2, axis=-1)
     return n2 > 1e-12 * scale
+
+
+def vertex_normals(vertices, faces):
+    """``(V, 3)`` area-weighted vertex normals (zero for vertices of degenerate faces only)."""
+    tri = vertices[faces]
+    fn = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
+    acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(fn, 3, axis=0))
+    return safe_normalize(acc)
 
 
 def _is_concrete(x) -> bool:

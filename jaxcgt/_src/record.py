@@ -15,9 +15,11 @@ import jax.numpy as jnp
 from jax import lax
 
 from .hits import Hits
+from .mesh import vertex_normals
 from .numerics import safe_normalize
-from .triangle import (intersect_canonical, original_barycentrics, permute_xyz, ray_dir,
-                       ray_frame, split_tris, split_xyz, frame_normals)
+from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, frame_normals, intersect_canonical,
+                       original_barycentrics, permute_xyz, ray_dir, ray_frame, split_tris,
+                       split_xyz)
 
 __all__ = ["finish_hits", "frame_tris", "winner_triangles", "differentiable_hits"]
 
@@ -59,12 +61,6 @@ def winner_triangles(grid, prim):
     return jnp.sum(jnp.where(pick[..., None], canon[:, :, None, :], 0.0), axis=1)
 
 
-#: a well-conditioned stand-in for the rays that miss: what is computed there is thrown
-#: away, and computing it on constants keeps every derivative there zero and finite
-_DUMMY_TRI = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
-_DUMMY_RAY = ((0.25, 0.25, 1.0), (0.0, 0.0, -1.0))
-
-
 def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
@@ -85,14 +81,12 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
     vertex order) and the ``normal`` interpolated from area-weighted vertex normals (when
     the grid knows its mesh's faces; else the geometric one), all ``0`` at a miss, where
     every derivative is ``0``."""
-    from .shading import vertex_normals                  # shading builds on hit records
-
     hit = hits.hit
     h3 = hit[:, None]
     tri = jnp.where(hit[:, None, None], winner_triangles(grid, hits.prim),
-                    jnp.asarray(_DUMMY_TRI, jnp.float32))
-    o = jnp.where(h3, origins, jnp.asarray(_DUMMY_RAY[0], jnp.float32))
-    d = jnp.where(h3, directions, jnp.asarray(_DUMMY_RAY[1], jnp.float32))
+                    jnp.asarray(STAND_IN_TRIANGLE, jnp.float32))
+    o = jnp.where(h3, origins, jnp.asarray(STAND_IN_RAY[0], jnp.float32))
+    d = jnp.where(h3, directions, jnp.asarray(STAND_IN_RAY[1], jnp.float32))
     # directions scaled to about unit length by a power of two (exact): nothing below
     # overflows for the magnitudes a query accepts
     scale = lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1))

@@ -253,7 +253,9 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     (along the unit ray), both ``inf`` on a miss; ``position``, ``normal`` (shading),
     ``geometric`` normal, ``uv``; and the discrete ``prim`` (``-1``), ``hit`` and
     ``occluded`` ``(H, W, L)`` (True where light ``l`` is blocked; all False without
-    shadow rays). Arguments as in `render_frame`."""
+    shadow rays). At a pixel that hits nothing, ``position``, ``normal``, ``geometric``
+    and ``uv`` are 0 and ``rgb`` the background, with zero gradient to the scene.
+    Arguments as in `render_frame`."""
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles)
     width, height = check_frame(scene, frame, width, height, config.mode)

@@ -23,7 +23,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from .mesh import vertex_normals
 from .numerics import safe_div, safe_norm, safe_normalize
+from .triangle import STAND_IN_RAY, STAND_IN_TRIANGLE
 
 __all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
            "shade", "shade_eye_light_scene", "shade_eye_light", "SHADOW_TMAX"]
@@ -53,14 +55,6 @@ class Surface:
     material: jax.Array
 
 
-def vertex_normals(vertices, faces):
-    """``(V, 3)`` area-weighted vertex normals (zero for vertices of degenerate faces only)."""
-    tri = vertices[faces]
-    fn = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
-    acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(fn, 3, axis=0))
-    return safe_normalize(acc)
-
-
 def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
@@ -68,14 +62,18 @@ def _dot(a, b):
 def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface:
     """Differentiable re-intersection of triangle ``prim (N,)`` (``-1``: miss) by the rays.
 
-    Misses get finite placeholder values (face 0's) and ``hit = False``: every output is
-    finite, and so is every gradient.
+    At a miss (``hit = False``) ``t`` is inf and everything else is 0, with zero gradient:
+    what is computed there is computed on a fixed stand-in triangle and ray, so nothing of
+    the scene (face 0 included, however degenerate) reaches a miss's values or gradients.
     """
     hit = prim >= 0
+    h3 = hit[:, None]
     p = jnp.maximum(prim, 0)
     f = scene.faces[p]
-    v0, v1, v2 = vertices[f[:, 0]], vertices[f[:, 1]], vertices[f[:, 2]]
-    o, d = origins, directions
+    dummy = jnp.asarray(STAND_IN_TRIANGLE, vertices.dtype)
+    v0, v1, v2 = (jnp.where(h3, vertices[f[:, k]], dummy[k]) for k in range(3))
+    o = jnp.where(h3, origins, jnp.asarray(STAND_IN_RAY[0], origins.dtype))
+    d = jnp.where(h3, directions, jnp.asarray(STAND_IN_RAY[1], directions.dtype))
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
     e1, e2 = v1 - v0, v2 - v0
     pvec = jnp.cross(d, e2)
@@ -91,19 +89,22 @@ def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface
     side = jnp.where(_dot(ng, d) > 0, -1.0, 1.0)[:, None]     # face the viewer
     ng = ng * side
     vn = vertex_normals(vertices, scene.faces) if normals is None else normals
-    ns_raw = b0[:, None] * vn[f[:, 0]] + b1[:, None] * vn[f[:, 1]] + b2[:, None] * vn[f[:, 2]]
+    n0, n1, n2 = (jnp.where(h3, vn[f[:, k]], ng) for k in range(3))
+    ns_raw = b0[:, None] * n0 + b1[:, None] * n1 + b2[:, None] * n2
     ns = safe_normalize(ns_raw) * side
     m = scene.face_material[p]
     # geometric normal where the material is flat, the interpolation degenerates or turns
     # the shading normal below the surface
     use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
     ns = jnp.where(use_ng[:, None], ng, ns)
-    uv_f = scene.uvs[f]
+    uv_f = jnp.where(hit[:, None, None], scene.uvs[f], 0.0)
     uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
     zero = jnp.zeros_like(t)
+    keep = lambda x: jnp.where(h3, x, 0.0)                          # noqa: E731
     return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
-                   b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero), position=pos,
-                   geometric=ng, shading=ns, uv=uv, material=m)
+                   b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
+                   position=keep(pos), geometric=keep(ng), shading=keep(ns), uv=keep(uv),
+                   material=m)
 
 
 def texture_lookup(materials, material, uv):

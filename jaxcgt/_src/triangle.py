@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
+__all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
            "ray_dir", "EDGE_ON"]
@@ -37,6 +37,13 @@ __all__ = ["RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
 #: |cos| between a ray and a triangle's plane normal below which the triangle is seen
 #: edge-on and not hit: there the edge functions are pure rounding noise and t is garbage
 EDGE_ON = 3e-7
+
+
+#: what a ray that hit nothing is re-intersected with (`record.differentiable_hits`,
+#: `shading.surface`): a unit right triangle hit square on. The values there are thrown
+#: away; computing them on constants keeps every derivative there exactly zero and finite
+STAND_IN_TRIANGLE = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+STAND_IN_RAY = ((0.25, 0.25, 1.0), (0.0, 0.0, -1.0))
 
 
 class RayFrame(NamedTuple):
