@@ -84,9 +84,7 @@ def _render(args):
 
 
 def _animate(args):
-    check_video_path(args.output)
-    if args.frames_dir:
-        check_image_path("frame.png")
+    check_video_path(args.output)                # before any work
     anim = _animation(args.scene)
     stats = animate(anim, args.output, frames=args.frames, width=args.width,
                     height=args.height, config=_config(args), fps=args.fps,

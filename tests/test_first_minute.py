@@ -298,3 +298,35 @@ def test_default_light_of_an_interior_sees_what_the_camera_sees():
     assert np.mean(img) > 2 * np.mean(np.asarray(ambient_only))
     lights = jaxcgt.headlight(cam, 14.0, bounds=(room.bounds[0], room.bounds[1]))
     np.testing.assert_allclose(np.asarray(lights.position)[0], np.asarray(cam.eye))
+
+
+_CACHED_RUN = """
+import jax, numpy as np, jaxcgt
+hits = []
+jax.monitoring.register_event_listener(
+    lambda event, **kw: hits.append(1) if event == "/jax/compilation_cache/cache_hits" else None)
+print("cache", jaxcgt.configure_compilation_cache())
+v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+grid = jaxcgt.build_grid(v, np.array([[0, 1, 2]], np.int32))
+h = jaxcgt.intersect(grid, np.array([[0.2, 0.2, 1.0]], np.float32),
+                     np.array([[0.0, 0.0, -1.0]], np.float32), method="dda")
+assert int(h.prim[0]) == 0
+print("hits", len(hits))
+"""
+
+
+def test_a_second_process_loads_what_the_first_compiled(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env["JAXCGT_CACHE_DIR"] = str(tmp_path / "xla")
+    runs = [subprocess.run([sys.executable, "-c", _CACHED_RUN], env=env, capture_output=True,
+                           text=True, timeout=300) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-2000:]
+    first, second = (int(r.stdout.split("hits")[-1]) for r in runs)
+    assert f"cache {tmp_path / 'xla'}" in runs[0].stdout
+    assert first == 0 and second > 0
+    assert any((tmp_path / "xla").iterdir())

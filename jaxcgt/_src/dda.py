@@ -5,9 +5,10 @@ Over a uniform grid or a two-level grid (one DDA per level, nested in one loop).
 One loop iteration visits ``chunk`` references of the current cell. A ray is a state and
 a step (`_dda_ray`, `_dda_ray2`); `dda_search` runs them in persistent lanes: one
 `lax.while_loop` steps ``batch`` rays at once, and lanes whose ray has finished take the
-next rays, so a batch of rays of very different lengths does not wait for its longest. A ray stops once its closest hit lies before the exit of the
-current cell, so a triangle hit beyond the cell (found because the triangle also overlaps
-this cell) can never end the ray early.
+next rays, so a batch of rays of very different lengths does not wait for its longest.
+A ray stops once its closest hit lies before the exit of the current cell, so a triangle
+hit beyond the cell (found because the triangle also overlaps this cell) can never end the
+ray early.
 """
 
 from __future__ import annotations

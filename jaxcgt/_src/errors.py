@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit", "did_you_mean",
+__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit",
+           "did_you_mean",
            "MemoryBudgetError", "memory_budget", "COORD_MAX", "tiny_directions"]
 
 ERRORS = ("raise", "return")

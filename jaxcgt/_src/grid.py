@@ -33,7 +33,8 @@ CELL_EPS = 1e-3
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs",
                                 "tris", "normals", "tri_order", "tri_valid", "sub_res",
-                                "sub_base", "sub_off", "sub_scale", "sub_need", "vertices", "faces"],
+                                "sub_base", "sub_off", "sub_scale", "sub_need", "vertices",
+                                "faces"],
                    meta_fields=["resolution", "top_capacity"])
 @dataclasses.dataclass(frozen=True)
 class Grid:

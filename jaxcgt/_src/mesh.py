@@ -24,7 +24,8 @@ from .numerics import safe_normalize
 #: floats (hits are exact down to about 1e-18; the margin covers rays from farther away)
 EXTENT_MIN = 1e-15
 
-__all__ = ["Mesh", "load_mesh", "as_mesh", "is_trimesh", "vertex_normals", "read_trimesh", "check_file", "validate_mesh_arrays",
+__all__ = ["Mesh", "load_mesh", "is_trimesh", "vertex_normals", "read_trimesh", "check_file",
+           "validate_mesh_arrays",
            "check_vertices", "check_faces", "triangle_valid"]
 
 
@@ -172,15 +173,6 @@ class Mesh:
     def with_vertices(self, vertices) -> "Mesh":
         """Same topology, new positions (an animation frame)."""
         return Mesh(vertices=vertices, faces=self.faces)
-
-
-def as_mesh(obj, what: str = "mesh") -> Mesh:
-    """``obj`` as a `Mesh`: a Mesh itself, or a trimesh ``Trimesh`` / ``Scene``."""
-    if isinstance(obj, Mesh):
-        return obj
-    if is_trimesh(obj):
-        return Mesh(obj)
-    raise TypeError(f"{what} must be a jaxcgt.Mesh or a trimesh.Trimesh, got {type(obj)}")
 
 
 def _read_obj_lenient(text: str):

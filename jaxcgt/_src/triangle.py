@@ -28,7 +28,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permute_xyz", "intersect_canonical",
+__all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permute_xyz",
+           "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
            "ray_dir", "EDGE_ON"]
