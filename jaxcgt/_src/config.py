@@ -74,7 +74,7 @@ class CGTConfig:
     any_hit: bool = False
     stats: bool = False
     batch: int = 32           # packet slots (persistent) or packets per vmapped while-loop
-    dda_batch: int = 256      # rays per fallback DDA chunk
+    dda_batch: int = 256      # lanes of the fallback DDA (rays in flight at once)
     persistent: bool = True   # refill a finished packet's slot with the next packet
 
     def __post_init__(self):
