@@ -21,7 +21,7 @@ from ._src.config import METHODS, MODES, PACKET_SIZES, TILES, RenderConfig
 from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.farm import farm
 from ._src.image import check_image_path, check_video_path, save_image
-from ._src.scenes import SHARED_ANIMATIONS, animation_by_name
+from ._src.scenes import SHARED_ANIMATIONS, animation_by_name, check_scene_name
 
 
 def _config(args) -> RenderConfig:
@@ -106,7 +106,7 @@ def _farm(args):
     if args.scheduler is None and args.workers < 1:
         raise SystemExit(f"jaxcgt: --workers must be positive, got {args.workers}")
     check_video_path(args.output)
-    _animation(args.scene)                   # a bad name fails here, not in every worker
+    check_scene_name(args.scene)             # a bad name fails here, not in every worker
     try:
         report = farm(args.scene, args.frames_dir, frames=args.frames, width=args.width,
                       height=args.height, config=_config(args), workers=args.workers,

@@ -638,11 +638,16 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     # lanes (the first nfb of the compacted list; nothing is traced when there are none)
     o_all, d_all, t0_all, t1_all = (a.reshape((npad,) + a.shape[3:]) for a in args[:4])
     nfb = jnp.sum(fallback.astype(jnp.int32))
-    idx = jnp.nonzero(fallback, size=npad, fill_value=0)[0]
-    h, _ = dda_search(grid, o_all[idx], d_all[idx], t0_all[idx], t1_all[idx],
-                      any_hit=cfg.any_hit, batch=cfg.dda_batch, count=nfb)
-    tgt = jnp.where(jnp.arange(npad) < nfb, idx, npad)
-    best = jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
+
+    def with_fallback(best):
+        idx = jnp.nonzero(fallback, size=npad, fill_value=0)[0]
+        h, _ = dda_search(grid, o_all[idx], d_all[idx], t0_all[idx], t1_all[idx],
+                          any_hit=cfg.any_hit, batch=cfg.dda_batch, count=nfb)
+        tgt = jnp.where(jnp.arange(npad) < nfb, idx, npad)
+        return jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
+
+    # camera frames rarely have any: then not even the compaction's gathers are paid
+    best = lax.cond(nfb > 0, with_fallback, lambda b: b, best)
     best = finish_hits(grid, origins, directions, best[0][:n], best[1][:n])
     if not cfg.stats:
         return best, None

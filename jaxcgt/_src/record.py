@@ -21,7 +21,8 @@ from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, frame_normals, intersect
                        original_barycentrics, permute_xyz, ray_dir, ray_frame, split_tris,
                        split_xyz)
 
-__all__ = ["finish_hits", "frame_tris", "winner_triangles", "differentiable_hits"]
+__all__ = ["finish_hits", "frame_tris", "winner_triangles", "stand_in", "moller_trumbore",
+           "differentiable_hits"]
 
 
 def frame_tris(tris, perm):
@@ -72,6 +73,31 @@ def _straight_through(exact, smooth):
     return exact + jnp.where(jnp.isfinite(delta), delta, 0.0)
 
 
+def stand_in(hit, tri, origins, directions):
+    """``tri (N, 3, 3)``, origins and directions, with `triangle.STAND_IN_TRIANGLE` and
+    `triangle.STAND_IN_RAY` where ``hit`` is False: what a miss computes is then computed
+    on constants, so no value or derivative of the scene reaches it."""
+    h3 = hit[:, None]
+    tri = jnp.where(hit[:, None, None], tri, jnp.asarray(STAND_IN_TRIANGLE, tri.dtype))
+    o = jnp.where(h3, origins, jnp.asarray(STAND_IN_RAY[0], origins.dtype))
+    d = jnp.where(h3, directions, jnp.asarray(STAND_IN_RAY[1], directions.dtype))
+    return tri, o, d
+
+
+def moller_trumbore(tri, o, d, reciprocal=None):
+    """Plain differentiable ray/triangle arithmetic for a triangle known to be hit:
+    ``(t, b1, b2, e1, e2)`` (``b1, b2`` the weights of vertices 1 and 2, ``e1, e2`` the
+    edges from vertex 0). ``reciprocal(det)`` defaults to ``1 / det`` (1 where det = 0)."""
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    e1, e2 = v1 - v0, v2 - v0
+    pvec = jnp.cross(d, e2)
+    det = _dot(e1, pvec)
+    inv = 1.0 / jnp.where(det != 0, det, 1.0) if reciprocal is None else reciprocal(det)
+    tvec = o - v0
+    qvec = jnp.cross(tvec, e1)
+    return _dot(e2, qvec) * inv, _dot(tvec, pvec) * inv, _dot(d, qvec) * inv, e1, e2
+
+
 def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = False) -> Hits:
     """``hits`` (found by a traversal on non-differentiated inputs) with ``t, u, v``
     differentiable with respect to ``origins``, ``directions`` and the grid's vertices, by
@@ -83,25 +109,13 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
     every derivative is ``0``."""
     hit = hits.hit
     h3 = hit[:, None]
-    tri = jnp.where(hit[:, None, None], winner_triangles(grid, hits.prim),
-                    jnp.asarray(STAND_IN_TRIANGLE, jnp.float32))
-    o = jnp.where(h3, origins, jnp.asarray(STAND_IN_RAY[0], jnp.float32))
-    d = jnp.where(h3, directions, jnp.asarray(STAND_IN_RAY[1], jnp.float32))
+    tri, o, d = stand_in(hit, winner_triangles(grid, hits.prim), origins, directions)
     # directions scaled to about unit length by a power of two (exact): nothing below
     # overflows for the magnitudes a query accepts
     scale = lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1))
     k = jnp.exp2(-jnp.floor(jnp.log2(jnp.where(scale > 0, scale, 1.0))))
-    ds = d * k[:, None]
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    e1, e2 = v1 - v0, v2 - v0
-    pvec = jnp.cross(ds, e2)
-    det = _dot(e1, pvec)
-    inv = 1.0 / jnp.where(det != 0, det, 1.0)
-    tvec = o - v0
-    qvec = jnp.cross(tvec, e1)
-    u_s = _dot(tvec, pvec) * inv
-    v_s = _dot(ds, qvec) * inv
-    t_s = _dot(e2, qvec) * inv * k
+    t_s, u_s, v_s, e1, e2 = moller_trumbore(tri, o, d * k[:, None])
+    t_s = t_s * k
     t = jnp.where(hit, _straight_through(hits.t, t_s), jnp.inf)
     u = jnp.where(hit, _straight_through(hits.u, u_s), 0.0)
     v = jnp.where(hit, _straight_through(hits.v, v_s), 0.0)

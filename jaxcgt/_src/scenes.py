@@ -482,7 +482,15 @@ def animation_by_name(name: str):
         return load_animation(name)
     if name in SHARED_ANIMATIONS:
         return shared_animation(name)
+    check_scene_name(name)
+
+
+def check_scene_name(name: str) -> None:
+    """Raise ValueError (with a did-you-mean) unless `animation_by_name` knows ``name``,
+    without building or loading anything."""
     names = sorted(set(BUILTIN_ANIMATIONS) | set(BUILTIN_SCENES))
+    if name in names or name in SHARED_ANIMATIONS or os.path.exists(name):
+        return
     raise ValueError(f"{name!r} is neither a built-in scene ({', '.join(names)}), "
                      f"a shared scene ({', '.join(SHARED_ANIMATIONS)}) nor a file"
                      + did_you_mean(name, names + list(SHARED_ANIMATIONS)))

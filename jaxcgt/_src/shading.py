@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from .mesh import vertex_normals
 from .numerics import safe_div, safe_norm, safe_normalize
-from .triangle import STAND_IN_RAY, STAND_IN_TRIANGLE
+from .record import moller_trumbore, stand_in
 
 __all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
            "shade", "shade_eye_light_scene", "shade_eye_light", "SHADOW_TMAX"]
@@ -70,19 +70,10 @@ def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface
     h3 = hit[:, None]
     p = jnp.maximum(prim, 0)
     f = scene.faces[p]
-    dummy = jnp.asarray(STAND_IN_TRIANGLE, vertices.dtype)
-    v0, v1, v2 = (jnp.where(h3, vertices[f[:, k]], dummy[k]) for k in range(3))
-    o = jnp.where(h3, origins, jnp.asarray(STAND_IN_RAY[0], origins.dtype))
-    d = jnp.where(h3, directions, jnp.asarray(STAND_IN_RAY[1], directions.dtype))
+    tri, o, d = stand_in(hit, vertices[f], origins, directions)
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
-    e1, e2 = v1 - v0, v2 - v0
-    pvec = jnp.cross(d, e2)
-    inv_det = safe_div(1.0, _dot(e1, pvec))
-    tvec = o - v0
-    b1 = _dot(tvec, pvec) * inv_det
-    qvec = jnp.cross(tvec, e1)
-    b2 = _dot(d, qvec) * inv_det
-    t = _dot(e2, qvec) * inv_det
+    t, b1, b2, e1, e2 = moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det))
     b0 = 1.0 - b1 - b2
     pos = b0[:, None] * v0 + b1[:, None] * v1 + b2[:, None] * v2
     ng = safe_normalize(jnp.cross(e1, e2))

@@ -95,6 +95,29 @@ PEERS = {"embree (embreex, via trimesh)": _peer_embree, "open3d RaycastingScene"
          "trimesh ray_triangle": _peer_trimesh, "mitsuba 3 llvm_ad_rgb": _peer_mitsuba}
 
 
+def _with_peers(rows, v, f, o, d, runs, ours):
+    """``rows`` (jaxcgt's, the first one the reference) and a row per peer on the same rays
+    ``o, d``: build and cast time, Mrays/s, the share of rays on which it hits the same
+    triangle as ``ours``, and the ratios of the first row to it."""
+    n = len(o)
+    for peer, fn in PEERS.items():
+        try:
+            pb, pc, prim, idx = fn(v, f, o, d, runs)
+        except ImportError as err:
+            rows.append({"tracer": peer, "skipped": f"not installed ({err.name}); "
+                         "pip install 'jaxcgt[bench]'"})
+            continue
+        mine = ours if idx is None else ours[idx]
+        rows.append({"tracer": peer, "build_ms": 1e3 * pb, "cast_ms": 1e3 * pc,
+                     "mrays_s": n / pc / 1e6, "agree": float(np.mean(prim == mine)),
+                     "rays_timed": n if idx is None else len(idx)})
+    for r in rows[1:]:
+        if "mrays_s" in r:
+            r["jaxcgt_over_peer"] = rows[0]["mrays_s"] / r["mrays_s"]
+            r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
+    return rows
+
+
 def bench_peers(name, width, height, runs, packet=8):
     """jaxcgt's CGT next to the peers on the same rays: build and cast time, Mrays/s, the
     ratio jaxcgt / peer and the share of rays on which the peer hits the same triangle."""
@@ -114,23 +137,8 @@ def bench_peers(name, width, height, runs, packet=8):
     rows = [{"tracer": f"jaxcgt CGT {packet}x{packet}", "levels": grid.levels,
              "build_ms": 1e3 * build, "cast_ms": 1e3 * cast, "mrays_s": n / cast / 1e6,
              "agree": 1.0}]
-    for peer, fn in PEERS.items():
-        try:
-            pb, pc, prim, idx = fn(v, f, o, d, runs)
-        except ImportError as err:
-            rows.append({"tracer": peer, "skipped": f"not installed ({err.name}); "
-                         "pip install 'jaxcgt[bench]'"})
-            continue
-        mine = ours if idx is None else ours[idx]
-        rows.append({"tracer": peer, "build_ms": 1e3 * pb, "cast_ms": 1e3 * pc,
-                     "mrays_s": n / pc / 1e6, "agree": float(np.mean(prim == mine)),
-                     "rays_timed": n if idx is None else len(idx)})
-    for r in rows[1:]:
-        if "mrays_s" in r:
-            r["jaxcgt_over_peer"] = rows[0]["mrays_s"] / r["mrays_s"]
-            r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
     return {"scene": name, "triangles": mesh.num_triangles, "width": width, "height": height,
-            "rows": rows}
+            "rows": _with_peers(rows, v, f, o, d, runs, ours)}
 
 
 def incoherent_rays(mesh, n, seed=0):
@@ -173,18 +181,5 @@ def bench_incoherent(name="bunny", n=100_003, runs=3):
                      "agree": float(np.mean(np.asarray(hits.prim) == ours)),
                      "hit_share": float(np.mean(np.asarray(hits.prim) >= 0)),
                      "mismatches": validate(grid, o, d, hits, f"{name}/incoherent/{method}")})
-    for peer, fn in PEERS.items():
-        try:
-            pb, pc, prim, idx = fn(v, f, o, d, runs)
-        except ImportError as err:
-            rows.append({"tracer": peer, "skipped": f"not installed ({err.name})"})
-            continue
-        mine = ours if idx is None else ours[idx]
-        rows.append({"tracer": peer, "build_ms": 1e3 * pb, "cast_ms": 1e3 * pc,
-                     "mrays_s": n / pc / 1e6, "agree": float(np.mean(prim == mine)),
-                     "rays_timed": n if idx is None else len(idx)})
-    for r in rows[1:]:
-        if "mrays_s" in r:
-            r["jaxcgt_over_peer"] = rows[0]["mrays_s"] / r["mrays_s"]
-            r["build_ratio"] = rows[0]["build_ms"] / r["build_ms"]
-    return {"scene": name, "triangles": mesh.num_triangles, "rays": n, "rows": rows}
+    return {"scene": name, "triangles": mesh.num_triangles, "rays": n,
+            "rows": _with_peers(rows, v, f, o, d, runs, ours)}
