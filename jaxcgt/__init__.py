@@ -4,8 +4,8 @@ Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebu
 `camera` (primary rays in packet order), `cgt` / `dda` / `brute` (traversals), `triangle`
 (watertight ray/triangle test), `config` (what a query or frame is asked to do), `query`
 (the `intersect` / `occluded` API), `scene` (static structure vs per-frame data, lights),
-`shading`, `render` (full frames), `image` (PNG, GIF, MP4 out), `animation` (keyframes,
-rigid motion), `scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
+`shading`, `render` (full frames), `image` (PNG, GIF, MP4 out), `gltf` (skins, morph
+targets and glTF animation channels in JAX), `animation` (keyframes, rigid motion), `scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
 (tiles and pixels over devices), `distributed` (one frame over processes), `farm` (frames
 over Dask workers).
 
@@ -26,6 +26,8 @@ from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.farm import FarmReport, farm, local_cluster
 from ._src.build import LEVELS, build_grid, grid_buckets
+from ._src.gltf import (GltfFile, GltfMotion, Pose, axis_angle_quaternion, quaternion_multiply,
+                        read_gltf)
 from ._src.grid import Grid, build_grid_static, grid_resolution
 from ._src.hits import Hits
 from ._src.mesh import Mesh, load_mesh
@@ -60,6 +62,7 @@ __all__ = [
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
     "AnimationRenderer", "FrameTiming", "animate",
+    "read_gltf", "GltfFile", "GltfMotion", "Pose", "axis_angle_quaternion", "quaternion_multiply",
     # scale-out
     "configure_host_devices", "configure_compilation_cache", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
     "local_cluster", "animation_by_name",

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
+from .gltf import read_gltf
 from .mesh import Mesh, check_file, read_trimesh
 from .scene import (Frame, Lights, Material, Scene, headlight, load_scene, make_scene,
                     trimesh_parts)
@@ -193,14 +194,19 @@ def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="sc
                                 for m, s in zip(motions, statics)])
     anim = Animation(scene=scene, vertices=vertices, camera=camera, lights=lights,
                      duration=duration, fps=fps, name=name)
-    if camera is None or lights is None:
+    return _default_view(anim)
+
+
+def _default_view(anim: Animation) -> Animation:
+    """Fill in a missing camera (fixed, framing what a few frames hold) and a headlight."""
+    if anim.camera is None or anim.lights is None:
         lo, hi = anim.bounds()
         pts = np.concatenate([np.asarray(anim.vertices(t)) for t in
                               np.linspace(0, anim.duration, 4, endpoint=False)])
         cam = view_camera(lo, hi, points=pts)
-        if camera is None:
+        if anim.camera is None:
             anim.camera = cam
-        if lights is None:
+        if anim.lights is None:
             anim.lights = headlight(cam, float(np.linalg.norm(hi - lo)), bounds=(lo, hi))
     return anim
 
@@ -326,9 +332,15 @@ def _sibling_texture(path, num_vertices):
 
 
 def load_animation(path, material: Material | None = None, fps: float = 24.0,
-                   texture_from="auto") -> Animation:
+                   texture_from="auto", clip=None, loop: bool = True) -> Animation:
     """An `Animation` from a file.
 
+    - ``.glb`` / ``.gltf``: the file's own animation (`jaxcgt.read_gltf`): skins, morph
+      targets and node animation evaluated in JAX every frame (``anim.vertices`` is a
+      `GltfMotion`: ``pose(t)`` and a differentiable ``skin(pose)``), textures and UVs as
+      `load_scene` reads them. ``clip``: which animation, by name or index (default: the
+      first); ``loop``: times past its end wrap round. Frame times count from the clip's
+      first key. A file without animations is its rest pose seen by an orbiting camera.
     - ``.npz`` bake (``faces (F, 3)``, ``vertices (K, V, 3)``, optional ``times (K,)``):
       keyframes, looped; without ``times`` the keys are ``1 / fps`` apart. ``texture_from``:
       a mesh file with the same vertex order whose UVs and texture to use (e.g. the glTF the
@@ -340,6 +352,18 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
 
     path = os.fspath(path)
     material = material or Material(specular=(0.2, 0.2, 0.2))
+    stem = os.path.splitext(os.path.basename(path))[0]
+    if path.lower().endswith((".glb", ".gltf")):
+        file = read_gltf(path, material)
+        motion = file.motion(clip, loop=loop)
+        if motion.duration > 0:
+            scene, _ = make_scene(file.parts)
+            name = stem if len(file.clips) < 2 else f"{stem} {motion.clip.name}"
+            return _default_view(Animation(scene=scene, vertices=motion, camera=None,
+                                           lights=None, duration=motion.duration, fps=fps,
+                                           name=name))
+        scene, v = make_scene(file.parts)
+        return _orbiting(scene, v, fps, stem)
     if path.endswith(".npz"):
         keys, faces, times = _read_bake(path, fps)
         kf = Keyframes(times - times[0], keys)
@@ -362,10 +386,15 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
         return compose([part], duration=duration, fps=fps,
                        name=os.path.splitext(os.path.basename(path))[0])
     scene, v = load_scene(path, material)
+    return _orbiting(scene, v, fps, stem)
+
+
+def _orbiting(scene, v, fps, name) -> Animation:
+    """A static scene seen by a camera circling it once in four seconds."""
     lo, hi = np.asarray(v).min(0), np.asarray(v).max(0)
     cam = orbit_camera(lo, hi)
 
     def lights(t):
         return headlight(cam(t), float(np.linalg.norm(hi - lo)), bounds=(lo, hi))
     return Animation(scene=scene, vertices=lambda t: v, camera=cam, lights=lights,
-                     duration=4.0, fps=fps, name=os.path.splitext(os.path.basename(path))[0])
+                     duration=4.0, fps=fps, name=name)
