@@ -5,7 +5,8 @@ Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebu
 (watertight ray/triangle test), `config` (what a query or frame is asked to do), `query`
 (the `intersect` / `occluded` API), `scene` (static structure vs per-frame data, lights),
 `shading`, `render` (full frames), `image` (PNG, GIF, MP4 out), `gltf` (skins, morph
-targets and glTF animation channels in JAX), `animation` (keyframes, rigid motion), `scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
+targets and glTF animation channels in JAX), `animation` (keyframes, rigid motion),
+`scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
 (tiles and pixels over devices), `distributed` (one frame over processes), `farm` (frames
 over Dask workers).
 

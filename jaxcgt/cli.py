@@ -42,9 +42,9 @@ def _host_devices(count):
         pass
 
 
-def _animation(name):
+def _animation(name, clip=None):
     try:
-        return animation_by_name(name)
+        return animation_by_name(name, clip)
     except FileNotFoundError as err:
         if name in SHARED_ANIMATIONS:
             raise SystemExit(f"jaxcgt: {name!r} needs the shared scenes: {err}") from None
@@ -60,7 +60,7 @@ def _render(args):
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                local_devices=args.devices)
     check_image_path(args.output)          # before any work: no render ends in a bad name
-    anim = _animation(args.scene)
+    anim = _animation(args.scene, _clip(args.clip))
     r = AnimationRenderer(anim, args.width, args.height, config=_config(args))
     if jax.process_index() == 0:
         print(f"jaxcgt: rendering {anim.name} (a first run compiles for up to a minute; "
@@ -85,16 +85,16 @@ def _render(args):
 
 def _animate(args):
     check_video_path(args.output)                # before any work
-    anim = _animation(args.scene)
+    anim = _animation(args.scene, _clip(args.clip))
     stats = animate(anim, args.output, frames=args.frames, width=args.width,
                     height=args.height, config=_config(args), fps=args.fps,
                     frames_dir=args.frames_dir, progress=not args.quiet)
     print(f"{anim.name}: {anim.scene.num_triangles} triangles, {len(stats)} frames "
           f"{args.width}x{args.height} {args.mode} -> {args.output}")
-    print("frame   build ms  primary ms  shade ms  shadows ms  total ms     refs")
+    print("frame  motion ms   build ms  primary ms  shade ms  shadows ms  total ms     refs")
     for k, s in enumerate(stats):
-        print(f"{k:5d} {1e3 * s.build:10.1f} {1e3 * s.primary:11.1f} {1e3 * s.shade:9.1f} "
-              f"{1e3 * s.shadows:11.1f} {1e3 * s.total:9.1f} {s.refs:8d}")
+        print(f"{k:5d} {1e3 * s.motion:10.1f} {1e3 * s.build:10.1f} {1e3 * s.primary:11.1f} "
+              f"{1e3 * s.shade:9.1f} {1e3 * s.shadows:11.1f} {1e3 * s.total:9.1f} {s.refs:8d}")
     if len(stats) > 1:
         rest = stats[1:]
         mean = sum(s.total for s in rest) / len(rest)
@@ -112,7 +112,8 @@ def _farm(args):
                       height=args.height, config=_config(args), workers=args.workers,
                       scheduler=args.scheduler,
                       devices_per_worker=args.devices or 1,
-                      output=args.output, fps=args.fps, progress=not args.quiet)
+                      output=args.output, fps=args.fps, progress=not args.quiet,
+                      clip=_clip(args.clip))
     except ImportError as err:
         raise SystemExit(f"jaxcgt: {err}") from None
     print(f"{args.scene}: {report.frames} frames in {report.frames_dir}: rendered "
@@ -122,8 +123,17 @@ def _farm(args):
           + (f" -> {args.output}" if args.output else ""))
 
 
+def _clip(text):
+    """``--clip``: an animation's name, or its index in the file."""
+    return int(text) if text is not None and text.lstrip("-").isdigit() else text
+
+
 def _common(p, default_mode):
-    p.add_argument("scene", help="built-in or shared scene name, .npz bake or mesh path")
+    p.add_argument("scene", help="built-in or shared scene name, .npz bake or mesh path "
+                   "(.glb / .gltf: skinned, morphing and node animation)")
+    p.add_argument("--clip", default=None,
+                   help="which animation of a .glb / .gltf file: its name or index "
+                   "(default: the first)")
     p.add_argument("--width", type=int, default=512, help="image width in pixels")
     p.add_argument("--height", type=int, default=512, help="image height in pixels")
     d = RenderConfig()

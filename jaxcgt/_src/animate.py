@@ -31,7 +31,10 @@ __all__ = ["AnimationRenderer", "animate", "FrameTiming"]
 
 @dataclasses.dataclass
 class FrameTiming:
-    """Seconds spent on one frame, by stage; ``refs`` references, ``capacity`` bucket."""
+    """Seconds spent on one frame, by stage; ``refs`` references, ``capacity`` bucket.
+
+    ``motion``: evaluating the frame's vertices, camera and lights (a glTF scene's
+    skinning); ``total`` includes it."""
 
     time: float
     build: float
@@ -41,6 +44,7 @@ class FrameTiming:
     total: float
     refs: int
     capacity: int
+    motion: float = 0.0
 
 
 class AnimationRenderer:
@@ -89,9 +93,10 @@ class AnimationRenderer:
 
     def render(self, t):
         """``(image (H, W, 3), FrameTiming)`` of the frame at time ``t``."""
-        scene, frame = self.animation.scene, self.animation.frame(t)
-        timings = {}
         start = time.perf_counter()
+        scene, frame = self.animation.scene, self.animation.frame(t)
+        jax.block_until_ready(frame.vertices)
+        timings = {"motion": time.perf_counter() - start}
         check_frame(scene, frame, self.width, self.height, self.config.mode)   # once
         grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
                              **self.buckets)
@@ -99,7 +104,7 @@ class AnimationRenderer:
         self.buckets = {k: max(v, grown[k]) if k.endswith("capacity") else v
                         for k, v in self.buckets.items()}
         jax.block_until_ready(grid)
-        timings["build"] = time.perf_counter() - start
+        timings["build"] = time.perf_counter() - start - timings["motion"]
         rgb = render_tiled(scene, frame, self.width, self.height, self.config, grid,
                            timings)[0]
         img = untile(rgb, self.width, self.height, self.config.packet_size)
@@ -108,7 +113,8 @@ class AnimationRenderer:
                                 primary=timings.get("primary", 0.0),
                                 shade=timings.get("shade", 0.0),
                                 shadows=timings.get("shadows", 0.0), total=total,
-                                refs=int(grid.num_refs), capacity=grid.capacity)
+                                refs=int(grid.num_refs), capacity=grid.capacity,
+                                motion=timings["motion"])
 
 
 def animate(animation: Animation, output=None, *, frames: int | None = None, width: int = 256,

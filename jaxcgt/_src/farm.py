@@ -76,6 +76,7 @@ class _Job:
     width: int
     height: int
     options: tuple          # AnimationRenderer keyword arguments, sorted items
+    clip: object = None     # a glTF scene's animation (name or index) when scene is a name
 
 
 _RENDERERS: dict = {}      # per worker process: job token -> AnimationRenderer
@@ -84,7 +85,7 @@ _RENDERERS: dict = {}      # per worker process: job token -> AnimationRenderer
 def _renderer(job: _Job, scene):
     r = _RENDERERS.get(job.token)
     if r is None:
-        anim = animation_by_name(scene) if isinstance(scene, str) else scene
+        anim = animation_by_name(scene, job.clip) if isinstance(scene, str) else scene
         r = AnimationRenderer(anim, job.width, job.height, **dict(job.options))
         _RENDERERS.clear()                     # one job at a time per worker
         _RENDERERS[job.token] = r
@@ -166,12 +167,14 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
          height: int = 256, config: RenderConfig | None = None, mode: str | None = None,
          method: str | None = None, packet_size: int | None = None, workers: int = 2, devices_per_worker: int = 1, scheduler=None,
          pin: bool | None = None, output=None,
-         fps: float | None = None, progress: bool = True, **renderer_kw) -> FarmReport:
+         fps: float | None = None, progress: bool = True, clip=None,
+         **renderer_kw) -> FarmReport:
     """Render ``frames`` frames of ``scene`` on Dask workers into ``frames_dir``.
 
     Args:
       scene: a name `jaxcgt.cli` knows (a built-in or shared scene, an ``.npz`` or mesh
         path: each worker builds it itself) or an `Animation` (sent to each worker once).
+      clip: which animation of a named glTF file (name or index; default: its first).
       config, mode, method, packet_size: as in `jaxcgt.render_frame` (``renderer_kw``
         go to each worker's `AnimationRenderer`).
       scheduler: None for a `local_cluster` of ``workers`` processes; a Dask scheduler
@@ -193,7 +196,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     except ImportError as err:
         raise ImportError("the farm needs Dask: pip install 'jaxcgt[farm]'") from err
     if isinstance(scene, str):
-        anim = animation_by_name(scene)
+        anim = animation_by_name(scene, clip)
     elif isinstance(scene, Animation):
         anim = scene
     else:
@@ -207,7 +210,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size)
     options = dict(config=config, **renderer_kw)
     job = _Job(token=uuid.uuid4().hex, frames_dir=frames_dir, width=int(width),
-               height=int(height), options=tuple(sorted(options.items())))
+               height=int(height), options=tuple(sorted(options.items())), clip=clip)
     todo = [k for k in range(len(times)) if not os.path.exists(frame_path(frames_dir, k))]
     skipped = sorted(set(range(len(times))) - set(todo))
     start = time.perf_counter()

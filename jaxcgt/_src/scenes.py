@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from .animation import (Keyframes, RigidMotion, compose, flying_objects, load_animation,
+from .animation import (RigidMotion, compose, flying_objects, load_animation,
                         rotation)
 from .camera import Camera
 from .errors import did_you_mean
@@ -401,11 +401,11 @@ def shared_animation(name: str, root=None):
 
     ``toasters`` (the 56 rigid parts of utah_toasters flying about: the paper's Toys),
     ``horse_poses`` (16.8K deforming keyframes, Hand-sized), ``brainstem`` (62K skinned
-    bake: Poser-sized),
-    ``fox``, ``horse_gallop`` (textured / morph bakes) and ``fairy`` (a static cathedral,
+    glTF: Poser-sized), ``fox`` (skinned and textured glTF, its "Run" clip),
+    ``horse_gallop`` (a morph-target glTF) and ``fairy`` (a static cathedral,
     ``mcguire_sibenik``, with the fox and the horse running through it: Fairy-Forest-like).
+    The glTF characters are skinned and morphed in JAX every frame (`jaxcgt.read_gltf`).
     """
-
 
     r = shared_root(root)
     p = lambda *a: os.path.join(r, *a)                               # noqa: E731
@@ -415,19 +415,15 @@ def shared_animation(name: str, root=None):
     if name == "horse_poses":
         return load_animation(p("sumner_horse_poses", "horse_poses_frames.npz"), fps=4.0)
     if name == "brainstem":
-        return load_animation(p("gltf_brainstem", "BrainStem_24fps_first48.npz"))
+        return load_animation(p("gltf_brainstem", "BrainStem_nodraco.glb"))
     if name == "fox":
-        return load_animation(p("gltf_fox", "Fox_anim2_Run_30fps.npz"), fps=30.0,
-                              texture_from=p("gltf_fox", "Fox.glb"))
+        return load_animation(p("gltf_fox", "Fox.glb"), fps=30.0, clip="Run")
     if name == "horse_gallop":
-        return load_animation(p("gltf_threejs_horse_morph", "Horse_gallop_30fps.npz"),
-                              fps=30.0)
+        return load_animation(p("gltf_threejs_horse_morph", "Horse.glb"), fps=30.0)
     if name == "fairy":
         env = load_mesh(p("mcguire_sibenik", "sibenik.ply"))
-        fox = load_animation(p("gltf_fox", "Fox_anim2_Run_30fps.npz"), fps=30.0,
-                             texture_from=p("gltf_fox", "Fox.glb"))
-        horse = np.load(p("gltf_threejs_horse_morph", "Horse_gallop_30fps.npz"))
-        hk = Keyframes(horse["times"] - horse["times"][0], horse["vertices"])
+        fox = load_animation(p("gltf_fox", "Fox.glb"), fps=30.0, clip="Run")
+        horse = load_animation(p("gltf_threejs_horse_morph", "Horse.glb"), fps=30.0)
         floor = -12.9
         duration = 4.0
 
@@ -438,12 +434,12 @@ def shared_animation(name: str, root=None):
                                   centre[1] + radius * np.sin(a)]), -a)
             return path
         fox_motion = _placed(fox.vertices, 0.03, np.pi, circle(3.0, (-6.0, 0.0), 1.2, 0.0))
-        horse_motion = _placed(hk, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0))
+        horse_motion = _placed(horse.vertices, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0))
         parts = [(env, Material(diffuse=(0.75, 0.7, 0.62), smooth=False), None),
                  (Mesh(vertices=fox_motion(0.0), faces=fox.scene.faces),
                   Material(diffuse=(1, 1, 1), texture=_first_texture(fox.scene)), fox_motion,
                   np.asarray(fox.scene.uvs)),
-                 (Mesh(vertices=horse_motion(0.0), faces=horse["faces"]),
+                 (Mesh(vertices=horse_motion(0.0), faces=horse.scene.faces),
                   Material(diffuse=(0.55, 0.35, 0.2), specular=(0.2, 0.2, 0.2)), horse_motion)]
         cam = Camera(eye=np.array([-17.5, -9.0, 0.0], np.float32),
                      target=np.array([0.0, -11.5, 0.0], np.float32),
@@ -464,9 +460,14 @@ def _first_texture(scene):
 SHARED_ANIMATIONS = ("toasters", "horse_poses", "brainstem", "fox", "horse_gallop", "fairy")
 
 
-def animation_by_name(name: str):
+def animation_by_name(name: str, clip=None):
     """The `Animation` a command line or a farm worker means by ``name``: a built-in
-    animation or scene, an ``.npz`` bake or mesh file, or a shared-mesh scene."""
+    animation or scene, an ``.npz`` bake or mesh file, or a shared-mesh scene. ``clip``:
+    which animation of a glTF file (name or index)."""
+    if clip is not None and not (os.path.exists(name) and
+                                 name.lower().endswith((".glb", ".gltf"))):
+        raise ValueError(f"a clip ({clip!r}) chooses an animation of a .glb / .gltf file, "
+                         f"and {name!r} is not one")
 
 
     if name in BUILTIN_ANIMATIONS:
@@ -479,7 +480,7 @@ def animation_by_name(name: str):
             view = {"camera": cam, "lights": headlight(cam, 4.0)}
         return compose([(mesh, Material(specular=(0.3, 0.3, 0.3)), None)], name=name, **view)
     if os.path.exists(name):
-        return load_animation(name)
+        return load_animation(name, clip=clip)
     if name in SHARED_ANIMATIONS:
         return shared_animation(name)
     check_scene_name(name)

@@ -73,15 +73,16 @@ def markdown(result):
 
 
 def markdown_animated(rows):
-    lines = ["| scene | paper scene | tris | grid | build ms | raycast fps | full fps | "
+    lines = ["| scene | paper scene | tris | grid | motion ms | build ms | raycast fps | full fps | "
              "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pr, pf = PAPER_FPS[r["paper_scene"]]
         rc, fu = r["raycast"], r["full"]
         lines.append(
             f"| {r['scene']} | {r['paper_scene']} | {r['triangles']} | "
-            f"{'x'.join(map(str, r['resolution']))} | {r['build_ms']:.1f} | {rc['fps']:.2f} | "
+            f"{'x'.join(map(str, r['resolution']))} | {fu.get('motion_ms', 0.0):.1f} | "
+            f"{r['build_ms']:.1f} | {rc['fps']:.2f} | "
             f"{fu['fps']:.2f} | {fu['primary_ms']:.0f} / {fu['shade_ms']:.0f} / "
             f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} |")
     return "\n".join(lines)

@@ -149,6 +149,7 @@ def bench_animated(name, width, height, frames, packet=8):
         med = lambda key: statistics.median(getattr(x, key) for x in stats)  # noqa: E731
         out["resolution"] = list(r.resolution)
         out[mode] = {"ms": 1e3 * med("total"), "fps": 1.0 / med("total"),
+                     "motion_ms": 1e3 * med("motion"),
                      "build_ms": 1e3 * med("build"), "primary_ms": 1e3 * med("primary"),
                      "shade_ms": 1e3 * med("shade"), "shadows_ms": 1e3 * med("shadows"),
                      "refs": [x.refs for x in [first] + stats],
