@@ -239,8 +239,9 @@ def _sample_channels(ch: Channels, t):
     def one(times, values, interp, count):
         last = count - 1
         tc = jnp.clip(t, times[0], times[last])
-        real = jnp.arange(K) < count
-        k = jnp.clip(jnp.sum((times <= tc) & real) - 1, 0, jnp.maximum(count - 2, 0))
+        real = jnp.arange(K, dtype=count.dtype) < count
+        below = jnp.sum((times <= tc) & real, dtype=count.dtype)
+        k = jnp.clip(below - 1, 0, jnp.maximum(count - 2, 0))
         k1 = jnp.minimum(k + 1, last)
         t0, t1 = times[k], times[k1]
         dt = t1 - t0
@@ -315,11 +316,12 @@ class GltfMotion:
 
     def _time(self, t):
         if self.clip is None:
-            return jnp.float32(0.0)
-        t = jnp.asarray(t, jnp.float32)
+            return np.float32(0.0)
+        xp = jnp if isinstance(t, jax.Array) else np     # a frame's time: no device work
+        t = xp.asarray(t, np.float32)
         if self.loop and self.clip.duration > 0:
-            t = jnp.mod(t, jnp.float32(self.clip.duration))
-        return self.clip.start + t
+            t = xp.mod(t, np.float32(self.clip.duration))
+        return np.float32(self.clip.start) + t
 
     def pose(self, t) -> Pose:
         if self.clip is None:
