@@ -175,7 +175,7 @@ def test_morph_targets_blend_by_weights_sparse_targets_too(tmp_path):
     prim["targets"] = [{"POSITION": g.accessor(d0)},
                        {"POSITION": g.sparse_accessor(3, [2], [[0.0, 5.0, 0.0]])}]
     g.doc["meshes"][mesh]["weights"] = [0.5, 0.5]
-    still = g.node(root=True, mesh=mesh, weights=[0.25, 0.0])     # the node's own weights win
+    g.node(root=True, mesh=mesh, weights=[0.25, 0.0])     # the node's own weights win
     moving = g.node(root=True, mesh=mesh, translation=[3.0, 0.0, 0.0])
     g.animation([(moving, "weights", [0.0, 1.0], np.array([[0.0, 1.0], [1.0, 0.0]]),
                   "LINEAR")])

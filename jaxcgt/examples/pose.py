@@ -73,7 +73,7 @@ def solve(steps: int = 100, size: int = 48, lr: float = 0.03, path=None,
             # pose (silhouettes are not differentiated)
             both = b["hit"] & target["hit"]
             err = jnp.where(both, b["depth"] - target["depth"], 0.0)
-            return jnp.sum(err ** 2) / jnp.maximum(jnp.sum(both), 1)
+            return jnp.sum(err ** 2) / jnp.maximum(jnp.sum(both, dtype=err.dtype), 1.0)
         return jax.value_and_grad(loss)(x)
 
     x = jnp.zeros_like(jnp.asarray(TRUE))
