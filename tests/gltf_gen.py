@@ -90,9 +90,38 @@ class Gltf:
                                      "target": {"node": node, "path": path}})
         self.doc.setdefault("animations", []).append(anim)
 
-    def save(self, path):
+    def texture(self, rgb, uri=None) -> int:
+        """A PNG texture of ``rgb (H, W, 3) uint8``: in the buffer, or a file ``uri`` beside
+        the document (written by `save`)."""
+        import io
+
+        from PIL import Image
+        png = io.BytesIO()
+        Image.fromarray(np.asarray(rgb, np.uint8)).save(png, format="PNG")
+        image = {"uri": uri} if uri else {"bufferView": self._view(png.getvalue()),
+                                           "mimeType": "image/png"}
+        self.doc.setdefault("images", []).append(image)
+        self.files = dict(getattr(self, "files", {}), **({uri: png.getvalue()} if uri else {}))
+        self.doc.setdefault("textures", []).append({"source": len(self.doc["images"]) - 1})
+        return len(self.doc["textures"]) - 1
+
+    def save(self, path, external_buffer=None):
+        """Write ``path`` (``.glb``, or ``.gltf`` with the buffer in a data URI or in the
+        file ``external_buffer`` beside it)."""
+        import os
         path = str(path)
-        if path.endswith(".glb"):
+        from urllib.parse import unquote
+        for uri, data in getattr(self, "files", {}).items():
+            with open(os.path.join(os.path.dirname(path), unquote(uri)), "wb") as fh:
+                fh.write(data)
+        if external_buffer:
+            with open(os.path.join(os.path.dirname(path), external_buffer), "wb") as fh:
+                fh.write(bytes(self.bin))
+            doc = dict(self.doc, buffers=[{"byteLength": len(self.bin),
+                                           "uri": external_buffer}])
+            with open(path, "w") as fh:
+                json.dump(doc, fh)
+        elif path.endswith(".glb"):
             doc = dict(self.doc, buffers=[{"byteLength": len(self.bin)}])
             js = json.dumps(doc).encode()
             js += b" " * (-len(js) % 4)

@@ -67,6 +67,24 @@ def test_the_fox_keeps_its_texture_and_uvs_as_load_scene_reads_them():
     assert anim.name == "Fox Run" and anim.scene.materials.texture.shape[1:3] == (1024, 1024)
 
 
+@pytest.mark.parametrize("external", [False, True])
+def test_textures_and_uvs_come_from_the_buffer_or_files_beside_it(tmp_path, external):
+    g = Gltf()
+    rgb = np.random.default_rng(0).integers(0, 256, (4, 8, 3)).astype(np.uint8)
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.25]], np.float32)
+    mesh = g.mesh(TRIANGLE, [0, 1, 2], material=0)
+    g.doc["meshes"][mesh]["primitives"][0]["attributes"]["TEXCOORD_0"] = g.accessor(uv)
+    tex = g.texture(rgb, uri="skin%20texture.png" if external else None)
+    g.doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": tex},
+                                                    "baseColorFactor": [0.5, 1.0, 1.0, 1.0]}}]
+    g.node(root=True, mesh=mesh)
+    path = g.save(tmp_path / "textured.gltf", external_buffer="data.bin" if external else None)
+    (_, material, got_uv), = jaxcgt.read_gltf(path).parts
+    np.testing.assert_array_equal(material.texture, rgb)
+    assert material.diffuse == (0.5, 1.0, 1.0)
+    np.testing.assert_array_equal(got_uv, np.c_[uv[:, 0], 1 - uv[:, 1]])   # v up, as OBJ
+
+
 # ---- interpolation modes, on written files ------------------------------------------
 
 def _one_triangle_per_channel(tmp_path, channels, suffix=".gltf"):

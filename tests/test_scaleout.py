@@ -17,6 +17,7 @@ import jaxcgt
 from jaxcgt._src.devices import pixel_plan
 from jaxcgt._src.farm import JOURNAL, farm, frame_path, local_cluster
 from jaxcgt._src.image import to_uint8
+from conftest import shared_scene
 
 
 def _free_port():
@@ -182,3 +183,17 @@ def test_farm_command_line_renders_and_assembles_a_gif(tmp_path, capsys):
     assert (tmp_path / "m.gif").stat().st_size > 0
     main(args[:-2])
     assert "rendered 0, already there 3" in capsys.readouterr().out
+
+
+def test_farm_workers_play_the_chosen_clip_of_a_glb(tmp_path):
+    path = shared_scene("gltf_fox", "Fox.glb")
+    report = farm(path, tmp_path / "f", frames=2, width=24, height=16, mode="raycast",
+                  workers=1, clip="Walk", progress=False)
+    assert sorted(report.rendered) == [0, 1]
+    anim = jaxcgt.load_animation(path, clip="Walk")
+    r = jaxcgt.AnimationRenderer(anim, 24, 16, mode="raycast")
+    for k, t in enumerate(anim.times(2)):
+        with Image.open(tmp_path / "f" / f"frame_{k:04d}.png") as im:
+            np.testing.assert_array_equal(np.asarray(im), to_uint8(r.render(t)[0]))
+    with pytest.raises(ValueError, match="no animation named 'Wakl'"):
+        farm(path, tmp_path / "g", frames=1, clip="Wakl")
