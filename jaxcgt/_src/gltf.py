@@ -56,10 +56,11 @@ _PATHS = ("translation", "rotation", "scale", "weights")
 class Pose:
     """Node-local transforms of every node and the morph weights of every morphed node.
 
-    ``translation (N, 3)``, ``rotation (N, 4)`` (unit quaternions ``x, y, z, w``, as glTF
-    stores them), ``scale (N, 3)``, ``weights (W,)``: node ``n``'s weights are
-    ``weights[rig.weight_offset[n]:][:its target count]``. A pytree: differentiate
-    `skin` with respect to any field.
+    ``translation (N, 3)``, ``rotation (N, 4)`` (quaternions ``x, y, z, w``, as glTF stores
+    them, used as written: keep them unit, e.g. by turning a joint with
+    ``quaternion_multiply(axis_angle_quaternion(v), q)``), ``scale (N, 3)``, ``weights (W,)``
+    (the morph weights of every morphed mesh node, in the order the scene walk meets them).
+    A pytree: differentiate `skin` with respect to any field.
     """
 
     translation: jax.Array
