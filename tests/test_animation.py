@@ -139,3 +139,58 @@ def test_static_data_is_checked_once_and_each_frame_once(monkeypatch):
     for t in (0.0, 0.1, 0.2):
         r.render(t)
     assert calls == {"faces": 0, "vertices": 3}    # the scene's faces were checked when made
+
+
+def _toys_frames(times):
+    anim = jaxcgt.builtin_animation("toys")
+    return anim, [anim.frame(t) for t in times]
+
+
+def test_a_plain_build_and_intersect_loop_compiles_nothing_after_the_first_frames():
+    from jaxcgt._src.build import default_resolution
+
+    anim, frames = _toys_frames([0.0, 0.3, 0.6, 0.9, 1.2])
+    faces = anim.scene.faces
+    heuristic = {default_resolution(np.asarray(f.vertices)[np.asarray(faces)])
+                 for f in frames}
+    assert len(heuristic) > 1               # the heuristic alone would compile again
+    o, d = frames[0].camera.rays(32, 32, packet_size=8)
+
+    def step(frame):
+        grid = jaxcgt.build_grid(frame.vertices, faces)
+        return grid, jaxcgt.intersect(grid, o, d, packet_size=8)
+    step(frames[0])
+    with count_compiles() as compiles:
+        results = [step(frame) for frame in frames[1:]]
+    assert compiles[0] == 0
+    for grid, hits in results:                        # and the hits are still exact
+        ref = jaxcgt.intersect(grid, o, d, method="brute")
+        np.testing.assert_array_equal(np.asarray(hits.prim), np.asarray(ref.prim))
+        np.testing.assert_array_equal(np.asarray(hits.t), np.asarray(ref.t))
+
+
+def test_render_in_a_loop_compiles_nothing_after_the_first_frames():
+    anim, frames = _toys_frames([0.0, 0.3, 0.6, 0.9])
+    jaxcgt.render(anim.scene, frames[0], 24, 24)
+    with count_compiles() as compiles:
+        images = [jaxcgt.render(anim.scene, f, 24, 24) for f in frames[1:]]
+    assert compiles[0] == 0
+    # the same pictures as grids sized afresh for each frame
+    for f, img in zip(frames[1:], images):
+        grid = jaxcgt.build_grid(f.vertices, anim.scene.faces, reuse=False)
+        np.testing.assert_array_equal(np.asarray(img),
+                                      np.asarray(jaxcgt.render(anim.scene, f, 24, 24,
+                                                               grid=grid)))
+
+
+def test_a_mesh_that_drifts_far_gets_a_structure_of_its_own():
+    from jaxcgt._src.build import REUSE_BAND
+
+    mesh = jaxcgt.builtin_scene("icosphere")
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    a = jaxcgt.build_grid(v, f)
+    assert jaxcgt.build_grid(v * 1.1, f).resolution == a.resolution          # within the band
+    stretched = v * np.array([4.0 * REUSE_BAND, 1.0, 1.0], np.float32)
+    b = jaxcgt.build_grid(stretched, f)
+    assert b.resolution == jaxcgt.build_grid(stretched, f, reuse=False).resolution
+    assert b.resolution != a.resolution

@@ -10,6 +10,7 @@ compiled build.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import jax
@@ -23,13 +24,24 @@ from .numerics import next_pow2
 from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
 
 __all__ = ["build_grid", "build_checked", "grid_buckets", "default_resolution", "build_bytes",
-           "LEVELS"]
+           "LEVELS", "REUSE_BAND"]
 
 #: what ``levels=`` accepts
 LEVELS = (1, 2, "auto")
 
 #: smallest bucket (references, leaves, top references)
 MIN_BUCKET = 1024
+
+#: a build without ``resolution`` or buckets reuses the structure of an earlier build of a
+#: mesh of the same size while its heuristic resolution stays within this factor, per axis,
+#: of the one that structure was chosen for (hysteresis: a loop over moving frames then
+#: compiles nothing new, and a mesh that drifts far gets a structure of its own)
+REUSE_BAND = 1.25
+
+#: how many such structures are remembered (least recently used first out)
+REUSE_SIZE = 16
+
+_RECENT: collections.OrderedDict = collections.OrderedDict()
 
 
 def build_bytes(num_triangles: int, resolution, capacity: int, leaf_capacity: int = 0,
@@ -75,7 +87,7 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
                cells_per_triangle: float = 4.0, capacity: int | None = None,
                leaf_capacity: int | None = None, top_capacity: int | None = None,
                tighten: bool = False, density: float | None = None,
-               memory_budget=None) -> Grid:
+               memory_budget=None, reuse: bool = True) -> Grid:
     """Build a `Grid` over a mesh; grows its buckets instead of dropping triangles.
 
     Args:
@@ -100,6 +112,12 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
       memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
         3/4 of physical memory. A build over budget raises `MemoryBudgetError` before
         allocating (`build_bytes` is the estimate).
+      reuse: with neither ``resolution`` nor buckets given, take the structure (levels,
+        resolution, buckets as a floor) of a recent build of a mesh with as many triangles
+        while the heuristic resolution stays within `REUSE_BAND` of the one it was chosen
+        for, so that ``build_grid(v_k, faces)`` over the frames of an animation, and the
+        traversals of those grids, compile nothing after the first frames. It changes
+        speed, never a hit. False: size every build afresh.
     """
     if faces is None and is_trimesh(vertices):
         vertices = Mesh(vertices)
@@ -114,14 +132,15 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
     return build_checked(vertices, faces, levels=levels, resolution=resolution,
                          cells_per_triangle=cells_per_triangle, capacity=capacity,
                          leaf_capacity=leaf_capacity, top_capacity=top_capacity,
-                         tighten=tighten, density=density, memory_budget=memory_budget)
+                         tighten=tighten, density=density, memory_budget=memory_budget,
+                         reuse=reuse)
 
 
 def build_checked(vertices, faces, *, levels=None, resolution=None,
                   cells_per_triangle: float = 4.0, capacity: int | None = None,
                   leaf_capacity: int | None = None, top_capacity: int | None = None,
                   tighten: bool = False, density: float | None = None,
-                  memory_budget=None) -> Grid:
+                  memory_budget=None, reuse: bool = True) -> Grid:
     """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
     made, a frame's vertices by its per-frame check): no host copy of them here."""
     levels = "auto" if levels is None else levels
@@ -147,10 +166,41 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
     vertices = jnp.asarray(vertices, jnp.float32)
     faces = jnp.asarray(faces, jnp.int32)
     with jax.enable_x64(False):         # 32 bits inside, as the traversals (a float64
-        grid = _build(vertices[faces], traced, levels, resolution,      # gradient check)
-                      cells_per_triangle, capacity, leaf_capacity, top_capacity,
-                      tighten, memory_budget)
+        tris = vertices[faces]                                         # gradient check)
+        free = (resolution is None and capacity is None and leaf_capacity is None
+                and top_capacity is None)
+        if reuse and free and not traced:
+            grid = _build_reusing(tris, levels, cells_per_triangle, tighten, memory_budget)
+        else:
+            grid = _build(tris, traced, levels, resolution, cells_per_triangle, capacity,
+                          leaf_capacity, top_capacity, tighten, memory_budget)
     return dataclasses.replace(grid, vertices=vertices, faces=faces)
+
+
+def _build_reusing(tris, levels, cells_per_triangle, tighten, budget):
+    """`_build` with the structure of a recent build of as many triangles while the
+    heuristic resolution stays within `REUSE_BAND` of the one it was chosen for."""
+    want = default_resolution(tris, cells_per_triangle)
+    key = (int(tris.shape[0]), levels, float(cells_per_triangle), bool(tighten))
+    old = _RECENT.get(key)
+    near = old is not None and all(
+        max(a, b) <= REUSE_BAND * min(a, b) for a, b in zip(old["chosen_for"], want))
+    if near:
+        b = old["buckets"]
+        grid = (_build_uniform(tris, b["resolution"], cells_per_triangle, b["capacity"],
+                               tighten, budget, False) if b["levels"] == 1 else
+                _build_two_level(tris, b["resolution"], b["capacity"], b["leaf_capacity"],
+                                 b["top_capacity"], tighten, budget, False))
+        anchor = old["chosen_for"]
+    else:
+        grid = _build(tris, False, levels, None, cells_per_triangle, None, None, None,
+                      tighten, budget, heuristic=want)
+        anchor = want
+    _RECENT[key] = {"chosen_for": anchor, "buckets": grid_buckets(grid)}
+    _RECENT.move_to_end(key)
+    while len(_RECENT) > REUSE_SIZE:
+        _RECENT.popitem(last=False)
+    return grid
 
 
 def _primal(x):
@@ -163,7 +213,7 @@ def _primal(x):
 
 
 def _build(tris, traced, levels, resolution, cells_per_triangle,
-           capacity, leaf_capacity, top_capacity, tighten, memory_budget):
+           capacity, leaf_capacity, top_capacity, tighten, memory_budget, heuristic=None):
     if resolution is not None:
         resolution = tuple(int(r) for r in resolution)
         if len(resolution) != 3 or min(resolution) < 1:
@@ -178,12 +228,13 @@ def _build(tris, traced, levels, resolution, cells_per_triangle,
     if levels == "auto" and (traced or resolution is not None or capacity is not None):
         levels = 1
     if levels == 1:
-        return _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten,
-                              memory_budget, traced)
+        return _build_uniform(tris, resolution if resolution is not None else heuristic,
+                              cells_per_triangle, capacity, tighten, memory_budget, traced)
     if levels == 2:
         return _build_two_level(tris, resolution, capacity, leaf_capacity, top_capacity,
                                 tighten, memory_budget, traced)
-    one = _build_uniform(tris, None, cells_per_triangle, None, tighten, memory_budget, False)
+    one = _build_uniform(tris, heuristic, cells_per_triangle, None, tighten, memory_budget,
+                         False)
     two = _build_two_level(tris, None, None, None, None, tighten, memory_budget, False)
     return two if prefers_two_levels(one, two) else one
 

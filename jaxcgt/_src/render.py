@@ -224,9 +224,10 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
         `jaxcgt.distributed`).
       grid: a grid over ``frame.vertices`` (built here when None, from scratch: no refit).
         Inside `jax.jit` pass one (built outside, or with static ``resolution`` and
-        ``capacity`` in ``grid_kwargs``). A grid built here takes its resolution from this
-        frame's bounds, so a loop over frames may recompile when they change: animation
-        loops should use `AnimationRenderer`, which fixes the resolution once.
+        ``capacity`` in ``grid_kwargs``). A grid built here keeps the structure of the
+        last frames' grids while this frame's heuristic resolution stays near theirs
+        (`build_grid`'s ``reuse``), so a loop over frames compiles nothing after the first;
+        `AnimationRenderer` fixes the resolution once and pads the buckets.
       timings: a dict to fill with seconds per stage (``build``, ``primary``, ``shade``,
         ``shadows``); stages are then synchronised one by one, which costs a little.
       grid_kwargs: passed to `build_grid` (``resolution``, ``capacity``, ...).
