@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
@@ -194,3 +195,57 @@ def test_a_mesh_that_drifts_far_gets_a_structure_of_its_own():
     b = jaxcgt.build_grid(stretched, f)
     assert b.resolution == jaxcgt.build_grid(stretched, f, reuse=False).resolution
     assert b.resolution != a.resolution
+
+
+def test_srgb_bytes_follow_the_srgb_formula_within_one_level():
+    from jaxcgt._src.image import to_uint8
+
+    rng = np.random.default_rng(0)
+    img = np.concatenate([rng.uniform(-0.5, 1.5, (64, 64, 3)),
+                          rng.uniform(0.0, 0.01, (64, 64, 3))]).astype(np.float32)
+    a = np.clip(img.astype(np.float64), 0.0, 1.0)
+    want = np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055) * 255 + 0.5
+    got = to_uint8(img).astype(np.int64)
+    assert np.abs(got - np.floor(want)).max() <= 1
+    assert np.mean(got == np.floor(want)) > 0.999
+    edges = to_uint8(np.array([[[0.0, 1.0, 2.0], [-1.0, 0.0031308, 0.5]]], np.float32))
+    np.testing.assert_array_equal(edges, [[[0, 255, 255], [0, 10, 188]]])
+    np.testing.assert_array_equal(to_uint8(jnp.asarray(img)), to_uint8(img))   # on device
+
+
+def test_frames_are_written_as_rendered_and_a_failed_run_writes_no_video(tmp_path,
+                                                                         monkeypatch):
+    from jaxcgt._src.image import to_uint8
+
+    anim = jaxcgt.builtin_animation("marbles")
+    jaxcgt.animate(anim, tmp_path / "m.gif", frames=3, width=24, height=16, mode="raycast",
+                   frames_dir=tmp_path / "f", progress=False)
+    r = jaxcgt.AnimationRenderer(anim, 24, 16, mode="raycast")
+    for k, t in enumerate(anim.times(3)):                  # PNG frames are lossless
+        with Image.open(tmp_path / "f" / f"frame_{k:04d}.png") as im:
+            np.testing.assert_array_equal(np.asarray(im), to_uint8(r.render(t)[0]))
+    with Image.open(tmp_path / "m.gif") as im:
+        assert im.n_frames == 3 and im.size == (24, 16)
+    real = jaxcgt.AnimationRenderer.render
+
+    def fails_on_the_third(self, t):
+        if t > anim.times(3)[1]:
+            raise KeyboardInterrupt
+        return real(self, t)
+    monkeypatch.setattr(jaxcgt.AnimationRenderer, "render", fails_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        jaxcgt.animate(anim, tmp_path / "n.gif", frames=3, width=24, height=16,
+                       mode="raycast", frames_dir=tmp_path / "g", progress=False)
+    assert not (tmp_path / "n.gif").exists()               # never a truncated video
+    assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["frame_0000.png",
+                                                                  "frame_0001.png"]
+
+
+def test_a_failed_frame_write_is_raised():
+    from jaxcgt._src.image import FrameWriter
+
+    writer = FrameWriter(frames_dir=None, video=None)
+    writer.frames_dir = "/proc/no-such-dir"                 # cannot be written
+    writer.add(0, np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(OSError):
+        writer.close()

@@ -10,7 +10,6 @@ a triangle).
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 
 from tqdm.auto import tqdm
@@ -21,7 +20,7 @@ import numpy as np
 from .animation import Animation
 from .config import RenderConfig, resolve
 from .build import build_checked, grid_buckets
-from .image import check_video_path, save_image, to_uint8, write_video
+from .image import FrameWriter, check_video_path, to_uint8
 from .numerics import next_pow2
 from .camera import untile
 from .render import check_frame, check_image_size, render_tiled
@@ -135,25 +134,21 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
     r = AnimationRenderer(animation, width, height, **renderer_kw)
     times = animation.times(frames)
     fps = float(fps or animation.fps)
-    if frames_dir is not None:
-        os.makedirs(frames_dir, exist_ok=True)
-    images, stats = [], []
+    stats = []
     # the first frame compiles: it is shown apart, and left out of the bar's rate and ETA
     bar = tqdm(total=1, desc=f"{animation.name}: compiling frame 1", unit="frame",
                disable=not progress)
-    for k, t in enumerate(times):
-        img, timing = r.render(t)
-        stats.append(timing)
-        images.append(to_uint8(img))
-        if frames_dir is not None:
-            save_image(os.path.join(frames_dir, f"frame_{k:04d}.png"), img)
-        if k == 0:
-            bar.update(1)
-            bar.reset(total=len(times) - 1)
-            bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
-        else:
-            bar.update(1)
+    # frames are encoded (sRGB on the device) and written on a thread while the next renders
+    with FrameWriter(output, fps, frames_dir) as writer:
+        for k, t in enumerate(times):
+            img, timing = r.render(t)
+            stats.append(timing)
+            writer.add(k, to_uint8(img))
+            if k == 0:
+                bar.update(1)
+                bar.reset(total=len(times) - 1)
+                bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
+            else:
+                bar.update(1)
     bar.close()
-    if output is not None:
-        write_video(output, images, fps)
     return stats
