@@ -5,6 +5,7 @@ files by an independent NumPy baker); the interpolation modes, the node hierarch
 and morphing against closed forms on small files the tests write (`gltf_gen`).
 """
 
+import dataclasses
 import subprocess
 import sys
 
@@ -41,12 +42,11 @@ def test_shared_characters_agree_with_their_bakes_to_float32_rounding(name):
     file = jaxcgt.read_gltf(shared_scene(folder, glb))
     with np.load(shared_scene(folder, npz)) as z:
         bake = {k: z[k] for k in ("vertices", "faces", "rest_vertices", "times")}
-    offsets = np.cumsum([0] + [len(m.vertices) for m, _, _ in file.parts])[:-1]
-    faces = np.concatenate([np.asarray(m.faces) + o for (m, _, _), o in zip(file.parts,
-                                                                            offsets)])
+    offsets = np.cumsum([0] + [len(p[0].vertices) for p in file.parts])[:-1]
+    faces = np.concatenate([np.asarray(p[0].faces) + o for p, o in zip(file.parts, offsets)])
     np.testing.assert_array_equal(faces, bake["faces"])
     tol = 8 * EPS32 * float(np.abs(bake["vertices"]).max())      # a few float32 roundings
-    rest = np.concatenate([np.asarray(m.vertices) for m, _, _ in file.parts])
+    rest = np.concatenate([np.asarray(p[0].vertices) for p in file.parts])
     np.testing.assert_allclose(rest, bake["rest_vertices"], rtol=0, atol=tol)
     motion = file.motion(clip, loop=False)
     assert motion.clip.name == (clip if isinstance(clip, str) else list(file.clips)[clip or 0])
@@ -57,7 +57,8 @@ def test_shared_characters_agree_with_their_bakes_to_float32_rounding(name):
 
 def test_the_fox_keeps_its_texture_and_uvs_as_load_scene_reads_them():
     path = shared_scene("gltf_fox", "Fox.glb")
-    (mesh, material, uv), = jaxcgt.read_gltf(path).parts
+    (mesh, material, uv, color), = jaxcgt.read_gltf(path).parts
+    assert color is None
     scene, v = jaxcgt.load_scene(path)
     np.testing.assert_array_equal(uv, np.asarray(scene.uvs))
     tex = np.asarray(scene.materials.texture[0])
@@ -79,10 +80,43 @@ def test_textures_and_uvs_come_from_the_buffer_or_files_beside_it(tmp_path, exte
                                                     "baseColorFactor": [0.5, 1.0, 1.0, 1.0]}}]
     g.node(root=True, mesh=mesh)
     path = g.save(tmp_path / "textured.gltf", external_buffer="data.bin" if external else None)
-    (_, material, got_uv), = jaxcgt.read_gltf(path).parts
+    (_, material, got_uv, _), = jaxcgt.read_gltf(path).parts
     np.testing.assert_array_equal(material.texture, rgb)
     assert material.diffuse == (0.5, 1.0, 1.0)
     np.testing.assert_array_equal(got_uv, np.c_[uv[:, 0], 1 - uv[:, 1]])   # v up, as OBJ
+
+
+def test_vertex_colours_multiply_the_albedo(tmp_path):
+    g = Gltf()
+    mesh = g.mesh(TRIANGLE, [0, 1, 2])
+    rgba = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 128]], np.uint8)
+    g.doc["meshes"][mesh]["primitives"][0]["attributes"]["COLOR_0"] = g.accessor(
+        rgba, np.uint8, normalized=True)
+    g.node(root=True, mesh=mesh)
+    path = g.save(tmp_path / "colours.glb")
+    (_, _, _, color), = jaxcgt.read_gltf(path).parts
+    np.testing.assert_array_equal(color, np.eye(3, dtype=np.float32))       # alpha dropped
+    anim = jaxcgt.load_animation(path, material=jaxcgt.Material(specular=(0.0, 0.0, 0.0)))
+    np.testing.assert_array_equal(np.asarray(anim.scene.colors), np.eye(3))
+    # a ray at the triangle's centroid sees the mean of the three colours
+    cam = jaxcgt.Camera(eye=[1 / 3, 1 / 3, 2.0], target=[1 / 3, 1 / 3, 0.0], fov=1.0)
+    frame = jaxcgt.Frame(vertices=anim.frame(0.0).vertices, camera=cam,
+                         lights=jaxcgt.point_lights([[1 / 3, 1 / 3, 1.0]], 1.0))
+    plain = dataclasses.replace(anim.scene, colors=None)
+    rgb = np.asarray(jaxcgt.render(anim.scene, frame, 8, 8, shadows=False))[4, 4]
+    white = np.asarray(jaxcgt.render(plain, frame, 8, 8, shadows=False))[4, 4]
+    np.testing.assert_allclose(rgb / white, [1 / 3, 1 / 3, 1 / 3], rtol=0.05)
+
+
+def test_make_scene_checks_vertex_colours():
+    tri = ((TRIANGLE.astype(np.float32), np.array([[0, 1, 2]], np.int32)), jaxcgt.Material())
+    with pytest.raises(ValueError, match=r"part 0: colors must have shape \(3, 3\)"):
+        jaxcgt.make_scene([tri + (None, np.ones((2, 3)))])
+    with pytest.raises(ValueError, match="finite and non-negative"):
+        jaxcgt.make_scene([tri + (None, -np.ones((3, 3)))])
+    scene, _ = jaxcgt.make_scene([tri + (None, np.full((3, 3), 0.5)), tri])
+    np.testing.assert_array_equal(np.asarray(scene.colors), [[0.5] * 3] * 3 + [[1.0] * 3] * 3)
+    assert jaxcgt.make_scene([tri])[0].colors is None      # nothing gathered for them
 
 
 # ---- interpolation modes, on written files ------------------------------------------
@@ -217,7 +251,7 @@ def test_strips_and_fans_become_triangles(tmp_path):
     file = jaxcgt.read_gltf(g.save(tmp_path / "modes.gltf"))
     assert len(file.parts) == 2
     # the spec: strip triangle i is (v_i, v_{i+1+i%2}, v_{i+2-i%2}); fan i is (v_0, v_i+1, v_i+2)
-    for (mesh, _, _), want in zip(file.parts, ([[0, 1, 2], [1, 3, 2]], [[0, 1, 3], [0, 3, 2]])):
+    for (mesh, *_), want in zip(file.parts, ([[0, 1, 2], [1, 3, 2]], [[0, 1, 3], [0, 3, 2]])):
         np.testing.assert_array_equal(np.asarray(mesh.faces), want)
         n = np.cross(*(np.asarray(mesh.triangles)[:, 1:] - np.asarray(mesh.triangles)[:, :1])
                      .transpose(1, 0, 2))

@@ -179,11 +179,11 @@ class Animation:
 
 def compose(parts, *, camera=None, lights=None, duration=2.0, fps=24.0, name="scene",
             ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)) -> Animation:
-    """One `Animation` from parts ``(mesh, material, motion)`` or ``(mesh, material, motion,
-    uvs)``; ``motion`` is None (static: the mesh's own vertices) or a callable
-    ``t -> (V_i, 3)``. Default camera: `orbit_camera`-style view of the bounds, fixed;
-    default light: a headlight."""
-    scene, v0 = make_scene([(p[0], p[1]) + ((p[3],) if len(p) > 3 else ()) for p in parts],
+    """One `Animation` from parts ``(mesh, material, motion)``, ``(mesh, material, motion,
+    uvs)`` or ``(mesh, material, motion, uvs, colors)``; ``motion`` is None (static: the
+    mesh's own vertices) or a callable ``t -> (V_i, 3)``. Default camera: a fixed view of
+    what a few frames hold; default light: a headlight."""
+    scene, v0 = make_scene([tuple(p[:2]) + tuple(p[3:5]) for p in parts],
                            ambient=ambient, background=background)
     statics = [np.asarray(p[0].vertices if isinstance(p[0], Mesh) else p[0][0], np.float32)
                for p in parts]

@@ -505,7 +505,9 @@ def _triangles(mode, idx, path):
 @dataclasses.dataclass
 class GltfFile:
     """What `read_gltf` returns: the `Rig`, the `Clip`s (by name, in file order), the scene
-    ``parts`` (``(Mesh, Material, uvs)`` per primitive, rest pose) and the node names."""
+    ``parts`` (``(Mesh, Material, uvs, colors)`` per primitive, rest pose; ``uvs`` and
+    ``colors`` None where it has none: `make_scene` takes them as they are) and the node
+    names."""
 
     rig: Rig
     clips: dict
@@ -713,8 +715,13 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
                         tex = doc.image(info.index)
                 mat = dataclasses.replace(material, diffuse=tuple(float(c) for c in factor[:3]),
                                           texture=tex if uv is not None else None)
+            color = None                      # COLOR_0: linear RGB(A), floats or normalised
+            if getattr(p.attributes, "COLOR_0", None) is not None:
+                color = doc.accessor(p.attributes.COLOR_0)[:, :3].astype(np.float32)
+                if len(color) != nv:
+                    doc.fail(f"mesh {n.mesh}: COLOR_0 does not match its vertices")
             rest = pos + (np.tensordot(w0, deltas, 1) if ts else 0.0)
-            parts.append([rest, faces.astype(np.int32), mat, uv])
+            parts.append([rest, faces.astype(np.int32), mat, uv, color])
             start += nv
     if not parts:
         doc.fail("no triangle geometry found")
@@ -739,10 +746,10 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
     # the rest pose's world-space vertices, split back into parts
     rest_v = np.asarray(_skin(rig, rig.rest))
     out, s = [], 0
-    for rest, faces, mat, uv in parts:
+    for rest, faces, mat, uv, color in parts:
         nv = len(rest)
         try:
-            out.append((Mesh(vertices=rest_v[s:s + nv], faces=faces), mat, uv))
+            out.append((Mesh(vertices=rest_v[s:s + nv], faces=faces), mat, uv, color))
         except ValueError as err:
             doc.fail(f"part {len(out)}: {err}")
         s += nv

@@ -139,6 +139,9 @@ class Scene:
       materials: the `Materials` table.
       ambient: ``(3,)`` ambient radiance (multiplied by the albedo).
       background: ``(3,)`` radiance of rays that hit nothing.
+      colors: ``(V, 3) float32`` linear per-vertex colours multiplying the albedo (glTF's
+        ``COLOR_0``; ones where a mesh has none), or None when no mesh has any (then
+        shading gathers nothing for them).
     """
 
     faces: jax.Array
@@ -147,6 +150,7 @@ class Scene:
     materials: Materials
     ambient: jax.Array
     background: jax.Array
+    colors: jax.Array | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -203,18 +207,21 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
     """Concatenate meshes into one `Scene` and its first vertex positions.
 
     Args:
-      parts: a sequence of ``(mesh, material)`` or ``(mesh, material, uvs)``: ``mesh`` a
-        `Mesh` (or ``(vertices, faces)``), ``material`` a `Material`, ``uvs (V_i, 2)``.
+      parts: a sequence of ``(mesh, material)``, ``(mesh, material, uvs)`` or ``(mesh,
+        material, uvs, colors)``: ``mesh`` a `Mesh` (or ``(vertices, faces)``),
+        ``material`` a `Material`, ``uvs (V_i, 2)`` or None, ``colors (V_i, 3)`` linear
+        per-vertex colours (``(V_i, 4)``: alpha dropped) or None.
     Returns:
       ``(scene, vertices (V, 3))``; ``offsets`` of each part's vertices are in the order given.
     """
-    faces, fmat, uvs, verts, mats = [], [], [], [], []
+    faces, fmat, uvs, verts, mats, colors = [], [], [], [], [], []
     off = 0
     if not parts:
         raise ValueError("a scene needs at least one mesh")
     for k, part in enumerate(parts):
         mesh, material = part[0], part[1]
         uv = part[2] if len(part) > 2 else None
+        color = part[3] if len(part) > 3 else None
         if is_trimesh(mesh):
             mesh = Mesh(mesh)
         if isinstance(mesh, Mesh):                 # checked when it was made
@@ -231,6 +238,15 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
         uv = np.asarray(uv, np.float32)
         if uv.shape != (len(v), 2):
             raise ValueError(f"part {k}: uvs must have shape ({len(v)}, 2), got {uv.shape}")
+        if color is not None:
+            color = np.asarray(color, np.float32)
+            if color.ndim != 2 or color.shape[0] != len(v) or color.shape[1] not in (3, 4):
+                raise ValueError(f"part {k}: colors must have shape ({len(v)}, 3), got "
+                                 f"{color.shape}")
+            color = color[:, :3]
+            if not np.all(np.isfinite(color)) or np.any(color < 0):
+                raise ValueError(f"part {k}: colors must be finite and non-negative")
+        colors.append(color)
         faces.append(f.astype(np.int32) + off)
         fmat.append(np.full(len(f), k, np.int32))
         uvs.append(uv)
@@ -256,7 +272,10 @@ def make_scene(parts, *, ambient=(0.05, 0.05, 0.05), background=(0.1, 0.1, 0.12)
                   face_material=jnp.asarray(np.concatenate(fmat)),
                   uvs=jnp.asarray(np.concatenate(uvs)), materials=materials,
                   ambient=jnp.asarray(col(ambient, "ambient")),
-                  background=jnp.asarray(col(background, "background")))
+                  background=jnp.asarray(col(background, "background")),
+                  colors=None if all(c is None for c in colors) else jnp.asarray(
+                      np.concatenate([np.ones((len(v), 3), np.float32) if c is None else c
+                                      for c, v in zip(colors, verts)])))
     return scene, jnp.asarray(np.concatenate(verts))
 
 

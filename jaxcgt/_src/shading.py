@@ -9,7 +9,7 @@ discrete `occluded` query and carries no gradient.
 
 Radiance at a hit (no ``1/pi``; intensities are radiance at unit distance)::
 
-    kd = diffuse * texture(uv)
+    kd = diffuse * texture(uv) * vertex colour (where the scene has colours)
     L  = kd * ambient + sum_l vis_l * I_l / r_l**2 * (kd * max(0, n.l) + ks * max(0, n.h)**s)
 
 with ``n`` the shading normal turned towards the viewer, ``h`` the half vector, and the
@@ -41,7 +41,8 @@ class Surface:
 
     ``t`` ray parameter, ``b1, b2`` barycentrics of the face's vertices 1 and 2,
     ``position (N, 3)``, ``geometric`` unit normal and ``shading`` unit normal, both turned
-    towards the ray's origin, ``uv (N, 2)``, ``material (N,) int32``."""
+    towards the ray's origin, ``uv (N, 2)``, ``material (N,) int32``, ``color (N, 3)`` the
+    interpolated vertex colour (None when the scene has none)."""
 
     hit: jax.Array
     prim: jax.Array
@@ -53,6 +54,7 @@ class Surface:
     shading: jax.Array
     uv: jax.Array
     material: jax.Array
+    color: jax.Array | None = None
 
 
 def _dot(a, b):
@@ -92,10 +94,15 @@ def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface
     uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
     zero = jnp.zeros_like(t)
     keep = lambda x: jnp.where(h3, x, 0.0)                          # noqa: E731
+    color = None
+    if scene.colors is not None:
+        c_f = jnp.where(hit[:, None, None], scene.colors[f], 0.0)
+        color = keep(b0[:, None] * c_f[:, 0] + b1[:, None] * c_f[:, 1]
+                     + b2[:, None] * c_f[:, 2])
     return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
                    b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
                    position=keep(pos), geometric=keep(ng), shading=keep(ns), uv=keep(uv),
-                   material=m)
+                   material=m, color=color)
 
 
 def texture_lookup(materials, material, uv):
@@ -167,6 +174,8 @@ def shade(scene, surf: Surface, directions, lights, visibility=None):
     mats = scene.materials
     m = surf.material
     kd = mats.diffuse[m] * texture_lookup(mats, m, surf.uv)
+    if surf.color is not None:
+        kd = kd * surf.color
     ks = mats.specular[m]
     shin = mats.shininess[m][:, None]
     n = surf.shading
