@@ -5,7 +5,9 @@ with `twolevel.prefers_two_levels` (``levels="auto"``). The jitted builds have s
 resolutions and buckets; here the buckets are sized from exact counts, checked against
 the memory budget before anything is allocated, and grown (then rebuilt) when a build
 reports that it needed more. `grid_buckets` gives what a later frame needs to reuse the same
-compiled build.
+compiled build, and a build given none of it reuses a recent build's structure while the
+mesh stays near the one it was chosen for (``reuse``: a plain loop over frames compiles
+nothing new).
 """
 
 from __future__ import annotations

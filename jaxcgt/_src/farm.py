@@ -27,7 +27,7 @@ from .animate import AnimationRenderer
 from .animation import Animation
 from .config import RenderConfig, resolve
 from .runtime import DEVICE_COUNT_ENV, cache_environment
-from .image import check_video_path, to_uint8, write_video
+from .image import PNG_LEVEL, check_video_path, to_uint8, write_video
 from .scenes import animation_by_name
 
 __all__ = ["farm", "FarmReport", "local_cluster", "frame_path", "JOURNAL"]
@@ -100,8 +100,7 @@ def _write_once(path: str, image) -> bool:
     tmp = os.path.join(d, f".{name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb") as f:
-            # level 1: 2.7x faster than Pillow's default 6 at 1024^2, 20% larger
-            Image.fromarray(image).save(f, format="PNG", compress_level=1)
+            Image.fromarray(image).save(f, format="PNG", compress_level=PNG_LEVEL)
             f.flush()
             os.fsync(f.fileno())
         try:
