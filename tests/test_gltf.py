@@ -86,6 +86,28 @@ def test_textures_and_uvs_come_from_the_buffer_or_files_beside_it(tmp_path, exte
     np.testing.assert_array_equal(got_uv, np.c_[uv[:, 0], 1 - uv[:, 1]])   # v up, as OBJ
 
 
+def test_texture_transforms_move_the_uvs(tmp_path):
+    g = Gltf()
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.5]], np.float32)
+    mesh = g.mesh(TRIANGLE, [0, 1, 2], material=0)
+    prim = g.doc["meshes"][mesh]["primitives"][0]
+    prim["attributes"]["TEXCOORD_0"] = g.accessor(np.zeros((3, 2)))      # not this set:
+    prim["attributes"]["TEXCOORD_1"] = g.accessor(uv)                    # the transform's
+    move = {"offset": [0.5, 0.25], "rotation": 0.3, "scale": [2.0, 3.0], "texCoord": 1}
+    g.doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {
+        "index": g.texture(np.zeros((2, 2, 3), np.uint8)),
+        "extensions": {"KHR_texture_transform": move}}}}]
+    g.doc["extensionsUsed"] = g.doc["extensionsRequired"] = ["KHR_texture_transform"]
+    g.node(root=True, mesh=mesh)
+    (_, _, got, _), = jaxcgt.read_gltf(g.save(tmp_path / "moved.gltf")).parts
+    c, s = np.cos(0.3), np.sin(0.3)                  # the extension's own matrices
+    T = np.array([[1, 0, 0.5], [0, 1, 0.25], [0, 0, 1]])
+    R = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+    S = np.diag([2.0, 3.0, 1.0])
+    want = (T @ R @ S @ np.c_[uv, np.ones(3)].T).T[:, :2]
+    np.testing.assert_allclose(got, np.c_[want[:, 0], 1 - want[:, 1]], atol=1e-6)
+
+
 def test_vertex_colours_multiply_the_albedo(tmp_path):
     g = Gltf()
     mesh = g.mesh(TRIANGLE, [0, 1, 2])

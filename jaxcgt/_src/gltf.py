@@ -43,8 +43,9 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _STRIP, _FAN = 4, 5, 6
 #: extensions that change nothing this reader reads, or that it reads (quantized accessors)
-_UNDERSTOOD = {"KHR_mesh_quantization", "KHR_materials_unlit", "KHR_materials_emissive_strength",
-               "KHR_materials_ior", "KHR_materials_specular", "KHR_lights_punctual"}
+_UNDERSTOOD = {"KHR_mesh_quantization", "KHR_texture_transform", "KHR_materials_unlit",
+               "KHR_materials_emissive_strength", "KHR_materials_ior",
+               "KHR_materials_specular", "KHR_lights_punctual"}
 _INTERP = {"STEP": 0, "LINEAR": 1, "CUBICSPLINE": 2}
 _PATHS = ("translation", "rotation", "scale", "weights")
 
@@ -487,6 +488,19 @@ class _Document:
             self.fail(f"image {src} is not readable ({type(err).__name__}: {err})")
 
 
+def _texture_transform(uv, move):
+    """``KHR_texture_transform`` of ``uv (V, 2)`` (glTF's v-down space): offset, rotation
+    (radians, counter-clockwise in the image) and scale, as the extension composes them."""
+    if not move:
+        return uv
+    ox, oy = move.get("offset", (0.0, 0.0))
+    sx, sy = move.get("scale", (1.0, 1.0))
+    r = float(move.get("rotation", 0.0))
+    c, s = np.cos(r), np.sin(r)
+    m = np.array([[c, s, ox], [-s, c, oy]]) @ np.diag([sx, sy, 1.0])
+    return np.c_[uv, np.ones(len(uv))] @ m.T
+
+
 def _triangles(mode, idx, path):
     """``(F, 3)`` triangles of a primitive's indices in ``mode`` (list, strip or fan)."""
     if mode == _TRIANGLES:
@@ -708,9 +722,11 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
                 info = pbr.baseColorTexture if pbr is not None else None
                 tex = None
                 if info is not None:
-                    attr = getattr(p.attributes, f"TEXCOORD_{info.texCoord or 0}", None)
+                    move = (info.extensions or {}).get("KHR_texture_transform", {})
+                    index = move.get("texCoord", info.texCoord or 0)
+                    attr = getattr(p.attributes, f"TEXCOORD_{index}", None)
                     if attr is not None:
-                        uvs = doc.accessor(attr)
+                        uvs = _texture_transform(doc.accessor(attr)[:, :2], move)
                         uv = np.stack([uvs[:, 0], 1.0 - uvs[:, 1]], -1).astype(np.float32)
                         tex = doc.image(info.index)
                 mat = dataclasses.replace(material, diffuse=tuple(float(c) for c in factor[:3]),
