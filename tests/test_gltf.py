@@ -313,6 +313,8 @@ def _broken(tmp_path, name, change):
     (lambda g: g.doc["meshes"][0]["primitives"][0].update(indices=7), "accessor 7"),
     (lambda g: g.doc["accessors"][1].update(count=9), "runs past its buffer view"),
     (lambda g: g.doc["meshes"][0]["primitives"][0].update(mode=0), "no triangle geometry"),
+    (lambda g: g.animation([(0, "translation", [0.0, 1.0], [[0, 0, 0], [np.nan, 0, 0]],
+                             "LINEAR")]), "channel 0 has NaN or inf"),
     (lambda g: g.doc["nodes"][0].update(matrix=np.eye(4).ravel().tolist(),
                                         translation=[0, 0, 0], mesh=0) or
      g.animation([(0, "rotation", [0.0, 1.0], [[0, 0, 0, 1]] * 2, "LINEAR")]), None),

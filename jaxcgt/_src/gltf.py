@@ -3,10 +3,10 @@
 `read_gltf` parses a ``.glb`` / ``.gltf`` file (pygltflib reads the container; the accessors,
 node hierarchy, skins, morph targets, materials and animations are decoded here into NumPy
 arrays) and returns a `Rig` and its `Clip`s plus the static scene parts (per primitive: the
-rest-pose mesh, its material with texture, its UVs). Everything that moves is a pure
-`jax.numpy` function of arrays:
+rest-pose mesh, its material with texture, its UVs and vertex colours). Everything that
+moves is a pure `jax.numpy` function of arrays:
 
-- `sample(clip, t)`: the node-local pose at time ``t`` (STEP, LINEAR and CUBICSPLINE
+- `sample(rig, clip, t)`: the node-local pose at time ``t`` (STEP, LINEAR and CUBICSPLINE
   channels; rotations by spherical linear interpolation, as the spec says), as a `Pose`;
 - `skin(rig, pose)`: node hierarchy composed, joint matrices (world joint transform times
   inverse bind matrix), morph targets blended, linear blend skinning: ``(V, 3)`` world-space
@@ -42,7 +42,8 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
               5125: np.uint32, 5126: np.float32}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _STRIP, _FAN = 4, 5, 6
-#: extensions that change nothing this reader reads, or that it reads (quantized accessors)
+#: required extensions this reader honours (quantized accessors, texture transforms) or may
+#: leave out (lights, material extensions: the picture changes, the geometry does not)
 _UNDERSTOOD = {"KHR_mesh_quantization", "KHR_texture_transform", "KHR_materials_unlit",
                "KHR_materials_emissive_strength", "KHR_materials_ior",
                "KHR_materials_specular", "KHR_lights_punctual"}
@@ -501,7 +502,7 @@ def _texture_transform(uv, move):
     return np.c_[uv, np.ones(len(uv))] @ m.T
 
 
-def _triangles(mode, idx, path):
+def _triangles(mode, idx):
     """``(F, 3)`` triangles of a primitive's indices in ``mode`` (list, strip or fan)."""
     if mode == _TRIANGLES:
         return idx[: len(idx) // 3 * 3].reshape(-1, 3)
@@ -623,6 +624,8 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
             if len(ibm) < len(joints):
                 doc.fail(f"skin {s_i}: {len(ibm)} inverse bind matrices for "
                          f"{len(joints)} joints")
+            if not np.all(np.isfinite(ibm)):
+                doc.fail(f"skin {s_i}: inverse bind matrices hold NaN or inf")
         else:
             ibm = np.tile(np.eye(4), (len(joints), 1, 1))
         skins.append((len(joint_node), len(joints)))
@@ -667,7 +670,7 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
             nv = len(pos)
             idx = (doc.accessor(p.indices)[:, 0].astype(np.int64) if p.indices is not None
                    else np.arange(nv))
-            faces = _triangles(mode, idx, path)
+            faces = _triangles(mode, idx)
             if len(faces) == 0:
                 continue
             if faces.max() >= nv or faces.min() < 0:
@@ -805,6 +808,8 @@ def _clip(doc, anim, name, use_matrix, weight_offset, weight_count, N):
         if len(times) == 0 or not np.all(np.isfinite(times)) or np.any(np.diff(times) < 0):
             doc.fail(f"animation {name!r}: channel {c_i} has no keys or decreasing times")
         out = doc.accessor(smp.output)
+        if not np.all(np.isfinite(out)):
+            doc.fail(f"animation {name!r}: channel {c_i} has NaN or inf values")
         if tgt.path == "weights":
             n = weight_count.get(node, 0)
             if n == 0:
