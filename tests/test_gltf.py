@@ -108,6 +108,33 @@ def test_texture_transforms_move_the_uvs(tmp_path):
     np.testing.assert_allclose(got, np.c_[want[:, 0], 1 - want[:, 1]], atol=1e-6)
 
 
+def test_the_file_camera_moves_with_its_node(tmp_path):
+    g = Gltf()
+    centred = TRIANGLE - TRIANGLE.mean(0)
+    g.node(root=True, mesh=g.mesh(centred, [0, 1, 2]))
+    g.doc["cameras"] = [{"type": "perspective",
+                         "perspective": {"yfov": 0.8, "znear": 0.01, "aspectRatio": 1.0}}]
+    eye = g.node(camera=0, translation=[0.0, 0.0, 5.0])
+    pivot = g.node(root=True, children=[eye])
+    turn = [0.0, np.sin(np.pi / 4), 0.0, np.cos(np.pi / 4)]          # 90 degrees about +y
+    g.animation([(pivot, "rotation", [0.0, 1.0], [[0, 0, 0, 1], turn], "LINEAR")])
+    path = g.save(tmp_path / "camera.gltf")
+    assert jaxcgt.read_gltf(path).cameras == ((eye, pytest.approx(np.degrees(0.8))),)
+    anim = jaxcgt.load_animation(path, loop=False)
+    for t, want_eye, want_dir in [(0.0, [0, 0, 5], [0, 0, -1]), (1.0, [5, 0, 0], [-1, 0, 0])]:
+        cam = anim.frame(t).camera
+        np.testing.assert_allclose(np.asarray(cam.eye), want_eye, atol=1e-5)
+        d = np.asarray(cam.target - cam.eye)
+        np.testing.assert_allclose(d / np.linalg.norm(d), want_dir, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(cam.up), [0, 1, 0], atol=1e-6)
+        assert float(cam.fov) == pytest.approx(np.degrees(0.8))
+    b = jaxcgt.render_buffers(anim.scene, anim.frame(0.0), 16, 16)
+    assert bool(np.asarray(b["hit"])[8, 8])                    # it sees the triangle
+    with count_compiles() as compiles:
+        anim.frame(0.3), anim.frame(0.7)
+    assert compiles[0] == 0
+
+
 def test_vertex_colours_multiply_the_albedo(tmp_path):
     g = Gltf()
     mesh = g.mesh(TRIANGLE, [0, 1, 2])

@@ -340,7 +340,9 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
       `GltfMotion`: ``pose(t)`` and a differentiable ``skin(pose)``), textures and UVs as
       `load_scene` reads them. ``clip``: which animation, by name or index (default: the
       first); ``loop``: times past its end wrap round. Frame times count from the clip's
-      first key. A file without animations is its rest pose seen by an orbiting camera.
+      first key. The file's first perspective camera (moving with its node) sees it where
+      it has one; otherwise a fixed view of the clip, or an orbiting camera when nothing
+      moves.
     - ``.npz`` bake (``faces (F, 3)``, ``vertices (K, V, 3)``, optional ``times (K,)``):
       keyframes, looped; without ``times`` the keys are ``1 / fps`` apart. ``texture_from``:
       a mesh file with the same vertex order whose UVs and texture to use (e.g. the glTF the
@@ -356,13 +358,15 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
     if path.lower().endswith((".glb", ".gltf")):
         file = read_gltf(path, material)
         motion = file.motion(clip, loop=loop)
+        scene, v = make_scene(file.parts)
+        if file.cameras:                      # the file's own camera, moving with its node
+            return _file_camera(scene, v, motion, fps, stem if len(file.clips) < 2 else
+                                f"{stem} {motion.clip.name}")
         if motion.duration > 0:
-            scene, _ = make_scene(file.parts)
             name = stem if len(file.clips) < 2 else f"{stem} {motion.clip.name}"
             return _default_view(Animation(scene=scene, vertices=motion, camera=None,
                                            lights=None, duration=motion.duration, fps=fps,
                                            name=name))
-        scene, v = make_scene(file.parts)
         return _orbiting(scene, v, fps, stem)
     if path.endswith(".npz"):
         keys, faces, times = _read_bake(path, fps)
@@ -387,6 +391,24 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
                        name=os.path.splitext(os.path.basename(path))[0])
     scene, v = load_scene(path, material)
     return _orbiting(scene, v, fps, stem)
+
+
+def _file_camera(scene, v, motion, fps, name) -> Animation:
+    """A glTF scene seen by its first perspective camera (its target at the distance of the
+    rest pose's centre), with a headlight following it."""
+    lo, hi = np.asarray(v).min(0), np.asarray(v).max(0)
+    extent = float(np.linalg.norm(hi - lo))
+    eye = np.asarray(motion.camera(0.0).eye)
+    distance = max(float(np.linalg.norm(0.5 * (lo + hi) - eye)), 1e-3 * extent)
+
+    def camera(t):
+        return motion.camera(t, distance=distance)
+
+    def lights(t):
+        return headlight(camera(t), extent, bounds=(lo, hi))
+    return Animation(scene=scene, vertices=motion, camera=camera, lights=lights,
+                     duration=motion.duration if motion.duration > 0 else 4.0, fps=fps,
+                     name=name)
 
 
 def _orbiting(scene, v, fps, name) -> Animation:

@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .camera import Camera
+from .errors import did_you_mean
 from .mesh import Mesh, check_file
 from .scene import Material
 
@@ -292,6 +294,7 @@ def _vertices_at(rig, clip, t):
 
 
 _skin = jax.jit(skin)
+_world_at = jax.jit(world_matrices)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,10 +315,24 @@ class GltfMotion:
     loop: bool = True
     clips: tuple = ()
     node_names: tuple = ()
+    cameras: tuple = ()
 
     @property
     def duration(self) -> float:
         return self.clip.duration if self.clip is not None else 0.0
+
+    def camera(self, t, which: int = 0, distance: float = 1.0) -> Camera:
+        """The file's perspective camera ``which`` (in scene order) at time ``t``, moving
+        with its node: it looks down the node's -Z with +Y up (the spec), its target
+        ``distance`` ahead."""
+        if not self.cameras:
+            raise ValueError("the file has no perspective camera")
+        node, fov = self.cameras[which]
+        m = _world_at(self.rig, self.pose(t))[node]
+        fwd = -m[:3, 2] / jnp.linalg.norm(m[:3, 2])
+        up = m[:3, 1] / jnp.linalg.norm(m[:3, 1])
+        return Camera(eye=m[:3, 3], target=m[:3, 3] + jnp.float32(distance) * fwd, up=up,
+                      fov=jnp.float32(fov))
 
     def _time(self, t):
         if self.clip is None:
@@ -337,7 +354,6 @@ class GltfMotion:
     def node(self, name: str) -> int:
         """The index of the node called ``name`` (a joint, to perturb in a `Pose`)."""
         if name not in self.node_names:
-            from .errors import did_you_mean
             raise ValueError(f"no node {name!r}" + did_you_mean(name, [n for n in
                                                                         self.node_names if n]))
         return self.node_names.index(name)
@@ -521,13 +537,15 @@ def _triangles(mode, idx):
 class GltfFile:
     """What `read_gltf` returns: the `Rig`, the `Clip`s (by name, in file order), the scene
     ``parts`` (``(Mesh, Material, uvs, colors)`` per primitive, rest pose; ``uvs`` and
-    ``colors`` None where it has none: `make_scene` takes them as they are) and the node
-    names."""
+    ``colors`` None where it has none: `make_scene` takes them as they are), the node
+    names and the perspective ``cameras`` (``(node, vertical fov in degrees)``, in scene
+    order)."""
 
     rig: Rig
     clips: dict
     parts: list
     node_names: tuple
+    cameras: tuple = ()
 
     def clip(self, which=None) -> Clip | None:
         """Clip ``which`` (a name or an index; None: the first, or None without any)."""
@@ -540,14 +558,14 @@ class GltfFile:
                                  f"animation(s): {names}")
             return self.clips[names[which]]
         if which not in self.clips:
-            from .errors import did_you_mean
             raise ValueError(f"no animation named {which!r}; the file has {names}"
                              + did_you_mean(str(which), names))
         return self.clips[which]
 
     def motion(self, clip=None, loop: bool = True) -> GltfMotion:
         return GltfMotion(rig=self.rig, clip=self.clip(clip), loop=loop,
-                          clips=tuple(self.clips), node_names=self.node_names)
+                          clips=tuple(self.clips), node_names=self.node_names,
+                          cameras=self.cameras)
 
 
 def read_gltf(path, material: Material | None = None) -> GltfFile:
@@ -779,7 +797,12 @@ def read_gltf(path, material: Material | None = None) -> GltfFile:
             name = f"{name}_{a_i}"
         clips[name] = _clip(doc, anim, name, use_matrix, weight_offset, weight_count, N)
     names = tuple(n.name or "" for n in nodes)
-    return GltfFile(rig=rig, clips=clips, parts=out, node_names=names)
+    cameras = tuple((i, float(np.degrees(g.cameras[nodes[i].camera].perspective.yfov)))
+                    for i in order if nodes[i].camera is not None
+                    and 0 <= nodes[i].camera < len(g.cameras or [])
+                    and g.cameras[nodes[i].camera].perspective is not None
+                    and g.cameras[nodes[i].camera].perspective.yfov)
+    return GltfFile(rig=rig, clips=clips, parts=out, node_names=names, cameras=cameras)
 
 
 def _clip(doc, anim, name, use_matrix, weight_offset, weight_count, N):
