@@ -3,8 +3,8 @@
 `read_gltf` parses a ``.glb`` / ``.gltf`` file (pygltflib reads the container; the accessors,
 node hierarchy, skins, morph targets, materials and animations are decoded here into NumPy
 arrays) and returns a `Rig` and its `Clip`s plus the static scene parts (per primitive: the
-rest-pose mesh, its material with texture, its UVs and vertex colours). Everything that
-moves is a pure `jax.numpy` function of arrays:
+rest-pose mesh, its material with texture, its UVs and vertex colours) and the perspective
+cameras. Everything that moves is a pure `jax.numpy` function of arrays:
 
 - `sample(rig, clip, t)`: the node-local pose at time ``t`` (STEP, LINEAR and CUBICSPLINE
   channels; rotations by spherical linear interpolation, as the spec says), as a `Pose`;
