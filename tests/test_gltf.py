@@ -239,16 +239,25 @@ def test_the_node_hierarchy_composes_parent_first(tmp_path):
         np.testing.assert_allclose(_vertices(path, t), apply(chain, TRIANGLE), atol=2e-6)
 
 
-def test_skinning_blends_joint_matrices_by_normalised_weights(tmp_path):
+@pytest.mark.parametrize("joint_type, weight_type", [(np.uint8, np.float32),
+                                                     (np.uint16, np.uint8),
+                                                     (np.uint8, np.uint16)])
+def test_skinning_blends_joint_matrices_by_normalised_weights(tmp_path, joint_type,
+                                                              weight_type):
     g = Gltf()
     pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.5]])
-    joints = np.array([[0, 1, 0, 0]] * 4, np.uint8)
-    weights = np.array([[1.0, 0.0, 0, 0], [1.0, 3.0, 0, 0], [0.5, 1.0, 0, 0],
-                        [0.0, 0.0, 0, 0]], np.float32)           # unnormalised; one weightless
+    joints = np.array([[0, 1, 0, 0]] * 4, joint_type)
+    weights = np.array([[1.0, 0.0, 0, 0], [0.25, 0.75, 0, 0], [1 / 3, 2 / 3, 0, 0],
+                        [0.0, 0.0, 0, 0]])                                  # one weightless
+    if weight_type == np.float32:
+        weights[1:3] *= 2                                                   # unnormalised
+    else:                            # normalised integers, as exporters quantise them
+        weights = np.round(weights * np.iinfo(weight_type).max)
     mesh = g.mesh(pts, [0, 1, 2, 1, 3, 2])
     prim = g.doc["meshes"][mesh]["primitives"][0]
-    prim["attributes"]["JOINTS_0"] = g.accessor(joints, np.uint8)
-    prim["attributes"]["WEIGHTS_0"] = g.accessor(weights)
+    prim["attributes"]["JOINTS_0"] = g.accessor(joints, joint_type)
+    prim["attributes"]["WEIGHTS_0"] = g.accessor(weights, weight_type,
+                                                 normalized=weight_type != np.float32)
     j1 = g.node(translation=[0.0, 1.0, 0.0])
     j0 = g.node(root=True, translation=[2.0, 0.0, 0.0], children=[j1])
     bind = [matrix_of((2.0, 0.0, 0.0)), matrix_of((2.0, 1.0, 0.0), 0.2)]
@@ -287,6 +296,19 @@ def test_morph_targets_blend_by_weights_sparse_targets_too(tmp_path):
         np.testing.assert_allclose(v[0], TRIANGLE + 0.25 * d0, atol=1e-6)
         np.testing.assert_allclose(v[1], TRIANGLE + [3.0, 0, 0] + t * d0 + (1 - t) * d1,
                                    atol=1e-6)
+
+
+@pytest.mark.parametrize("normalized", [False, True])
+def test_quantized_positions_are_read_as_the_extension_says(tmp_path, normalized):
+    g = Gltf()
+    q = np.array([[0, 0, 0], [100, 0, 0], [0, 32767, 0]], np.int16)
+    mesh = g.mesh(TRIANGLE, [0, 1, 2])
+    g.doc["meshes"][mesh]["primitives"][0]["attributes"]["POSITION"] = g.accessor(
+        q, np.int16, normalized=normalized)
+    g.node(root=True, mesh=mesh, scale=[0.5, 0.5, 0.5])            # dequantised by its node
+    g.doc["extensionsUsed"] = g.doc["extensionsRequired"] = ["KHR_mesh_quantization"]
+    want = 0.5 * q / (32767.0 if normalized else 1.0)
+    np.testing.assert_allclose(_vertices(g.save(tmp_path / "q.glb"), 0.0), want, rtol=1e-6)
 
 
 def test_strips_and_fans_become_triangles(tmp_path):
