@@ -190,7 +190,9 @@ def test_a_mesh_that_drifts_far_gets_a_structure_of_its_own():
     mesh = jaxcgt.builtin_scene("icosphere")
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     a = jaxcgt.build_grid(v, f)
-    assert jaxcgt.build_grid(v * 1.1, f).resolution == a.resolution          # within the band
+    near = v * np.array([1.15, 1.0, 1.0], np.float32)        # within the band, but its own
+    assert jaxcgt.build_grid(near, f, reuse=False).resolution != a.resolution   # heuristic
+    assert jaxcgt.build_grid(near, f).resolution == a.resolution                # is not taken
     stretched = v * np.array([4.0 * REUSE_BAND, 1.0, 1.0], np.float32)
     b = jaxcgt.build_grid(stretched, f)
     assert b.resolution == jaxcgt.build_grid(stretched, f, reuse=False).resolution

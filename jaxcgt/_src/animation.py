@@ -359,11 +359,10 @@ def load_animation(path, material: Material | None = None, fps: float = 24.0,
         file = read_gltf(path, material)
         motion = file.motion(clip, loop=loop)
         scene, v = make_scene(file.parts)
+        name = stem if len(file.clips) < 2 else f"{stem} {motion.clip.name}"
         if file.cameras:                      # the file's own camera, moving with its node
-            return _file_camera(scene, v, motion, fps, stem if len(file.clips) < 2 else
-                                f"{stem} {motion.clip.name}")
+            return _file_camera(scene, v, motion, fps, name)
         if motion.duration > 0:
-            name = stem if len(file.clips) < 2 else f"{stem} {motion.clip.name}"
             return _default_view(Animation(scene=scene, vertices=motion, camera=None,
                                            lights=None, duration=motion.duration, fps=fps,
                                            name=name))

@@ -114,10 +114,6 @@ class Rig:
     positions: jax.Array
     morphs: tuple
 
-    @property
-    def num_nodes(self) -> int:
-        return int(self.use_matrix.shape[0])
-
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -432,7 +428,7 @@ class _Document:
             self.fail(f"cannot read {uri!r} ({err})")
 
     def view(self, i: int) -> tuple:
-        """``(bytes, offset, stride)`` of buffer view ``i``."""
+        """``(bytes, offset, stride, length)`` of buffer view ``i``."""
         if not 0 <= i < len(self.gltf.bufferViews):
             self.fail(f"buffer view {i} does not exist")
         bv = self.gltf.bufferViews[i]
@@ -859,8 +855,7 @@ def _clip(doc, anim, name, use_matrix, weight_offset, weight_count, N):
         K = max(len(c[1]) for c in chs)
         n = max(c[2].shape[2] for c in chs)
         C = len(chs)
-        size = {"weights": 10 ** 9}.get(path, N * n)           # past the end: dropped
-        target = np.full((C, n), size, np.int64)
+        target = np.full((C, n), np.iinfo(np.int32).max)       # past the end: dropped
         times = np.zeros((C, K))
         values = np.zeros((C, K, 3, n))
         for k, (tg, tm, vl, _) in enumerate(chs):

@@ -8,6 +8,7 @@ frame renders.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import functools
 import os
 import warnings
@@ -36,9 +37,7 @@ def to_uint8(img, gamma: bool = True) -> np.ndarray:
         raise ValueError(f"image must have shape (H, W, 3), got {tuple(shape)}")
     a = img if isinstance(img, jax.Array) else jax.device_put(np.asarray(img, np.float32))
     out, nan = _encode(a.astype(jnp.float32), gamma)
-    if int(nan):
-        raise ValueError(f"image has {int(nan)} NaN pixels (a failed render is NaN on "
-                         "purpose: check its result code)")
+    _no_nan(int(nan))
     return np.asarray(out)
 
 
@@ -52,10 +51,10 @@ def _encode(a, gamma):
     return (a * 255 + 0.5).astype(jnp.uint8), nan
 
 
-def _check_nan(a) -> None:
-    if np.isnan(a).any():
-        raise ValueError(f"image has {int(np.isnan(a).any(axis=-1).sum())} NaN pixels (a "
-                         "failed render is NaN on purpose: check its result code)")
+def _no_nan(count: int) -> None:
+    if count:
+        raise ValueError(f"image has {count} NaN pixels (a failed render is NaN on purpose: "
+                         "check its result code)")
 
 
 def save_image(path, img, gamma: bool = True) -> None:
@@ -69,7 +68,7 @@ def save_image(path, img, gamma: bool = True) -> None:
         a = np.asarray(img, np.float32)
         if a.ndim != 3 or a.shape[-1] not in (3, 4):
             raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
-        _check_nan(a)
+        _no_nan(int(np.isnan(a).any(axis=-1).sum()))
         path = _prepare_path(path)
         if ext == ".npy":
             np.save(path, a)
@@ -102,13 +101,11 @@ class FrameWriter:
         self._video, self._fps = (None if video is None else _prepare_path(video)), fps
         if self._video is not None and self._video.lower().endswith(".mp4"):
             import imageio.v2 as imageio
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-                try:
-                    self._mp4 = imageio.get_writer(self._video, fps=fps, macro_block_size=1)
-                except (ImportError, ValueError, RuntimeError) as err:
-                    raise RuntimeError("writing MP4 needs imageio-ffmpeg: pip install "
-                                       "'jaxcgt[video]'") from err
+            try:
+                self._mp4 = imageio.get_writer(self._video, fps=fps, macro_block_size=1)
+            except (ImportError, ValueError, RuntimeError) as err:
+                raise RuntimeError("writing MP4 needs imageio-ffmpeg: pip install "
+                                   "'jaxcgt[video]'") from err
 
     def add(self, k: int, image) -> None:
         self._pending.append(self._pool.submit(self._write, k, image))
@@ -120,7 +117,8 @@ class FrameWriter:
             Image.fromarray(image).save(os.path.join(self.frames_dir, f"frame_{k:04d}.png"),
                                         compress_level=PNG_LEVEL)
         if self._mp4 is not None:
-            self._mp4.append_data(image)
+            with _quiet_fork():                   # the first frame starts ffmpeg
+                self._mp4.append_data(image)
         elif self._video is not None:        # GIF: the palette now, the file at the end
             self._gif.append(Image.fromarray(image).convert("P",
                                                             palette=Image.Palette.ADAPTIVE))
@@ -215,29 +213,19 @@ def check_video_path(path) -> None:
 
 
 def write_video(path, images, fps: float) -> None:
-    """Write ``uint8 (H, W, 3)`` images as a looping GIF or an MP4 (imageio)."""
-    import imageio.v2 as imageio
+    """Write ``uint8 (H, W, 3)`` images as a looping GIF or an MP4 (a `FrameWriter`)."""
+    with FrameWriter(path, fps) as writer:
+        for k, im in enumerate(images):
+            writer.add(k, im)
 
-    path = _prepare_path(path)
-    if path.lower().endswith(".gif"):
-        imageio.mimsave(path, images, duration=1000.0 / fps, loop=0)
-        return
+
+@contextlib.contextmanager
+def _quiet_fork():
+    """ffmpeg runs as a subprocess; JAX warns about any fork of its threaded process, which
+    is harmless here (the child only execs ffmpeg)."""
     with warnings.catch_warnings():
-        # ffmpeg runs as a subprocess; JAX warns about any fork of its threaded process,
-        # which is harmless here (the child only execs ffmpeg)
         warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-        _write_mp4(imageio, path, images, fps)
-
-
-def _write_mp4(imageio, path, images, fps):
-    try:
-        writer = imageio.get_writer(path, fps=fps, macro_block_size=1)
-    except (ImportError, ValueError, RuntimeError) as err:
-        raise RuntimeError("writing MP4 needs imageio-ffmpeg: pip install 'jaxcgt[video]'"
-                           ) from err
-    with writer:
-        for im in images:
-            writer.append_data(im)
+        yield
 
 
 def _prepare_path(path) -> str:

@@ -37,10 +37,9 @@ def setup(size: int = 48, path=None, time: float = 0.5):
     motion = anim.vertices
     pose = motion.pose(time)
     joints = jnp.asarray([motion.node(n) for n in JOINTS])
-    frame = anim.frame(time)
     v = np.asarray(motion(time))                  # framed on this pose, not on the clip
     cam = jaxcgt.view_camera(v.min(0), v.max(0), direction=(0.6, 0.35, 1.0), points=v)
-    frame = jaxcgt.Frame(vertices=frame.vertices, camera=cam,
+    frame = jaxcgt.Frame(vertices=v, camera=cam,
                          lights=jaxcgt.headlight(cam, float(np.ptp(v, 0).max())))
     target = buffers(anim, pose, joints, jnp.asarray(TRUE), frame, size)
     return anim, pose, joints, frame, target
