@@ -2,8 +2,8 @@
 
 Derivatives are compared with central differences in float64 at the pixels where the
 function is smooth for the step taken: the same triangle is hit and the same lights are
-visible in the base render and in both perturbed ones (away from silhouettes and shadow
-boundaries, which are not differentiated).
+visible in the base render and in both perturbed ones, with ``silhouettes=False`` (each
+pixel's derivative at fixed visibility; the edges' term is checked in test_visibility.py).
 """
 
 import dataclasses
@@ -25,7 +25,8 @@ def _buffers(scene, vertices, eye, camera, light_pos, light_int, diffuse, grid=N
     cam = dataclasses.replace(camera, eye=eye)
     frame = jaxcgt.Frame(vertices=vertices, camera=cam,
                          lights=jaxcgt.Lights(position=light_pos, intensity=light_int))
-    return jaxcgt.render_buffers(sc, frame, W, H, mode="full", grid=grid)
+    # each pixel's own derivative at fixed visibility (edges: test_visibility.py)
+    return jaxcgt.render_buffers(sc, frame, W, H, mode="full", grid=grid, silhouettes=False)
 
 
 def _params(scene, frame):
@@ -195,8 +196,9 @@ def test_inverse_problem_recovers_light_and_translation():
 @pytest.mark.parametrize("degenerate_face_0", [False, True])
 def test_buffers_at_misses_are_zero_with_zero_gradient(view, degenerate_face_0):
     """Every buffer is 0 at a pixel that hits nothing (t and depth inf) and passes no
-    gradient to the scene from there (issue 21): a loss over all pixels of a frame that
-    misses everything has gradient 0, whatever face 0 is."""
+    gradient to the scene from there at fixed visibility (issue 21): a loss over all
+    pixels of a frame that misses everything has gradient 0, whatever face 0 is, with the
+    edges' term too."""
     v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
     f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
     if degenerate_face_0:
@@ -208,9 +210,9 @@ def test_buffers_at_misses_are_zero_with_zero_gradient(view, degenerate_face_0):
     lights = jaxcgt.point_lights([0.0, 0.5, 3.0], 4.0)
     keys = ("position", "normal", "geometric", "uv", "rgb")
 
-    def loss(vv, key, only_hits):
+    def loss(vv, key, only_hits, silhouettes=False):
         b = jaxcgt.render_buffers(scene, jaxcgt.Frame(vertices=vv, camera=cam, lights=lights),
-                                  16, 16, mode="full")
+                                  16, 16, mode="full", silhouettes=silhouettes)
         x = jnp.where(b["hit"][..., None], b[key], 0.0) if only_hits else b[key]
         return jnp.sum(x), b
 
@@ -226,3 +228,7 @@ def test_buffers_at_misses_are_zero_with_zero_gradient(view, degenerate_face_0):
         np.testing.assert_array_equal(np.asarray(every_pixel), np.asarray(hits_only), key)
         if view == "away":
             assert bool(jnp.all(every_pixel == 0)), key
+    if view == "away":              # no edge on the screen either: nothing moves the image
+        for key in ("rgb", "alpha"):
+            g = jax.grad(lambda vv: loss(vv, key, False, True)[0])(verts)
+            assert bool(jnp.all(g == 0)), key

@@ -413,7 +413,8 @@ def _fd_check(scene, frame_of, x0, direction, h, min_pixels=30):
     at the pixels that hit the same triangle with the same lights in all three renders."""
     with jax.enable_x64(True), jax.numpy_dtype_promotion("standard"):
         def f(x):
-            return jaxcgt.render_buffers(scene, frame_of(x), 24, 24, mode="full")
+            return jaxcgt.render_buffers(scene, frame_of(x), 24, 24, mode="full",
+                                         silhouettes=False)
         base, plus, minus = f(x0), f(x0 + h * direction), f(x0 - h * direction)
         _, tangent = jax.jvp(f, (x0,), (direction,))
         same = np.asarray(base["hit"]).copy()

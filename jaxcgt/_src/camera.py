@@ -57,14 +57,34 @@ class Camera:
         P = packet_size
         hp, wp = -(-height // P) * P, -(-width // P) * P
         yy, xx = pixel_order(hp, wp, P)
+        return self.rays_at(xx + 0.5, yy + 0.5, width, height)
+
+    def _plane(self, width, height):
+        """``(tan(fov / 2), aspect)``: the image plane at unit distance."""
         aspect = self.aspect if self.aspect is not None else width / height
-        tan_half = jnp.tan(jnp.deg2rad(self.fov) * 0.5)
-        sx = ((xx + 0.5) / width * 2.0 - 1.0) * tan_half * aspect
-        sy = (1.0 - (yy + 0.5) / height * 2.0) * tan_half
+        return jnp.tan(jnp.deg2rad(self.fov) * 0.5), aspect
+
+    def rays_at(self, px, py, width: int, height: int):
+        """Unit rays through continuous image points ``(px, py)`` (pixel ``(i, j)`` spans
+        ``[j, j + 1] x [i, i + 1]``; its centre is ``(j + 0.5, i + 0.5)``)."""
+        tan_half, aspect = self._plane(width, height)
+        sx = (px / width * 2.0 - 1.0) * tan_half * aspect
+        sy = (1.0 - py / height * 2.0) * tan_half
         right, up, fwd = self.basis()
         d = safe_normalize(fwd[None] + sx[:, None] * right[None] + sy[:, None] * up[None])
         o = jnp.broadcast_to(self.eye, d.shape)
         return o, d
+
+    def project(self, points, width: int, height: int):
+        """Continuous image coordinates ``(N, 2)`` of world ``points (N, 3)`` (the inverse
+        of `rays_at`) and their depth along the forward axis ``(N,)``."""
+        tan_half, aspect = self._plane(width, height)
+        right, up, fwd = self.basis()
+        rel = points - self.eye
+        z = rel @ fwd
+        px = ((rel @ right) / (z * tan_half * aspect) + 1.0) * 0.5 * width
+        py = (1.0 - (rel @ up) / (z * tan_half)) * 0.5 * height
+        return jnp.stack([px, py], axis=-1), z
 
 
 def check_camera(camera) -> None:

@@ -114,16 +114,24 @@ class TraceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig(TraceConfig):
-    """How a frame is rendered: a `TraceConfig` plus ``mode`` (`MODES`) and ``shadows``
-    (trace shadow rays in ``"full"`` mode; False: every light visible)."""
+    """How a frame is rendered: a `TraceConfig` plus ``mode`` (`MODES`), ``shadows``
+    (trace shadow rays in ``"full"`` mode; False: every light visible), ``silhouettes``
+    (derivatives of the image include the motion of its edges, see `jaxcgt.visibility`;
+    the image itself never changes) and ``edge_samples`` (samples along those edges per
+    frame; None: 4 per pixel of the image's perimeter)."""
 
     mode: str = "full"
     shadows: bool = True
+    silhouettes: bool = True
+    edge_samples: int | None = None
 
     def __post_init__(self):
         super().__post_init__()
         one_of("mode", self.mode, MODES)
         _flag("shadows", self.shadows)
+        _flag("silhouettes", self.silhouettes)
+        if self.edge_samples is not None:
+            _positive_int("edge_samples", self.edge_samples)
 
 
 _CGT_OPTIONS = frozenset(f.name for f in dataclasses.fields(CGTConfig)) - {

@@ -34,6 +34,7 @@ from .query import intersect, trace
 from .scene import Frame, Material, Scene, check_lights, headlight, make_scene
 from .shading import (shade, shade_eye_light, shade_eye_light_scene, shadow_rays, surface,
                       vertex_normals)
+from .visibility import attach
 
 __all__ = ["render", "render_frame", "render_buffers", "render_tiled", "check_frame",
            "check_image_size", "MODES"]
@@ -159,7 +160,8 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
                  grid: Grid | None = None, timings: dict | None = None,
                  grid_kwargs=None, errors: str = "raise"):
     """The frame pipeline on data `check_frame` passed: ``(rgb (N, 3), Surface,
-    origins, directions, occluded, code)``, all in tile order (see `jaxcgt.untile`)."""
+    origins, directions, occluded, code, grid)``, all in tile order (see
+    `jaxcgt.untile`)."""
     sync = timings is not None
     clock = [time.perf_counter()]
 
@@ -201,7 +203,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
         if errors == "raise":
             rgb = raise_in_jit(code, rgb)
-    return lap("shade", rgb), surf, o, d, occ, code
+    return lap("shade", rgb), surf, o, d, occ, code, grid
 
 
 def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
@@ -209,7 +211,7 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
                  method: str | None = None, packet_size: int | None = None,
                  shadows: bool | None = None, devices=None, tiles: str | None = None,
                  grid: Grid | None = None, timings: dict | None = None, grid_kwargs=None,
-                 errors: str = "raise"):
+                 errors: str = "raise", silhouettes: bool | None = None):
     """Render one frame of a `Scene`: ``(H, W, 3) float32`` linear radiance.
 
     Args:
@@ -217,7 +219,10 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
         ``packet_size``, ``shadows``, ``devices`` and ``tiles``, when given, replace its
         fields. ``mode`` is ``"raycast"`` (primary rays, eye-light shading: the paper's
         first number) or ``"full"`` (Lambert + Blinn-Phong, textures, one shadow ray per
-        light per hit; ``shadows=False``: every light visible). ``devices``/``tiles``
+        light per hit; ``shadows=False``: every light visible). ``silhouettes``
+        (default True): derivatives of the image include its edges' motion
+        (`jaxcgt.visibility`; False: only the shading at fixed visibility, as each pixel's
+        centre sees it). ``devices``/``tiles``
         place a frame's tiles as in `jaxcgt.intersect` (the traversals shard their
         packets, surface and shading their rows); the image does not depend on them.
         After `jax.distributed.initialize` every process must call this alike (see
@@ -236,32 +241,38 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
         when the code fails).
     """
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
-                     shadows=shadows, devices=devices, tiles=tiles)
+                     shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     width, height = check_frame(scene, frame, width, height, config.mode, errors)
-    out = render_tiled(scene, frame, width, height, config, grid, timings, grid_kwargs,
-                       errors)
-    img = untile(out[0], width, height, config.packet_size)
-    return (img, out[-1]) if errors == "return" else img
+    rgb, surf, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
+                                                  timings, grid_kwargs, errors)
+    img = untile(rgb, width, height, config.packet_size)
+    if config.silhouettes:
+        img = attach(img, scene, frame, grid, surf.prim, config)
+    return (img, code) if errors == "return" else img
 
 
 def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
                    config: RenderConfig | None = None, mode: str | None = None,
                    method: str | None = None, packet_size: int | None = None,
                    shadows: bool | None = None, devices=None, tiles: str | None = None,
-                   grid: Grid | None = None, grid_kwargs=None) -> dict:
+                   grid: Grid | None = None, grid_kwargs=None,
+                   silhouettes: bool | None = None) -> dict:
     """The image and its geometry buffers, all ``(H, W, ...)`` and differentiable where
     continuous: ``rgb``; ``depth`` (distance along the camera's forward axis) and ``t``
     (along the unit ray), both ``inf`` on a miss; ``position``, ``normal`` (shading),
     ``geometric`` normal, ``uv``; and the discrete ``prim`` (``-1``), ``hit`` and
     ``occluded`` ``(H, W, L)`` (True where light ``l`` is blocked; all False without
-    shadow rays). At a pixel that hits nothing, ``position``, ``normal``, ``geometric``
-    and ``uv`` are 0 and ``rgb`` the background, with zero gradient to the scene.
+    shadow rays); ``alpha`` is 1 where a pixel hits, 0 where not. At a pixel that hits
+    nothing, ``position``, ``normal``, ``geometric`` and ``uv`` are 0 and ``rgb`` the
+    background, with zero gradient to the scene. With ``silhouettes`` (default) the
+    derivatives of ``rgb`` and ``alpha`` include the motion of the image's edges
+    (`jaxcgt.visibility`); the other buffers' are those at fixed visibility.
     Arguments as in `render_frame`."""
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
-                     shadows=shadows, devices=devices, tiles=tiles)
+                     shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     width, height = check_frame(scene, frame, width, height, config.mode)
-    rgb, surf, o, d, occ, _ = render_tiled(scene, frame, width, height, config, grid,
-                                           grid_kwargs=grid_kwargs)
+    rgb, surf, o, d, occ, _, grid = render_tiled(scene, frame, width, height, config, grid,
+                                                 grid_kwargs=grid_kwargs)
     _, _, fwd = frame.camera.basis()
     depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)
     out = {"rgb": rgb, "depth": depth, "t": surf.t, "position": surf.position,
@@ -270,7 +281,12 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     n, nl = surf.t.shape[0], frame.lights.count
     out["occluded"] = (jnp.zeros((n, nl), bool) if occ is None
                        else occ.reshape(nl, n).T)
-    return {k: untile(v, width, height, config.packet_size) for k, v in out.items()}
+    out = {k: untile(v, width, height, config.packet_size) for k, v in out.items()}
+    rgba = jnp.concatenate([out["rgb"], out["hit"][..., None].astype(out["rgb"].dtype)], -1)
+    if config.silhouettes:
+        rgba = attach(rgba, scene, frame, grid, surf.prim, config, alpha=True)
+    out["rgb"], out["alpha"] = rgba[..., :3], rgba[..., 3]
+    return out
 
 
 def _mesh_frame(mesh: Mesh, camera: Camera, lights):
