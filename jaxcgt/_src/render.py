@@ -247,7 +247,7 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
                                                   timings, grid_kwargs, errors)
     img = untile(rgb, width, height, config.packet_size)
     if config.silhouettes:
-        img = attach(img, scene, frame, grid, surf.prim, config)
+        img = attach(img, scene, frame, grid, surf.t, config)
     return (img, code) if errors == "return" else img
 
 
@@ -284,7 +284,7 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     out = {k: untile(v, width, height, config.packet_size) for k, v in out.items()}
     rgba = jnp.concatenate([out["rgb"], out["hit"][..., None].astype(out["rgb"].dtype)], -1)
     if config.silhouettes:
-        rgba = attach(rgba, scene, frame, grid, surf.prim, config, alpha=True)
+        rgba = attach(rgba, scene, frame, grid, surf.t, config, alpha=True)
     out["rgb"], out["alpha"] = rgba[..., :3], rgba[..., 3]
     return out
 

@@ -32,22 +32,31 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from .camera import untile
 from .numerics import safe_div
 from .query import trace
 from .shading import shade, shade_eye_light_scene, shadow_rays, surface
 
-__all__ = ["attach", "edge_table", "edge_samples", "SIDE", "CREASE_WEIGHT"]
+__all__ = ["attach", "edge_table", "edge_samples", "SIDE", "SILHOUETTE_SHARE"]
 
 #: how far (pixels) either side of an edge sample its two colours are read
 SIDE = 1e-3
-#: a crease's share of the sample budget per pixel of length, relative to a silhouette's
-#: (crease jumps are small on fine meshes; silhouettes carry most of the term)
-CREASE_WEIGHT = 0.25
+#: the silhouettes' share of the samples when creases need some too, in smooth shading
+#: (where only seams and material borders are creases)
+SILHOUETTE_SHARE = 0.75
+#: pixels of length an edge asks samples for, at least
+MIN_LENGTH = 0.5
 
 
-def default_samples(width: int, height: int) -> int:
-    """Edge samples per frame: 4 per pixel of the image's perimeter, in whole packets."""
-    return -(-4 * (width + height) // 128) * 128
+def default_samples(width: int, height: int, num_faces: int, flat: bool):
+    """Edge samples per frame and the silhouettes' share of them: 8 per pixel of the
+    image's perimeter; flat shading (ray-cast mode) adds one per edge of the mesh, up to
+    half the pixels, since every visible edge is then a crease whose colour jump changes
+    sign from edge to edge (too few samples leave that sum noisy, measured)."""
+    silhouettes = 8 * (width + height)
+    creases = min(3 * num_faces // 2, width * height // 2) if flat else 0
+    total = -(-(silhouettes + creases) // 128) * 128
+    return total, (silhouettes / total if flat else SILHOUETTE_SHARE)
 
 
 def _weld(vertices):
@@ -88,12 +97,15 @@ def edge_table(vertices, faces):
 
 @dataclasses.dataclass(frozen=True)
 class Static:
-    """What `attach` is specialised on (hashable): image size, samples, mode, shadows and
-    how side rays are traced, and whether an alpha channel follows the colour."""
+    """What `attach` is specialised on (hashable): image size, samples and the
+    silhouettes' share, flat shading, the `RenderConfig` (mode, shadows, how side rays are
+    traced), and whether an alpha channel follows the colour."""
 
     width: int
     height: int
     samples: int
+    share: float
+    flat: bool
     config: object
     alpha: bool = False
 
@@ -124,16 +136,33 @@ def _clip(camera, A, B, width, height):
     return l0, l1
 
 
-def edge_samples(scene, vertices, camera, prim, width: int, height: int, samples: int,
-                 flat: bool):
+def _maybe_visible(camera, points, distance, width, height):
+    """Whether world ``points (..., 3)`` may be seen, judged from the frame's distance
+    buffer ``(H, W)``: not farther than the farthest hit among the nearest 3 x 3 pixels by
+    more than those pixels' spread (a miss is infinitely far). Conservative: it only
+    steers where samples go; the rays either side of a sample decide what it adds."""
+    x, z = camera.project(points, width, height)
+    r = jnp.linalg.norm(points - camera.eye, axis=-1)
+    ix = jnp.clip(jnp.floor(x[..., 0]).astype(jnp.int32), 0, width - 1)
+    iy = jnp.clip(jnp.floor(x[..., 1]).astype(jnp.int32), 0, height - 1)
+    pad = jnp.pad(distance, 1, mode="edge")
+    near = jnp.stack([pad[iy + dy, ix + dx] for dy in range(3) for dx in range(3)], -1)
+    far, close = jnp.max(near, -1), jnp.min(near, -1)
+    slack = jnp.where(jnp.isfinite(far), far - close, 0.0) + 1e-4 * r
+    return (z > 0) & (r <= far + slack)
+
+
+def edge_samples(scene, vertices, camera, distance, width: int, height: int, samples: int,
+                 flat: bool, share: float = SILHOUETTE_SHARE):
     """Where the image's edges are, as ``samples`` points spread over their projected
-    length: ``(face_a, face_b, lam, normal, weight, reference face)`` per sample -- the
-    sample lies at ``lam`` along the edge between ``vertices[face_a]`` and
-    ``vertices[face_b]`` (vertex ids), ``normal (S, 2)`` is the screen normal pointing away
-    from the reference face, ``weight`` the length (pixels) the sample stands for (0 for an
-    unused sample). ``prim`` is the frame's primary hit buffer (a crease counts only where
-    one of its faces was seen); ``flat``: every face is flat-shaded (ray-cast mode).
-    Nothing here carries derivatives."""
+    length: ``(vertex_a, vertex_b, lam, normal, weight, pair)`` per sample -- the sample lies at
+    ``lam`` along the edge from ``vertices[vertex_a]`` to ``vertices[vertex_b]``,
+    ``normal (S, 2)`` is its screen normal pointing away from the face that is "in",
+    ``weight`` the length (pixels) it stands for (0: unused), ``pair (S, 2)`` a crease's
+    two faces (``-1`` on a silhouette). Silhouettes get ``share`` of the samples when
+    there are creases too, and an edge no point of
+    which the frame's distance buffer ``(H, W)`` can see gets none. ``flat``: every face
+    is flat-shaded (ray-cast mode). Nothing here carries derivatives."""
     sg = jax.lax.stop_gradient
     v = sg(vertices)
     faces = scene.faces
@@ -142,42 +171,49 @@ def edge_samples(scene, vertices, camera, prim, width: int, height: int, samples
     h = jnp.arange(3 * nf, dtype=jnp.int32)
     f, j = h // 3, h % 3
     ia, ib = faces[f, j], faces[f, (j + 1) % 3]
-    ic = faces[f, (j + 2) % 3]
-    A, B, C = v[ia], v[ib], v[ic]
+    A, B, C = v[ia], v[ib], v[faces[f, (j + 2) % 3]]
     eye = sg(camera.eye)
     # the plane through the eye and the edge: which side of it each face lies on
     m = jnp.cross(A - eye, B - eye)
-    side = jnp.sign(jnp.sum(m * (C - eye), axis=-1))            # this face's side
+    side = jnp.sign(jnp.sum(m * (C - eye), axis=-1))
     has_mate = mate >= 0
     mm = jnp.maximum(mate, 0)
-    mate_side = jnp.sign(jnp.sum(m * (v[faces[mm // 3, (mm % 3 + 2) % 3]] - eye), axis=-1))
+    mf = mm // 3
+    mate_side = jnp.sign(jnp.sum(m * (v[faces[mf, (mm % 3 + 2) % 3]] - eye), axis=-1))
     # one face over the edge, or two on the same side of it on the screen: a contour
     silhouette = ~has_mate | (side == mate_side)
-    mf = mm // 3
     mat, mat_b = scene.face_material[f], scene.face_material[mf]
     smooth = scene.materials.smooth
     ma, mb = faces[mf, mm % 3], faces[mf, (mm % 3 + 1) % 3]
     seam = ~(((ma == ib) & (mb == ia)) | ((ma == ia) & (mb == ib)))   # unwelded ends
     jump = flat | ~smooth[mat] | ~smooth[mat_b] | (mat != mat_b) | seam
-    seen = jnp.zeros(nf + 1, bool).at[jnp.where(prim >= 0, prim, nf)].set(True)[:nf]
-    crease = has_mate & ~silhouette & jump & (seen[f] | seen[mf])
+    crease = has_mate & ~silhouette & jump
     # the reference face's side is "in" (on a contour both faces are on one side; an
     # edge-on face defers to its mate)
     ref_side = jnp.where(side != 0, side, jnp.where(has_mate, mate_side, 0.0))
     keep = ~degenerate & (ref_side != 0) & (silhouette | crease) & (~has_mate | (h < mate))
-    weight = jnp.where(keep, jnp.where(silhouette, 1.0, CREASE_WEIGHT), 0.0)
     l0, l1 = _clip(camera, A, B, width, height)
-    live = keep & (l1 > l0)
     p0, p1 = A + l0[:, None] * (B - A), B + (l1 - 1.0)[:, None] * (B - A)
     (x0, z0), (x1, z1) = (camera.project(p, width, height) for p in (p0, p1))
+    probe = jnp.stack([p0 + k / 4 * (p1 - p0) for k in range(5)], 1)      # (E, 5, 3)
+    seen = jnp.any(_maybe_visible(camera, probe, distance, width, height), -1)
+    live = keep & (l1 > l0) & seen
     length = jnp.where(live, jnp.linalg.norm(x1 - x0, axis=-1), 0.0)
-    w_len = jnp.where(live, length * weight, 0.0)
-    w_len = jnp.where(jnp.isfinite(w_len), w_len, 0.0)
+    length = jnp.where(jnp.isfinite(length), length, 0.0)
+    # what an edge asks for: its length, and at least MIN_LENGTH (short edges count)
+    ask = jnp.where(length > 0, jnp.maximum(length, MIN_LENGTH), 0.0)
+    l_sil = jnp.sum(jnp.where(silhouette, ask, 0.0))
+    l_cre = jnp.sum(jnp.where(silhouette, 0.0, ask))
+    share = jnp.where(l_cre > 0, jnp.where(l_sil > 0, share, 0.0), 1.0)
+    density = jnp.where(silhouette, safe_div(share, l_sil), safe_div(1.0 - share, l_cre))
+    w_len = ask * density                        # sums to 1 over the edges
     cum = jnp.cumsum(w_len)
-    total = cum[-1]
-    step = total / samples
+    step = 1.0 / samples
     pos = (jnp.arange(samples, dtype=cum.dtype) + 0.5) * step
     e = jnp.minimum(jnp.searchsorted(cum, pos, side="right"), 3 * nf - 1)
+    # an edge sure of a sample splits its length among its samples; a shorter one's
+    # sample stands for the length one sample covers (the expected share)
+    count = jnp.zeros(3 * nf, jnp.int32).at[e].add(1)[e]
     mu = jnp.clip(safe_div(pos - (cum[e] - w_len[e]), w_len[e]), 0.0, 1.0)
     nu = safe_div(mu * z0[e], mu * z0[e] + (1.0 - mu) * z1[e])   # perspective-correct
     lam = l0[e] + nu * (l1[e] - l0[e])
@@ -188,8 +224,12 @@ def edge_samples(scene, vertices, camera, prim, width: int, height: int, samples
     g = jnp.stack([2.0 * tx / width * (me @ right), -2.0 * ty / height * (me @ up)], -1)
     g = g * safe_div(1.0, jnp.linalg.norm(g, axis=-1))[:, None]
     normal = -ref_side[e][:, None] * g
-    wt = jnp.where((total > 0) & (w_len[e] > 0), safe_div(step, weight[e]), 0.0)
-    return ia[e], ib[e], sg(lam), sg(normal), sg(wt)
+    sure = w_len[e] >= step
+    wt = jnp.where(sure, safe_div(length[e], count.astype(length.dtype)),
+                   safe_div(step * length[e], w_len[e]))
+    wt = jnp.where((cum[-1] > 0) & (w_len[e] > 0), wt, 0.0)
+    pair = jnp.where(silhouette[e][:, None], -1, jnp.stack([f[e], mf[e]], -1))
+    return ia[e], ib[e], sg(lam), sg(normal), sg(wt), pair
 
 
 def _sample_points(vertices, camera, ia, ib, lam, used, width, height):
@@ -203,39 +243,46 @@ def _sample_points(vertices, camera, ia, ib, lam, used, width, height):
 
 def radiance(scene, frame, grid, o, d, config):
     """``(N, 3)`` colour a frame shows along rays ``o, d`` (as `render_frame` shades its
-    primary rays) and ``(N,)`` whether they hit; traced on one device, no derivatives."""
+    primary rays) and ``(N,)`` the triangle hit (``-1``); traced on one device, no
+    derivatives."""
     cfg = dataclasses.replace(config, devices=1)
     n = o.shape[0]
     hits = trace(grid, o, d, jnp.zeros(n), jnp.full(n, jnp.inf), cfg)[0]
     surf = surface(scene, frame.vertices, o, d, hits.prim)
     if config.mode == "raycast":
-        return shade_eye_light_scene(scene, surf, d), surf.hit
+        return shade_eye_light_scene(scene, surf, d), surf.prim
     vis = None
     if config.shadows and frame.lights.count > 0:
         so, sd, t0, t1, _ = shadow_rays(surf, frame.lights, jnp.max(grid.hi - grid.lo))
         occ = trace(grid, so, sd, t0, t1, cfg, any_hit=True)[0].prim >= 0
         vis = 1.0 - occ.reshape(-1, n).astype(jnp.float32)
-    return shade(scene, surf, d, frame.lights, vis), surf.hit
+    return shade(scene, surf, d, frame.lights, vis), surf.prim
 
 
-def _edge_term(static, scene, frame, grid, prim, d_vertices, d_camera):
+def _edge_term(static, scene, frame, grid, distance, d_vertices, d_camera):
     """The tangent of the image ``(H, W, C)`` that the edges' motion adds."""
     sg = jax.lax.stop_gradient
     W, H = static.width, static.height
     cam = jax.tree.map(sg, frame.camera)
     verts = sg(frame.vertices)
-    ia, ib, lam, normal, wt = edge_samples(scene, verts, cam, prim, W, H, static.samples,
-                                           static.config.mode == "raycast")
+    distance = untile(distance, W, H, static.config.packet_size)
+    ia, ib, lam, normal, wt, pair = edge_samples(scene, verts, cam, distance, W, H,
+                                                 static.samples, static.flat, static.share)
     used = wt > 0
     x = _sample_points(verts, cam, ia, ib, lam, used, W, H)
     pts = jnp.concatenate([x - SIDE * normal, x + SIDE * normal])
     o, d = cam.rays_at(pts[:, 0], pts[:, 1], W, H)
     fr = jax.tree.map(sg, frame)
-    rgb, hit = radiance(scene, fr, jax.tree.map(sg, grid), o.astype(jnp.float32),
-                        d.astype(jnp.float32), static.config)
-    f = jnp.concatenate([rgb, hit[:, None].astype(rgb.dtype)], -1) if static.alpha else rgb
+    rgb, prim = radiance(scene, fr, jax.tree.map(sg, grid), o.astype(jnp.float32),
+                         d.astype(jnp.float32), static.config)
+    hit = (prim >= 0)[:, None].astype(rgb.dtype)
+    f = jnp.concatenate([rgb, hit], -1) if static.alpha else rgb
     s = ia.shape[0]
     jump = f[:s] - f[s:]                                        # inside minus outside
+    # a crease counts where its own two faces are seen either side of it (not where a
+    # sample near its end straddles a silhouette, or something hides it)
+    own = lambda p: (p == pair[:, 0]) | (p == pair[:, 1])      # noqa: E731
+    used = used & ((pair[:, 0] < 0) | (own(prim[:s]) & own(prim[s:])))
 
     def position(v, c):
         return _sample_points(v, c, ia, ib, lam, used, W, H)
@@ -249,23 +296,25 @@ def _edge_term(static, scene, frame, grid, prim, d_vertices, d_camera):
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _attach(static, image, scene, frame, grid, prim):
+def _attach(static, image, scene, frame, grid, distance):
     return image
 
 
 @_attach.defjvp
 def _attach_jvp(static, primals, tangents):
-    image, scene, frame, grid, prim = primals
+    image, scene, frame, grid, distance = primals
     d_image, _, d_frame, _, _ = tangents
-    term = _edge_term(static, scene, frame, grid, prim, d_frame.vertices, d_frame.camera)
+    term = _edge_term(static, scene, frame, grid, distance, d_frame.vertices,
+                      d_frame.camera)
     return image, d_image + term.astype(d_image.dtype)
 
 
-def attach(image, scene, frame, grid, prim, config, alpha: bool = False):
+def attach(image, scene, frame, grid, distance, config, alpha: bool = False):
     """``image (H, W, C)`` unchanged, with the edges' term added to its derivatives
-    (``C`` is 3, or 4 with ``alpha``: colour then coverage). ``prim (H, W)`` is the
-    frame's primary hit buffer."""
+    (``C`` is 3, or 4 with ``alpha``: colour then coverage). ``distance`` is the
+    frame's primary hit distance (inf: miss), in tile order (`render_tiled`'s)."""
     height, width = image.shape[:2]
-    samples = config.edge_samples or default_samples(width, height)
-    static = Static(width, height, samples, config, alpha)
-    return _attach(static, image, scene, frame, grid, prim.reshape(-1))
+    flat = config.mode == "raycast"
+    samples, share = default_samples(width, height, scene.faces.shape[0], flat)
+    static = Static(width, height, config.edge_samples or samples, share, flat, config, alpha)
+    return _attach(static, image, scene, frame, grid, jax.lax.stop_gradient(distance))
