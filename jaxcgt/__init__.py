@@ -4,11 +4,11 @@ Pipeline stages, one module each: `mesh` (I/O, topology), `grid` (per-frame rebu
 `camera` (primary rays in packet order), `cgt` / `dda` / `brute` (traversals), `triangle`
 (watertight ray/triangle test), `config` (what a query or frame is asked to do), `query`
 (the `intersect` / `occluded` API), `scene` (static structure vs per-frame data, lights),
-`shading`, `render` (full frames), `image` (PNG, GIF, MP4 out), `gltf` (skins, morph
-targets and glTF animation channels in JAX), `animation` (keyframes, rigid motion),
-`scenes` (built-in and shared scenes), `animate` (frame loops), `devices`
-(tiles and pixels over devices), `distributed` (one frame over processes), `farm` (frames
-over Dask workers).
+`shading`, `visibility` (edge-sampled gradients of silhouettes and creases), `render` (full
+frames), `image` (PNG, GIF, MP4 out), `gltf` (skins, morph targets and glTF animation
+channels in JAX), `animation` (keyframes, rigid motion), `scenes` (built-in and shared
+scenes), `animate` (frame loops), `devices` (tiles and pixels over devices), `distributed`
+(one frame over processes), `farm` (frames over Dask workers).
 
 Importing jaxcgt changes no global state. On a multi-core CPU call
 `jaxcgt.configure_host_devices()` first, before any JAX computation: one XLA device per
@@ -21,7 +21,7 @@ from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_
 from ._src.camera import Camera, untile
 from ._src.cgt import STAT_NAMES, packet_frustum
 from ._src.config import CGTConfig, RenderConfig, TraceConfig
-from ._src import distributed
+from ._src import distributed, visibility
 from ._src.devices import TILES, device_loads, tile_order
 from ._src.runtime import configure_compilation_cache, configure_host_devices
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
@@ -58,7 +58,7 @@ __all__ = [
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
     "make_scene", "load_scene", "Surface", "surface", "shade", "shadow_rays",
     "texture_lookup", "render", "render_frame", "render_buffers", "MODES", "headlight",
-    "save_image",
+    "save_image", "visibility",
     # animation
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",

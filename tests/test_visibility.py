@@ -220,3 +220,15 @@ def test_options_are_checked():
         jaxcgt.RenderConfig(edge_samples=0)
     with pytest.raises(TypeError, match="silhouettes"):
         jaxcgt.RenderConfig(silhouettes=1)
+
+
+def test_shape_from_silhouette_needs_the_edges():
+    """The runnable example: offset and scale from a coverage image. Coverage has no
+    derivative at fixed visibility, so without the edges the fit never moves."""
+    from jaxcgt.examples.silhouette import solve
+    still, _, _ = solve(steps=5, size=48, silhouettes=False, verbose=False)
+    assert still[-1] == still[0]
+    history, found, true = solve(steps=100, size=48, verbose=False)
+    assert history[0] >= 100 * history[-1]
+    np.testing.assert_allclose(np.asarray(found["shift"]), np.asarray(true["shift"]), atol=0.02)
+    np.testing.assert_allclose(float(found["log_scale"]), float(true["log_scale"]), atol=0.02)

@@ -244,8 +244,10 @@ def _sample_points(vertices, camera, ia, ib, lam, used, width, height):
 def radiance(scene, frame, grid, o, d, config):
     """``(N, 3)`` colour a frame shows along rays ``o, d`` (as `render_frame` shades its
     primary rays) and ``(N,)`` the triangle hit (``-1``); traced on one device, no
-    derivatives."""
-    cfg = dataclasses.replace(config, devices=1)
+    derivatives. The rays are scattered along edges all over the screen, so the
+    single-ray DDA traces them (CGT's packets would span the screen: 7x slower,
+    measured on Marbles' 8192 side rays)."""
+    cfg = dataclasses.replace(config, devices=1, method="dda")
     n = o.shape[0]
     hits = trace(grid, o, d, jnp.zeros(n), jnp.full(n, jnp.inf), cfg)[0]
     surf = surface(scene, frame.vertices, o, d, hits.prim)

@@ -14,10 +14,10 @@ from .._src.errors import did_you_mean
 from .common import (ANIMATED, BUILD_SCALING, EXTRA_MESHES, SCENES, machine, save_and_check,
                      shared_dir)
 from .peers import bench_incoherent, bench_peers
-from .report import (markdown, markdown_animated, markdown_incoherent, markdown_peers,
-                     markdown_scale, markdown_watertight)
-from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_scale,
-                     bench_scene, bench_watertight)
+from .report import (markdown, markdown_animated, markdown_gradients, markdown_incoherent,
+                     markdown_peers, markdown_scale, markdown_watertight)
+from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_gradients,
+                     bench_scale, bench_scene, bench_watertight)
 
 def _check_names(p, what, names, choices):
     """Unknown names fail before anything is compiled, with a did-you-mean."""
@@ -47,6 +47,9 @@ def main(argv=None):
                    help="animated scenes, per-frame rebuild, raycast and full fps "
                         "(comma-separated: " + ",".join(ANIMATED) + ")")
     p.add_argument("--frames", type=int, help="frames per animated scene")
+    p.add_argument("--gradients", nargs="?", const="marbles,hand",
+                   help="cost of image gradients with and without the edges' term "
+                        "(comma-separated animated scenes; --width/--height, default 256)")
     p.add_argument("--peers", action="store_true",
                    help="Embree (embreex), trimesh and Mitsuba 3 on the same rays, if installed")
     p.add_argument("--watertight", nargs="?", type=int, const=1_000_000,
@@ -84,6 +87,13 @@ def main(argv=None):
                               [r for r in res["rows"] if "mismatches" in r])
     if a.animated:
         return _main_animated(a)
+    if a.gradients:
+        rows = bench_gradients(a.gradients.split(","), a.width or 256, a.height or 256,
+                               a.runs or 3)
+        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+              f"{len(jax.local_devices())} XLA devices\n")
+        print(markdown_gradients(rows))
+        return save_and_check({"machine": machine(), "gradients": rows}, a.json, rows)
     scenes = (a.scenes.split(",") if a.scenes else
               (["marbles", "hand"] if a.quick else ["marbles", "hand", "toasters", "ben"]))
     w = a.width or (96 if a.quick else 1024)

@@ -166,3 +166,18 @@ def markdown_incoherent(res):
         lines.append(f"| {r['tracer']} | {r['build_ms']:.1f}{fb} | {fc} | {r['cast_ms']:.1f} | "
                      f"{r['mrays_s']:.2f} | {ratio} | {100 * r['agree']:.2f}% |")
     return "\n".join(lines)
+
+
+def markdown_gradients(rows):
+    """Forward frame, gradient at fixed visibility, gradient with the edges' term."""
+    out = ["| scene | tris | size | mode | forward ms | grad ms | grad + edges ms | "
+           "edges / grad | temp MiB fwd / grad / +edges | compile s fwd / grad / +edges |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        f, g, e = r["forward"], r["grad"], r["grad_edges"]
+        out.append(f"| {r['scene']} | {r['triangles']} | {r['width']}x{r['height']} | "
+                   f"{r['mode']} | {f['ms']:.0f} | {g['ms']:.0f} | {e['ms']:.0f} | "
+                   f"{e['ms'] / g['ms']:.2f}x | {f['temp_mb']:.0f} / {g['temp_mb']:.0f} / "
+                   f"{e['temp_mb']:.0f} | {f['compile_s']:.1f} / {g['compile_s']:.1f} / "
+                   f"{e['compile_s']:.1f} |")
+    return "\n".join(out)

@@ -259,3 +259,41 @@ def bench_watertight(n, runs, subdivisions=6, packet=8):
                      "compile_s": max(first - med, 0.0), "mrays_s": n / med / 1e6,
                      "misses": misses, "mismatches": misses})
     return rows
+
+
+def bench_gradients(names, width, height, runs, mode="full"):
+    """Cost of a reverse-mode gradient of an image loss, with and without the edges' term
+    (`jaxcgt.visibility`): run ms (median) and compile s of the jitted forward frame and of
+    ``jax.grad`` w.r.t. vertices, and XLA's working memory (temp bytes) of each program.
+    The grid is built outside, as an optimisation loop does."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from .._src.render import render_frame
+    rows = []
+    for name in names:
+        anim = load_animation_named(name)
+        if anim is None:
+            continue
+        scene, frame = anim.scene, anim.frame(0.0)
+        grid = build_grid(frame.vertices, scene.faces)
+
+        def loss(v, silhouettes):
+            fr = dataclasses.replace(frame, vertices=v)
+            return jnp.mean(render_frame(scene, fr, width, height, mode=mode, grid=grid,
+                                         silhouettes=silhouettes))
+        programs = {"forward": jax.jit(lambda v: loss(v, False)),
+                    "grad": jax.jit(jax.grad(lambda v: loss(v, False))),
+                    "grad_edges": jax.jit(jax.grad(lambda v: loss(v, True)))}
+        row = {"scene": name, "triangles": anim.scene.num_triangles, "width": width,
+               "height": height, "mode": mode, "mismatches": 0}
+        for key, fn in programs.items():
+            t0 = time.perf_counter()
+            compiled = fn.lower(frame.vertices).compile()
+            compile_s = time.perf_counter() - t0
+            _, run = time_runs(lambda: compiled(frame.vertices), runs)
+            row[key] = {"ms": 1e3 * run, "compile_s": compile_s,
+                        "temp_mb": compiled.memory_analysis().temp_size_in_bytes / 2**20}
+        rows.append(row)
+    return rows
