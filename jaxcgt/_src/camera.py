@@ -59,15 +59,16 @@ class Camera:
         yy, xx = pixel_order(hp, wp, P)
         return self.rays_at(xx + 0.5, yy + 0.5, width, height)
 
-    def _plane(self, width, height):
-        """``(tan(fov / 2), aspect)``: the image plane at unit distance."""
+    def image_plane(self, width: int, height: int):
+        """``(tan(fov / 2), aspect)``: the image plane's half height at unit distance, and
+        its width over its height."""
         aspect = self.aspect if self.aspect is not None else width / height
         return jnp.tan(jnp.deg2rad(self.fov) * 0.5), aspect
 
     def rays_at(self, px, py, width: int, height: int):
         """Unit rays through continuous image points ``(px, py)`` (pixel ``(i, j)`` spans
         ``[j, j + 1] x [i, i + 1]``; its centre is ``(j + 0.5, i + 0.5)``)."""
-        tan_half, aspect = self._plane(width, height)
+        tan_half, aspect = self.image_plane(width, height)
         sx = (px / width * 2.0 - 1.0) * tan_half * aspect
         sy = (1.0 - py / height * 2.0) * tan_half
         right, up, fwd = self.basis()
@@ -78,7 +79,7 @@ class Camera:
     def project(self, points, width: int, height: int):
         """Continuous image coordinates ``(N, 2)`` of world ``points (N, 3)`` (the inverse
         of `rays_at`) and their depth along the forward axis ``(N,)``."""
-        tan_half, aspect = self._plane(width, height)
+        tan_half, aspect = self.image_plane(width, height)
         right, up, fwd = self.basis()
         rel = points - self.eye
         z = rel @ fwd

@@ -118,7 +118,7 @@ class RenderConfig(TraceConfig):
     (trace shadow rays in ``"full"`` mode; False: every light visible), ``silhouettes``
     (derivatives of the image include the motion of its edges, see `jaxcgt.visibility`;
     the image itself never changes) and ``edge_samples`` (samples along those edges per
-    frame; None: 4 per pixel of the image's perimeter)."""
+    differentiated frame; None: `jaxcgt.visibility.default_samples`)."""
 
     mode: str = "full"
     shadows: bool = True

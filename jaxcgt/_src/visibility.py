@@ -10,8 +10,8 @@ when the edge moves, by the colour difference across it times its normal speed:
 
 (Li et al., "Differentiable Monte Carlo Ray Tracing through Edge Sampling", 2018; here the
 samples are deterministic and primary-visibility only). This module finds those edges
-every frame from the mesh itself: a welded edge table (edges of two faces that face the
-camera differently are contour edges; edges of one face are boundaries; edges between
+every frame from the mesh itself: a welded edge table (an edge whose two faces lie on one
+side of it on the screen is a contour; an edge of one face is a boundary; edges between
 flat-shaded faces, different materials or unwelded vertices are creases), clips them to
 the view, spreads a fixed budget of samples over their projected length, reads ``f_in``
 and ``f_out`` with two rays just either side of each sample (an occluded edge reads the
@@ -33,11 +33,13 @@ import jax
 import jax.numpy as jnp
 
 from .camera import untile
+from .config import RenderConfig
 from .numerics import safe_div
 from .query import trace
 from .shading import shade, shade_eye_light_scene, shadow_rays, surface
 
-__all__ = ["attach", "edge_table", "edge_samples", "SIDE", "SILHOUETTE_SHARE"]
+__all__ = ["attach", "edge_table", "edge_samples", "default_samples", "radiance", "SIDE",
+           "SILHOUETTE_SHARE", "MIN_LENGTH"]
 
 #: how far (pixels) either side of an edge sample its two colours are read
 SIDE = 1e-3
@@ -106,13 +108,13 @@ class Static:
     samples: int
     share: float
     flat: bool
-    config: object
+    config: RenderConfig
     alpha: bool = False
 
 
 def _plane(camera, width, height):
-    tan_half = jnp.tan(jnp.deg2rad(camera.fov) * 0.5)
-    aspect = camera.aspect if camera.aspect is not None else width / height
+    """Half extents ``(x, y)`` of the image plane at unit distance."""
+    tan_half, aspect = camera.image_plane(width, height)
     return tan_half * aspect, tan_half
 
 
@@ -155,14 +157,14 @@ def _maybe_visible(camera, points, distance, width, height):
 def edge_samples(scene, vertices, camera, distance, width: int, height: int, samples: int,
                  flat: bool, share: float = SILHOUETTE_SHARE):
     """Where the image's edges are, as ``samples`` points spread over their projected
-    length: ``(vertex_a, vertex_b, lam, normal, weight, pair)`` per sample -- the sample lies at
-    ``lam`` along the edge from ``vertices[vertex_a]`` to ``vertices[vertex_b]``,
+    length: ``(vertex_a, vertex_b, lam, normal, weight, pair)`` per sample -- the sample
+    lies at ``lam`` along the edge from ``vertices[vertex_a]`` to ``vertices[vertex_b]``,
     ``normal (S, 2)`` is its screen normal pointing away from the face that is "in",
     ``weight`` the length (pixels) it stands for (0: unused), ``pair (S, 2)`` a crease's
     two faces (``-1`` on a silhouette). Silhouettes get ``share`` of the samples when
-    there are creases too, and an edge no point of
-    which the frame's distance buffer ``(H, W)`` can see gets none. ``flat``: every face
-    is flat-shaded (ray-cast mode). Nothing here carries derivatives."""
+    there are creases too; an edge none of whose five probe points the frame's distance
+    buffer ``(H, W)`` may see gets none. ``flat``: every face is flat-shaded (ray-cast
+    mode). Nothing here carries derivatives."""
     sg = jax.lax.stop_gradient
     v = sg(vertices)
     faces = scene.faces
