@@ -7,11 +7,12 @@ on the squared depth error finds the two rotations again: each step skins the me
 (`GltfMotion.skin`), rebuilds the grid over it outside the differentiated path, and
 differentiates the re-intersected hits with respect to the joints' rotation vectors.
 
-The loss counts the pixels where both images see the fox: there the image is a smooth
-function of the pose, and silhouettes are not differentiated (issue 21). Depth, not
-colour: at the start, minus the gradient of the colour error points away from the truth
-(cosine -0.26 with it, measured), that of the depth error towards it (+0.46); the fox's
-texture and shading change little inside its outline. Run
+The loss counts the pixels where both images see the fox: there depth is a smooth
+function of the pose (the depth buffer carries no edge term, see `jaxcgt.visibility`).
+Depth, not colour: at the start, minus the gradient of the colour error points away from
+the truth (cosine -0.26 with it at 48 px without the edges' term, -0.32 at 64 px with it,
+measured; the fox's coverage is near a stationary point there), that of the depth error
+towards it (+0.46); the fox's texture and shading change little inside its outline. Run
 ``python -m jaxcgt.examples.pose [path/to/Fox.glb]``.
 """
 
@@ -68,8 +69,7 @@ def solve(steps: int = 100, size: int = 48, lr: float = 0.03, path=None,
     def loss_and_grad(x, grid):
         def loss(r):
             b = buffers(anim, pose, joints, r, frame, size, grid)
-            # where both images see the fox: there the image is a smooth function of the
-            # pose (silhouettes are not differentiated)
+            # where both images see the fox: there depth is a smooth function of the pose
             both = b["hit"] & target["hit"]
             err = jnp.where(both, b["depth"] - target["depth"], 0.0)
             return jnp.sum(err ** 2) / jnp.maximum(jnp.sum(both, dtype=err.dtype), 1.0)
