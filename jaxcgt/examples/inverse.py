@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcgt
+from jaxcgt.examples import adam
 
 
 def poster_texture(n: int = 64):
@@ -59,9 +60,7 @@ def solve(steps: int = 200, size: int = 48, lr: float = 0.03, verbose: bool = Tr
     """Adam from a wrong start; returns ``(history of losses, found, true)``."""
     scene, verts, cam, true, target = setup(size)
     params = {"light": jnp.array([-0.4, 0.1, 3.0]), "shift": jnp.zeros(3)}
-    m = jax.tree.map(jnp.zeros_like, params)
-    s = jax.tree.map(jnp.zeros_like, params)
-    b1, b2, eps = 0.9, 0.999, 1e-8
+    state = adam.init(params)
     first = jaxcgt.build_grid(verts, scene.faces)
     history = []
     for k in range(1, steps + 1):
@@ -71,11 +70,7 @@ def solve(steps: int = 200, size: int = 48, lr: float = 0.03, verbose: bool = Tr
                                  resolution=first.resolution, capacity=first.capacity)
         value, g = _loss_and_grad(params, grid, scene, verts, cam, target, size)
         history.append(float(value))
-        m = jax.tree.map(lambda a, b: b1 * a + (1 - b1) * b, m, g)
-        s = jax.tree.map(lambda a, b: b2 * a + (1 - b2) * b * b, s, g)
-        params = jax.tree.map(
-            lambda p, a, b: p - lr * (a / (1 - b1 ** k)) / (jnp.sqrt(b / (1 - b2 ** k)) + eps),
-            params, m, s)
+        params, state = adam.step(params, g, state, k, lr)
         if verbose and (k % 25 == 0 or k == 1):
             print(f"step {k:4d}  loss {value:.3e}  light {np.round(params['light'], 3)}  "
                   f"shift {np.round(params['shift'], 3)}")

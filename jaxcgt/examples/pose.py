@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcgt
+from jaxcgt.examples import adam
 
 JOINTS = ("b_Neck_04", "b_Spine02_03")
 TRUE = np.array([[0.10, 0.25, -0.15], [-0.12, 0.0, 0.2]], np.float32)   # rotation vectors
@@ -76,8 +77,7 @@ def solve(steps: int = 100, size: int = 48, lr: float = 0.03, path=None,
         return jax.value_and_grad(loss)(x)
 
     x = jnp.zeros_like(jnp.asarray(TRUE))
-    m, s = jnp.zeros_like(x), jnp.zeros_like(x)
-    b1, b2, eps = 0.9, 0.999, 1e-8
+    state = adam.init(x)
     first = jaxcgt.build_grid(posed(anim.vertices, pose, joints, x), anim.scene.faces)
     history = []
     for k in range(1, steps + 1):
@@ -87,9 +87,7 @@ def solve(steps: int = 100, size: int = 48, lr: float = 0.03, path=None,
                                  resolution=first.resolution, capacity=first.capacity)
         value, g = loss_and_grad(x, grid)
         history.append(float(value))
-        m = b1 * m + (1 - b1) * g
-        s = b2 * s + (1 - b2) * g * g
-        x = x - lr * (m / (1 - b1 ** k)) / (jnp.sqrt(s / (1 - b2 ** k)) + eps)
+        x, state = adam.step(x, g, state, k, lr)
         if verbose and (k % 20 == 0 or k == 1):
             print(f"step {k:4d}  loss {value:.3e}  rotations "
                   f"{np.round(np.asarray(x), 3).tolist()}")

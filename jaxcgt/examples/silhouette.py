@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 
 import jaxcgt
+from jaxcgt.examples import adam
 
 TRUE = {"shift": (0.35, -0.2), "log_scale": 0.25}
 START = {"shift": (0.0, 0.0), "log_scale": 0.0}
@@ -77,9 +78,7 @@ def solve(steps: int = 150, size: int = 64, lr: float = 0.02, silhouettes: bool 
     """Adam from `START`; returns ``(history of losses, found, true)``."""
     scene, verts, cam, target = setup(size)
     params = _params(START)
-    m = jax.tree.map(jnp.zeros_like, params)
-    s = jax.tree.map(jnp.zeros_like, params)
-    b1, b2, eps = 0.9, 0.999, 1e-8
+    state = adam.init(params)
     history = []
     for k in range(1, steps + 1):
         # the discrete search, outside the differentiated function: a fresh grid over the
@@ -87,11 +86,7 @@ def solve(steps: int = 150, size: int = 64, lr: float = 0.02, silhouettes: bool 
         grid = jaxcgt.build_grid(placed(verts, params), scene.faces, reuse=True)
         value, g = _loss_and_grad(params, grid, scene, verts, cam, target, size, silhouettes)
         history.append(float(value))
-        m = jax.tree.map(lambda a, b: b1 * a + (1 - b1) * b, m, g)
-        s = jax.tree.map(lambda a, b: b2 * a + (1 - b2) * b * b, s, g)
-        params = jax.tree.map(
-            lambda p, a, b: p - lr * (a / (1 - b1 ** k)) / (jnp.sqrt(b / (1 - b2 ** k)) + eps),
-            params, m, s)
+        params, state = adam.step(params, g, state, k, lr)
         if verbose and (k % 25 == 0 or k == 1):
             print(f"step {k:4d}  loss {value:.3e}  shift {np.round(params['shift'], 3)}  "
                   f"scale {float(jnp.exp(params['log_scale'])):.3f}")
