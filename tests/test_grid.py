@@ -84,15 +84,115 @@ def test_overflow_grows_the_bucket_and_gives_the_same_grid():
         jaxcgt.intersect(raw, np.zeros((4, 3)), np.ones((4, 3)))
 
 
-def test_packed_and_keyed_sort_agree():
+def _same_grid(a, b):
+    for name in ("lo", "hi", "inv_cell", "cell_start", "tri_ids", "num_refs", "tris",
+                 "normals", "tri_order", "tri_valid"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        assert x.shape == y.shape and np.array_equal(x, y, equal_nan=True), name
+
+
+def test_every_sort_gives_the_same_lists():
     rng = np.random.default_rng(3)
     tris = jnp.asarray(random_soup(rng, 200))
     a = build_grid_static(tris, (9, 9, 9), 8192, sort="packed")
-    b = build_grid_static(tris, (9, 9, 9), 8192, sort="keyed")
-    np.testing.assert_array_equal(a.cell_start, b.cell_start)
-    np.testing.assert_array_equal(a.tri_ids, b.tri_ids)
+    for sort in ("wide", "keyed", "auto"):
+        _same_grid(a, build_grid_static(tris, (9, 9, 9), 8192, sort=sort))
     with pytest.raises(ValueError, match="packed"):
         build_grid_static(tris, (1024, 1024, 512), 8192, sort="packed")
+    with pytest.raises(ValueError, match="sort must be"):
+        build_grid_static(tris, (9, 9, 9), 8192, sort="radix")
+
+
+def test_past_31_bits_the_build_sorts_one_int64_key():
+    """100K cells x 20K triangles do not fit a packed int32 key: the default sorts one
+    int64 key (no keyed two-operand sort, no cliff) and gives the keyed sort's lists."""
+    from jaxcgt._src.grid import sort_mode
+    rng = np.random.default_rng(4)
+    tris = jnp.asarray(random_soup(rng, 20000, size=0.02))
+    res = (50, 50, 40)
+    assert sort_mode(int(np.prod(res)), 20000) == "wide"
+    cap = jaxcgt.grid_buckets(jaxcgt.build_grid(np.asarray(tris).reshape(-1, 3),
+                                                np.arange(60000).reshape(-1, 3),
+                                                resolution=res))["capacity"]
+    wide = build_grid_static(tris, res, cap)
+    _same_grid(wide, build_grid_static(tris, res, cap, sort="keyed"))
+    assert wide.tri_ids.dtype == jnp.int32 and wide.cell_start.dtype == jnp.int32
+    lists, (cmin, cmax) = _cell_lists(wide), _expected_cells(wide, tris)
+    nx, ny, _ = res
+    for t in range(0, 20000, 997):               # a sample of triangles, every cell of each
+        for z in range(cmin[t, 2], cmax[t, 2] + 1):
+            for y in range(cmin[t, 1], cmax[t, 1] + 1):
+                for x in range(cmin[t, 0], cmax[t, 0] + 1):
+                    assert t in lists[x + nx * (y + ny * z)]
+
+
+def _odd_soup(rng, n):
+    """A soup with what a build must get right: degenerate and NaN triangles, one huge
+    triangle among small ones (its references crowd one device's share of the slots)."""
+    tris = random_soup(rng, n, size=0.05)
+    tris[3, 1] = tris[3, 0]                                        # repeated vertex
+    tris[5, 2] = 2 * tris[5, 1] - tris[5, 0]                       # collinear
+    tris[7, 0, 0] = np.nan
+    tris[n - 2] = [[-1.2, -1.2, 0.0], [1.2, -1.2, 0.1], [0.0, 1.2, -0.1]]
+    return tris
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 301, 2000])
+@pytest.mark.parametrize("tighten", [False, True])
+def test_a_build_shared_over_devices_is_the_one_device_build_bit_for_bit(n, tighten):
+    from jaxcgt._src.devices import device_mesh
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two host devices (conftest configures them)")
+    rng = np.random.default_rng(n)
+    tris = jnp.asarray(_odd_soup(rng, max(n, 9))[:n])
+    res = (11, 7, 13)
+    cap = max(1024, int(count_references(tris, res)))
+    one = build_grid_static(tris, res, cap, tighten=tighten)
+    two = build_grid_static(tris, res, cap, tighten=tighten, mesh=device_mesh(2))
+    _same_grid(one, two)
+    # the result is an ordinary one-device array, free to move into later computations
+    assert two.tri_ids.devices() == one.tri_ids.devices()
+    assert not two.tri_ids.committed
+    # too small a bucket: the same overflow report as one device, never a short list
+    small = build_grid_static(tris, res, 16, mesh=device_mesh(2))
+    assert int(small.num_refs) == int(one.num_refs)
+    assert bool(small.overflowed) == (int(one.num_refs) > 16)
+
+
+def test_build_grid_shares_a_build_over_the_devices_it_is_given():
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two host devices")
+    rng = np.random.default_rng(9)
+    tris = _odd_soup(rng, 3001)
+    tris[7] = tris[8]                          # build_grid refuses NaN vertices outright
+    v, f = tris.reshape(-1, 3), np.arange(3 * 3001).reshape(-1, 3)
+    one = jaxcgt.build_grid(v, f, levels=1, devices=1, reuse=False)
+    _same_grid(one, jaxcgt.build_grid(v, f, levels=1, devices=2, reuse=False))
+    _same_grid(one, jaxcgt.build_grid(v, f, levels=1, devices="all", reuse=False))
+    with pytest.raises(ValueError, match="devices"):
+        jaxcgt.build_grid(v, f, devices=0)
+    # by default a CPU build stays on one device (sharing it was measured slower there)
+    from jaxcgt._src.build import build_mesh
+    assert build_mesh(None, traced=True) is None and build_mesh(2, traced=False).size == 2
+    if jax.local_devices()[0].platform == "cpu":
+        assert build_mesh(None, traced=False) is None
+    # and the hits through it are the one-device hits
+    o = rng.uniform(-2, 2, size=(256, 3)).astype(np.float32)
+    d = rng.normal(size=(256, 3)).astype(np.float32)
+    a = jaxcgt.intersect(one, o, d)
+    b = jaxcgt.intersect(jaxcgt.build_grid(v, f, levels=1, devices=2, reuse=False), o, d)
+    np.testing.assert_array_equal(a.prim, b.prim)
+    np.testing.assert_array_equal(a.t, b.t)
+
+
+def test_buckets_are_a_quarter_octave_apart():
+    from jaxcgt._src.numerics import next_bucket
+    prev = 0
+    for n in list(range(1, 300)) + [1000, 1023, 1024, 1025, 2830972, 4194304]:
+        b = next_bucket(n)
+        assert n <= b <= max(8, 1.25 * n) and b >= prev
+        prev = b
+    assert next_bucket(2830972) == 3 << 20
 
 
 def test_resolution_heuristic():

@@ -21,7 +21,7 @@ from .animation import Animation
 from .config import RenderConfig, resolve
 from .build import build_checked, grid_buckets
 from .image import FrameWriter, check_video_path, to_uint8
-from .numerics import next_pow2
+from .numerics import next_bucket
 from .camera import untile
 from .render import check_frame, check_image_size, render_tiled
 
@@ -75,7 +75,7 @@ class AnimationRenderer:
         first = build_checked(np.asarray(animation.vertices(0.0)), animation.scene.faces,
                               levels=levels, resolution=resolution,
                               cells_per_triangle=cells_per_triangle, tighten=tighten)
-        self.buckets = {k: (next_pow2(max(1024, int(v * headroom))) if k.endswith("capacity")
+        self.buckets = {k: (next_bucket(max(1024, int(v * headroom))) if k.endswith("capacity")
                             else v) for k, v in grid_buckets(first).items()}
 
     @property

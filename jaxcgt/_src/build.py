@@ -19,10 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import check_devices
+from .devices import device_mesh
 from .errors import MemoryBudgetError, memory_budget
 from .grid import Grid, build_grid_static, count_references, grid_resolution
 from .mesh import Mesh, is_trimesh, triangle_valid, validate_mesh_arrays
-from .numerics import next_pow2
+from .numerics import next_bucket
 from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
 
 __all__ = ["build_grid", "build_checked", "grid_buckets", "default_resolution", "build_bytes",
@@ -89,7 +91,7 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
                cells_per_triangle: float = 4.0, capacity: int | None = None,
                leaf_capacity: int | None = None, top_capacity: int | None = None,
                tighten: bool = False, density: float | None = None,
-               memory_budget=None, reuse: bool = True) -> Grid:
+               memory_budget=None, reuse: bool = True, devices=None) -> Grid:
     """Build a `Grid` over a mesh; grows its buckets instead of dropping triangles.
 
     Args:
@@ -107,8 +109,8 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         `grid_resolution` with ``cells_per_triangle`` (the heuristic's lambda, about 3 to
         5; ``density`` is an alias), or `twolevel.TOP_DENSITY` for a top level. Pass it (and
         the buckets, see `grid_buckets`) to keep one compiled build across frames.
-      capacity: reference bucket (of the leaves when ``levels=2``); rounded up to a power
-        of two; grown when exceeded. ``leaf_capacity``, ``top_capacity``: a two-level
+      capacity: reference bucket (of the leaves when ``levels=2``); rounded up to a
+        quarter octave (`numerics.next_bucket`); grown when exceeded. ``leaf_capacity``, ``top_capacity``: a two-level
         grid's buckets of leaves and of top references, likewise.
       tighten: also drop references whose cell the triangle's plane misses.
       memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
@@ -120,6 +122,10 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         for, so that ``build_grid(v_k, faces)`` over the frames of an animation, and the
         traversals of those grids, compile nothing after the first frames. It changes
         speed, never a hit. False: size every build afresh.
+      devices: local devices a uniform build is shared over (`grid._build_sharded`): None
+        (default: every local accelerator, `SHARDED_BUILD_PLATFORMS`; one CPU device, where
+        sharing was measured slower; one inside a caller's ``jit`` / ``vmap``), ``"all"`` or
+        an int. The grid is the same, bit for bit, on any number.
     """
     if faces is None and is_trimesh(vertices):
         vertices = Mesh(vertices)
@@ -135,14 +141,14 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
                          cells_per_triangle=cells_per_triangle, capacity=capacity,
                          leaf_capacity=leaf_capacity, top_capacity=top_capacity,
                          tighten=tighten, density=density, memory_budget=memory_budget,
-                         reuse=reuse)
+                         reuse=reuse, devices=devices)
 
 
 def build_checked(vertices, faces, *, levels=None, resolution=None,
                   cells_per_triangle: float = 4.0, capacity: int | None = None,
                   leaf_capacity: int | None = None, top_capacity: int | None = None,
                   tighten: bool = False, density: float | None = None,
-                  memory_budget=None, reuse: bool = True) -> Grid:
+                  memory_budget=None, reuse: bool = True, devices=None) -> Grid:
     """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
     made, a frame's vertices by its per-frame check): no host copy of them here."""
     levels = "auto" if levels is None else levels
@@ -153,6 +159,7 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
     if not cells_per_triangle > 0:
         raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
     traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
+    mesh = build_mesh(devices, traced)
     if traced and (resolution is None or capacity is None):
         primal = _primal(vertices), _primal(faces)
         if all(x is not None for x in primal):
@@ -162,9 +169,9 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
                 *primal, levels=levels, resolution=resolution,
                 cells_per_triangle=cells_per_triangle, capacity=capacity,
                 leaf_capacity=leaf_capacity, top_capacity=top_capacity, tighten=tighten,
-                memory_budget=memory_budget))
+                memory_budget=memory_budget, devices=devices))
             return build_checked(vertices, faces, tighten=tighten,
-                                 memory_budget=memory_budget, **buckets)
+                                 memory_budget=memory_budget, devices=devices, **buckets)
     vertices = jnp.asarray(vertices, jnp.float32)
     faces = jnp.asarray(faces, jnp.int32)
     with jax.enable_x64(False):         # 32 bits inside, as the traversals (a float64
@@ -172,14 +179,15 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
         free = (resolution is None and capacity is None and leaf_capacity is None
                 and top_capacity is None)
         if reuse and free and not traced:
-            grid = _build_reusing(tris, levels, cells_per_triangle, tighten, memory_budget)
+            grid = _build_reusing(tris, levels, cells_per_triangle, tighten, memory_budget,
+                                  mesh)
         else:
             grid = _build(tris, traced, levels, resolution, cells_per_triangle, capacity,
-                          leaf_capacity, top_capacity, tighten, memory_budget)
+                          leaf_capacity, top_capacity, tighten, memory_budget, mesh)
     return dataclasses.replace(grid, vertices=vertices, faces=faces)
 
 
-def _build_reusing(tris, levels, cells_per_triangle, tighten, budget):
+def _build_reusing(tris, levels, cells_per_triangle, tighten, budget, mesh):
     """`_build` with the structure of a recent build of as many triangles while the
     heuristic resolution stays within `REUSE_BAND` of the one it was chosen for."""
     want = default_resolution(tris, cells_per_triangle)
@@ -190,19 +198,39 @@ def _build_reusing(tris, levels, cells_per_triangle, tighten, budget):
     if near:
         b = old["buckets"]
         grid = (_build_uniform(tris, b["resolution"], cells_per_triangle, b["capacity"],
-                               tighten, budget, False) if b["levels"] == 1 else
+                               tighten, budget, False, mesh) if b["levels"] == 1 else
                 _build_two_level(tris, b["resolution"], b["capacity"], b["leaf_capacity"],
                                  b["top_capacity"], tighten, budget, False))
         anchor = old["chosen_for"]
     else:
         grid = _build(tris, False, levels, None, cells_per_triangle, None, None, None,
-                      tighten, budget, heuristic=want)
+                      tighten, budget, mesh, heuristic=want)
         anchor = want
     _RECENT[key] = {"chosen_for": anchor, "buckets": grid_buckets(grid)}
     _RECENT.move_to_end(key)
     while len(_RECENT) > REUSE_SIZE:
         _RECENT.popitem(last=False)
     return grid
+
+
+#: where ``build_grid(devices=None)`` shares a uniform build over the local devices: not on
+#: CPU host devices, where it was measured slower than one device (their collectives move
+#: about 1 GB/s and both share one memory bus; BENCHMARKS.md, "Grid build")
+SHARDED_BUILD_PLATFORMS = ("gpu", "cuda", "rocm", "tpu")
+
+
+def build_mesh(devices, traced: bool):
+    """The local device mesh a build is shared over (None: one device). ``devices=None``:
+    every local device where `SHARDED_BUILD_PLATFORMS` says it pays, one inside a caller's
+    trace (as for the traversals, `devices.shard_rays`); an int: that many. The build's
+    inputs are process-local, so it never spans processes."""
+    if devices is None:
+        if traced or jax.local_devices()[0].platform not in SHARDED_BUILD_PLATFORMS:
+            return None
+        devices = "all"
+    check_devices(devices)
+    n = len(jax.local_devices()) if devices == "all" else int(devices)
+    return device_mesh(n)
 
 
 def _primal(x):
@@ -215,7 +243,8 @@ def _primal(x):
 
 
 def _build(tris, traced, levels, resolution, cells_per_triangle,
-           capacity, leaf_capacity, top_capacity, tighten, memory_budget, heuristic=None):
+           capacity, leaf_capacity, top_capacity, tighten, memory_budget, mesh=None,
+           heuristic=None):
     if resolution is not None:
         resolution = tuple(int(r) for r in resolution)
         if len(resolution) != 3 or min(resolution) < 1:
@@ -231,21 +260,23 @@ def _build(tris, traced, levels, resolution, cells_per_triangle,
         levels = 1
     if levels == 1:
         return _build_uniform(tris, resolution if resolution is not None else heuristic,
-                              cells_per_triangle, capacity, tighten, memory_budget, traced)
+                              cells_per_triangle, capacity, tighten, memory_budget, traced,
+                              mesh)
     if levels == 2:
         return _build_two_level(tris, resolution, capacity, leaf_capacity, top_capacity,
                                 tighten, memory_budget, traced)
     one = _build_uniform(tris, heuristic, cells_per_triangle, None, tighten, memory_budget,
-                         False)
+                         False, mesh)
     two = _build_two_level(tris, None, None, None, None, tighten, memory_budget, False)
     return two if prefers_two_levels(one, two) else one
 
 
 def _bucket(n) -> int:
-    return next_pow2(max(int(n), MIN_BUCKET))
+    return next_bucket(max(int(n), MIN_BUCKET))
 
 
-def _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten, budget, traced):
+def _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten, budget, traced,
+                   mesh=None):
     if resolution is None:
         resolution = default_resolution(tris, cells_per_triangle)
     if capacity is None:
@@ -253,13 +284,13 @@ def _build_uniform(tris, resolution, cells_per_triangle, capacity, tighten, budg
     capacity = _bucket(capacity)
     if not traced:
         _check_budget(tris.shape[0], resolution, budget, capacity=capacity)
-    grid = build_grid_static(tris, resolution, capacity, tighten)
+    grid = build_grid_static(tris, resolution, capacity, tighten, mesh=mesh)
     if traced:
         return grid
     needed = int(grid.num_refs)
     if needed > capacity:                                  # grow the bucket, rebuild
         _check_budget(tris.shape[0], resolution, budget, capacity=_bucket(needed))
-        grid = build_grid_static(tris, resolution, _bucket(needed), tighten)
+        grid = build_grid_static(tris, resolution, _bucket(needed), tighten, mesh=mesh)
     return grid
 
 

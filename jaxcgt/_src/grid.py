@@ -4,7 +4,7 @@ Each triangle is referenced by every cell its (slightly padded) bounding box ove
 references are stored as CSR cell lists: the triangles of cell ``c`` are
 ``tri_ids[cell_start[c]:cell_start[c + 1]]``, cells numbered ``x + nx * (y + ny * z)``.
 
-Static: the resolution ``(nx, ny, nz)`` and the reference capacity (a power of two, the
+Static: the resolution ``(nx, ny, nz)`` and the reference capacity (a bucket, the
 length of ``tri_ids``). Per frame: bounds and everything else. So frames of an animation
 reuse one compiled build as long as the references fit the capacity; when they do not, the
 host-level `build.build_grid` grows the bucket and rebuilds, it never drops a triangle.
@@ -140,12 +140,20 @@ def grid_resolution(lo, hi, num_triangles: int, density: float = 4.0,
     return tuple(int(a) for a in n)
 
 
-def padded_bounds(tris, valid):
-    """Padded world bounds of the valid triangles (all triangles when none is valid)."""
+def bound_extremes(tris, valid):
+    """``(lo, hi, any_valid)``: the extremes of the valid triangles, or of all of them when
+    none is valid (per shard of a sharded build, then combined with ``pmin`` / ``pmax``).
+    One full reduction per coordinate (faster on XLA:CPU than reducing ``(F, 3, 3)`` to a
+    minor axis of 3)."""
     any_valid = jnp.any(valid)
-    use = jnp.where(any_valid, valid, True)[:, None, None]
-    lo = jnp.min(jnp.where(use, tris, jnp.inf), axis=(0, 1))
-    hi = jnp.max(jnp.where(use, tris, -jnp.inf), axis=(0, 1))
+    use = jnp.where(any_valid, valid, True)[:, None]
+    lo = jnp.stack([jnp.min(jnp.where(use, tris[:, :, c], jnp.inf)) for c in range(3)])
+    hi = jnp.stack([jnp.max(jnp.where(use, tris[:, :, c], -jnp.inf)) for c in range(3)])
+    return lo, hi, any_valid
+
+
+def pad_bounds(lo, hi):
+    """Grid bounds: the extremes padded (a flat mesh still gets cells of non-zero size)."""
     ext = hi - lo
     mag = jnp.maximum(jnp.max(jnp.abs(lo)), jnp.max(jnp.abs(hi)))
     m = jnp.maximum(jnp.max(ext), jnp.maximum(1e-6 * mag, 1e-20))
@@ -155,18 +163,26 @@ def padded_bounds(tris, valid):
     return center - half, center + half
 
 
+def padded_bounds(tris, valid):
+    """Padded world bounds of the valid triangles (all triangles when none is valid)."""
+    lo, hi, _ = bound_extremes(tris, valid)
+    return pad_bounds(lo, hi)
+
+
 def cell_ranges(tris, valid, lo, inv_cell, res):
     """Inclusive integer cell boxes ``(F, 3)`` of each triangle and its reference count."""
-    n = jnp.asarray(res, jnp.int32)
-    g = (tris - lo) * inv_cell                                   # grid coordinates
-    cmin = jnp.floor(jnp.min(g, axis=1) - CELL_EPS)
-    cmax = jnp.floor(jnp.max(g, axis=1) + CELL_EPS)
-    top = (n - 1).astype(cmin.dtype)
-    cmin = jnp.clip(cmin, 0, top).astype(jnp.int32)
-    cmax = jnp.clip(cmax, 0, top).astype(jnp.int32)
-    ext = cmax - cmin + 1
-    count = jnp.where(valid, ext[:, 0] * ext[:, 1] * ext[:, 2], 0)
-    return cmin, ext, count
+    cmin, ext = [], []
+    for c in range(3):
+        g = [(tris[:, i, c] - lo[c]) * inv_cell[c] for i in range(3)]   # grid coordinates
+        top = jnp.asarray(res[c] - 1, g[0].dtype)
+        a = jnp.floor(jnp.minimum(jnp.minimum(g[0], g[1]), g[2]) - CELL_EPS)
+        b = jnp.floor(jnp.maximum(jnp.maximum(g[0], g[1]), g[2]) + CELL_EPS)
+        a = jnp.clip(a, 0, top).astype(jnp.int32)
+        b = jnp.clip(b, 0, top).astype(jnp.int32)
+        cmin.append(a)
+        ext.append(b - a + 1)
+    count = jnp.where(valid, ext[0] * ext[1] * ext[2], 0)
+    return jnp.stack(cmin, axis=-1), jnp.stack(ext, axis=-1), count
 
 
 @functools.partial(jax.jit, static_argnames=("resolution",))
@@ -190,83 +206,226 @@ def plane_overlaps(g_tri, cell_xyz):
     return jnp.abs(dist) <= radius * (1 + 1e-5) + 1e-6 * jnp.max(jnp.abs(nrm), axis=-1)
 
 
-def expand_boxes(cmin, ext, count, capacity):
+def expand_boxes(cmin, ext, count, capacity, first=0):
     """One slot per (item, cell of its box): item ``i`` owns slots ``[excl_i, excl_i +
-    count_i)`` of a prefix sum. Returns ``owner (capacity,)``, the cell ``xyz (capacity, 3)``,
-    ``keep`` (slot in use) and the slots needed (``> capacity``: overflow)."""
+    count_i)`` of a prefix sum. Returns, for the ``capacity`` slots from slot ``first`` on,
+    ``owner (capacity,)``, the cell ``xyz (capacity, 3)``, ``keep`` (slot in use) and the
+    slots needed in all (``> capacity``: overflow)."""
     incl = jnp.cumsum(count)
     excl = incl - count
     total = incl[-1]
-    slot = jnp.arange(capacity, dtype=jnp.int32)
-    start_at = jnp.where(count > 0, excl, capacity)
-    marker = jnp.zeros((capacity,), jnp.int32).at[start_at].max(
-        jnp.arange(count.shape[0], dtype=jnp.int32), mode="drop")
+    slot = first + jnp.arange(capacity, dtype=jnp.int32)
+    items = jnp.arange(count.shape[0], dtype=jnp.int32)
+    start_at = jnp.where((count > 0) & (excl >= first), excl - first, capacity)
+    marker = jnp.zeros((capacity,), jnp.int32).at[start_at].max(items, mode="drop")
+    # the item whose run covers slot ``first`` (it may start before it)
+    covering = jnp.minimum(jnp.searchsorted(incl, first, side="right"), count.shape[0] - 1)
+    marker = marker.at[0].max(covering.astype(jnp.int32))
     owner = lax.cummax(marker)                                   # owner item of each slot
     local = slot - excl[owner]
     ex, ey = ext[owner, 0], ext[owner, 1]
-    ix = local % ex
-    iy = (local // ex) % ey
-    iz = local // (ex * ey)
-    xyz = cmin[owner] + jnp.stack([ix, iy, iz], axis=-1)
+    q = local // ex                                              # two divisions, not four
+    iz = q // ey
+    xyz = jnp.stack([cmin[owner, 0] + (local - q * ex), cmin[owner, 1] + (q - iz * ey),
+                     cmin[owner, 2] + iz], axis=-1)
     return owner, xyz, slot < total, total
 
 
-def sort_into_csr(cell, tri, ncells: int, tri_bits: int, packed: bool):
-    """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
-    (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there).
+#: how `build_grid_static` sorts references: ``"packed"`` (cell and triangle in one int32
+#: key, when they fit 31 bits), ``"wide"`` (one int64 key, any size), ``"keyed"`` (a keyed
+#: two-operand int32 sort, kept to measure against), ``"auto"`` (packed, else wide)
+SORTS = ("auto", "packed", "wide", "keyed")
 
-    A triangle appears at most once per cell, so (cell, tri) is unique and, packed into one
-    int32 (``packed``), carries its own payload: a one-operand sort is ~7x faster on
-    XLA:CPU than a keyed two-operand sort."""
-    if packed:
-        key = lax.sort((cell << tri_bits) | tri)
-        cell_sorted = key >> tri_bits
-        tri_sorted = key & ((1 << tri_bits) - 1)
-    else:
-        cell_sorted, tri_sorted = lax.sort((cell, tri), num_keys=2)
+
+def sort_mode(ncells: int, num_tris: int, sort: str = "auto") -> str:
+    """The sort `sort_into_csr` runs for ``ncells`` cells (plus the sentinel) of
+    ``num_tris`` triangles."""
+    if sort not in SORTS:
+        raise ValueError(f"sort must be one of {SORTS}, got {sort!r}")
+    fits = int(ncells).bit_length() + tri_bits(num_tris) <= 31
+    if sort == "packed" and not fits:
+        raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
+    if sort == "auto":
+        return "packed" if fits else "wide"
+    return sort
+
+
+def tri_bits(num_tris: int) -> int:
+    return max(1, int(num_tris - 1).bit_length())
+
+
+def _x64():
+    ctx = getattr(jax, "enable_x64", None)
+    if ctx is None:                                       # jax < 0.8
+        from jax.experimental import enable_x64 as ctx
+    return ctx(True)
+
+
+def sort_references(cell, tri, bits: int, mode: str):
+    """``(cell, tri)`` pairs sorted by cell, then triangle.
+
+    A triangle appears at most once per cell, so (cell, tri) is unique, and packed into one
+    integer key it carries its own payload: a one-operand sort is ~4-7x faster on XLA:CPU
+    than a keyed two-operand sort (BENCHMARKS.md, "Grid build"), and an int64 one as fast as
+    an int32 one. The int64 key is built and sorted with 64-bit types enabled for those few
+    operations only (outside them JAX's default stays 32-bit)."""
+    if mode == "packed":
+        key = lax.sort((cell << bits) | tri)
+        return key >> bits, key & ((1 << bits) - 1)
+    if mode == "wide":
+        with _x64():
+            key = lax.sort((cell.astype(jnp.int64) << bits) | tri.astype(jnp.int64))
+            return ((key >> bits).astype(jnp.int32),
+                    (key & ((1 << bits) - 1)).astype(jnp.int32))
+    return lax.sort((cell, tri), num_keys=2)
+
+
+def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
+    """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
+    (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there)."""
+    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode)
     counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
     cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
     return cell_start.astype(jnp.int32), tri_ids
 
 
-@functools.partial(jax.jit, static_argnames=("resolution", "capacity", "tighten", "sort"))
-def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto") -> Grid:
+def _references(tris, cmin, ext, count, lo, inv, resolution, capacity, tighten, first=0):
+    """Reference slots ``[first, first + capacity)`` (`expand_boxes`) as ``(cell, owner,
+    total)``, unused and tightened-away slots with the sentinel cell ``ncells``."""
+    nx, ny, nz = resolution
+    owner, cxyz, keep, total = expand_boxes(cmin, ext, count, capacity, first)
+    cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
+    if tighten:
+        keep = keep & plane_overlaps((tris[owner] - lo) * inv, cxyz)
+    return jnp.where(keep, cell, nx * ny * nz), owner, total
+
+
+def _check_resolution(resolution):
+    if int(np.prod(resolution)) >= (1 << 31) - 1:
+        raise ValueError(f"resolution {resolution} has too many cells for int32 offsets")
+
+
+def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto",
+                      mesh=None) -> Grid:
     """Jitted build from ``tris (F, 3, 3)`` with static resolution and capacity.
 
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
-    ``sort``: ``"auto"`` packs ``(cell, tri)`` into one int32 key when it fits and falls back
-    to a keyed two-operand sort (``"keyed"``) otherwise.
+    ``sort``: one of `SORTS` (``"auto"``: one int32 key when cell and triangle fit 31
+    bits, else one int64 key). ``mesh``: a 1-D device mesh (`devices.device_mesh`) to
+    share the build over (`_build_sharded`); the grid is the same, bit for bit, and (outside
+    a trace) on the mesh's first device, as a one-device build's is: a grid that spans
+    devices would make every later computation with it a multi-device one.
     """
+    grid = build_static(tris, resolution, capacity, tighten, sort, mesh)
+    if mesh is None or mesh.size == 1:
+        return grid
+    return jax.tree.map(_first_shard, grid)
+
+
+def _first_shard(a):
+    """The first device's copy of a replicated array, as an uncommitted array (as a
+    one-device jit's result of uncommitted inputs is, so later computations may still move
+    it), without a copy where JAX allows."""
+    if not isinstance(a, jax.Array) or isinstance(a, jax.core.Tracer) or \
+            len(a.sharding.device_set) == 1:
+        return a
+    if not a.sharding.is_fully_replicated:
+        return jnp.asarray(np.asarray(a))
+    shard = a.addressable_data(0)
+    try:
+        from jax._src.array import ArrayImpl
+        return ArrayImpl(shard.aval, shard.sharding, [shard], committed=False)
+    except (ImportError, TypeError, AttributeError):      # a JAX without it: one copy
+        return jnp.asarray(np.asarray(shard))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=None) -> Grid:
+    """The jitted program of `build_grid_static` (its result replicated over ``mesh``)."""
     tris = jnp.asarray(tris, jnp.float32)
-    nx, ny, nz = resolution
-    ncells = nx * ny * nz
-    num_tris = tris.shape[0]
-    if ncells >= (1 << 31) - 1:
-        raise ValueError(f"resolution {resolution} has too many cells for int32 offsets")
-    tri_bits = max(1, int(num_tris - 1).bit_length())
-    packed_fits = int(ncells).bit_length() + tri_bits <= 31
-    if sort not in ("auto", "packed", "keyed"):
-        raise ValueError(f"sort must be 'auto', 'packed' or 'keyed', got {sort!r}")
-    if sort == "packed" and not packed_fits:
-        raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
+    _check_resolution(resolution)
+    ncells = int(np.prod(resolution))
+    mode = sort_mode(ncells, tris.shape[0], sort)
+    build = _build_sharded if mesh is not None and mesh.size > 1 else _build_one
+    lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals = build(
+        tris, resolution, capacity, tighten, mode, mesh)
+    return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
+                num_refs=num_refs.astype(jnp.int32), tris=canon, normals=normals,
+                tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
+
+
+def _build_one(tris, resolution, capacity, tighten, mode, mesh=None):
+    """The build on one device: its arrays, in `Grid` order."""
     valid = triangle_valid(tris)
     lo, hi = padded_bounds(tris, valid)
     inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
     cmin, ext, count = cell_ranges(tris, valid, lo, inv, resolution)
-
-    owner, cxyz, keep, total = expand_boxes(cmin, ext, count, capacity)
-    tri = owner
-    cell = cxyz[:, 0] + nx * (cxyz[:, 1] + ny * cxyz[:, 2])
-    if tighten:
-        g_tri = (tris[tri] - lo) * inv
-        keep = keep & plane_overlaps(g_tri, cxyz)
-    cell = jnp.where(keep, cell, ncells)                          # sentinel sorts last
-    cell_start, tri_ids = sort_into_csr(cell, tri, ncells, tri_bits,
-                                        packed_fits and sort != "keyed")
+    cell, tri, num_refs = _references(tris, cmin, ext, count, lo, inv, resolution, capacity,
+                                      tighten)
+    cell_start, tri_ids = sort_into_csr(cell, tri, int(np.prod(resolution)),
+                                        tri_bits(tris.shape[0]), mode)
     canon, order = canonical_triangles(tris)
-    return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start,
-                tri_ids=tri_ids, num_refs=total.astype(jnp.int32), tris=canon,
-                normals=world_normals(canon),
-                tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
+    return (lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order,
+            world_normals(canon))
+
+
+def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
+    """A build shared by the ``D`` devices of ``mesh``: each device boxes a contiguous
+    ``1/D`` of the triangles; one all-gather of the boxes gives every device the prefix sum
+    of reference counts, and device ``d`` makes and sorts reference slots ``[d * S, (d + 1)
+    * S)`` (``S = ceil(capacity / D)``, so every device sorts as many, however the
+    triangles differ in size). One all-gather of the per-cell counts then gives every
+    reference its place: ``cell_start`` of its cell, plus that cell's references on lower
+    devices, plus its rank on its own device; one sum assembles the lists. Slots are in
+    triangle order and each device sorts by (cell, triangle), so the lists are those of one
+    device, bit for bit. The per-triangle outputs are all-gathered from the blocks."""
+    ndev = mesh.size
+    axis = mesh.axis_names[0]
+    num_tris = tris.shape[0]
+    ncells = int(np.prod(resolution))
+    per = -(-num_tris // ndev)
+    slots = -(-capacity // ndev)
+    bits = tri_bits(num_tris)
+    # (D, per, 3, 3) blocks; padding repeats triangle 0 and is masked out
+    pad = jnp.concatenate([tris, jnp.broadcast_to(tris[:1], (per * ndev - num_tris, 3, 3))])
+    blocks = pad.reshape(ndev, per, 3, 3)
+
+    def body(t, whole):
+        t = t[0]
+        d = lax.axis_index(axis)
+        real = jnp.arange(per, dtype=jnp.int32) + d * per < num_tris
+        valid = triangle_valid(t) & real
+        lo, hi, any_valid = bound_extremes(t, valid)
+        lo_all, hi_all, _ = bound_extremes(t, real)
+        any_valid = lax.pmax(any_valid.astype(jnp.int32), axis) > 0
+        lo = jnp.where(any_valid, lax.pmin(lo, axis), lax.pmin(lo_all, axis))
+        hi = jnp.where(any_valid, lax.pmax(hi, axis), lax.pmax(hi_all, axis))
+        lo, hi = pad_bounds(lo, hi)
+        inv = jnp.asarray(resolution, jnp.float32) / (hi - lo)
+        boxes = cell_ranges(t, valid, lo, inv, resolution)
+        cmin, ext, count = (lax.all_gather(x, axis, tiled=True) for x in boxes)
+        cell, tri, total = _references(whole, cmin, ext, count, lo, inv, resolution, slots,
+                                       tighten, first=d * slots)
+        cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
+        cell, tri = sort_references(cell, tri, bits, mode)
+        counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell].add(1)
+        every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
+        cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32),
+                                      jnp.cumsum(jnp.sum(every, axis=0)[:ncells])])
+        lower = jnp.sum(jnp.where(jnp.arange(ndev)[:, None] < d, every, 0), axis=0)
+        first = jnp.cumsum(counts) - counts                  # own first slot of each cell
+        pos = cell_start[cell] + lower[cell] + jnp.arange(slots, dtype=jnp.int32) - first[cell]
+        pos = jnp.where(cell < ncells, pos, capacity)
+        placed = jnp.zeros((capacity,), jnp.int32).at[pos].set(tri + 1, mode="drop")
+        tri_ids = lax.psum(placed, axis) - 1
+        canon, order = canonical_triangles(t)
+        whole_f = lambda x: lax.all_gather(x, axis, tiled=True)[:num_tris]   # noqa: E731
+        return (lo, hi, inv, cell_start.astype(jnp.int32), tri_ids, total, whole_f(valid),
+                whole_f(canon), whole_f(order), whole_f(world_normals(canon)))
+
+    spec, rep = jax.sharding.PartitionSpec(axis), jax.sharding.PartitionSpec()
+    whole = tris if tighten else jnp.zeros((1, 3, 3), jnp.float32)    # tighten reads owners
+    return jax.shard_map(body, mesh=mesh, in_specs=(spec, rep), out_specs=rep,
+                         check_vma=False)(blocks, whole)

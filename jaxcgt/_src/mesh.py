@@ -8,6 +8,7 @@ with a `ValueError` that names the problem instead of producing a wrong picture.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gzip
 import io
 import os
@@ -92,17 +93,20 @@ def triangle_valid(tris):
     degenerate (collinear or repeated vertices): it is kept in the mesh but never
     referenced by the grid and never hit.
     """
-    e1 = tris[..., 1, :] - tris[..., 0, :]
-    e2 = tris[..., 2, :] - tris[..., 0, :]
+    # per component, not as (..., 3) vectors: XLA:CPU runs reductions over a minor axis
+    # of 3 about 10x slower than the same arithmetic written out (BENCHMARKS.md)
+    p = [[tris[..., i, c] for c in range(3)] for i in range(3)]
+    e1 = [p[1][c] - p[0][c] for c in range(3)]
+    e2 = [p[2][c] - p[0][c] for c in range(3)]
     # scaled to a largest component of 1 first: the test is scale-free, and |e|^4 would
     # overflow float32 for edges past 1e9 (and flush to zero below 1e-10)
-    m = jnp.maximum(jnp.max(jnp.abs(e1), axis=-1), jnp.max(jnp.abs(e2), axis=-1))
-    m = jnp.where(m > 0, m, 1.0)[..., None]
-    e1, e2 = e1 / m, e2 / m
-    n = jnp.cross(e1, e2)
-    n2 = jnp.sum(n * n, axis=-1)
-    scale = jnp.sum(e1 * e1, axis=-1) * jnp.sum(e2 * e2, axis=-1)
-    return n2 > 1e-12 * scale
+    m = functools.reduce(jnp.maximum, [jnp.abs(x) for x in e1 + e2])
+    m = jnp.where(m > 0, m, 1.0)
+    e1, e2 = [x / m for x in e1], [x / m for x in e2]
+    n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
+         e1[0] * e2[1] - e1[1] * e2[0]]
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]        # noqa: E731
+    return dot(n, n) > 1e-12 * (dot(e1, e1) * dot(e2, e2))
 
 
 def vertex_normals(vertices, faces):

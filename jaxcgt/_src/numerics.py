@@ -25,3 +25,14 @@ def safe_normalize(x, axis=-1, eps=EPS):
 def next_pow2(n: int) -> int:
     n = max(int(n), 1)
     return 1 << (n - 1).bit_length()
+
+
+def next_bucket(n: int) -> int:
+    """Smallest ``m * 2**k >= n`` with ``4 <= m <= 8``: buckets a quarter octave apart, at
+    most 25% over ``n`` (a power of two wastes up to 100%, and a build sorts its whole
+    bucket), still few enough that a growing count compiles few shapes."""
+    n = max(int(n), 1)
+    k = n.bit_length() - 3
+    if k <= 0:
+        return n
+    return -(-n >> k) << k

@@ -189,18 +189,18 @@ def split_tris(tri_p):
 
 
 def _lex_less(a, b):
-    return (a[..., 0] < b[..., 0]) | ((a[..., 0] == b[..., 0]) & (
-        (a[..., 1] < b[..., 1]) | ((a[..., 1] == b[..., 1]) & (a[..., 2] < b[..., 2]))))
+    """``a < b`` lexicographically, for ``[x, y, z]`` lists of arrays."""
+    return (a[0] < b[0]) | ((a[0] == b[0]) & ((a[1] < b[1]) | ((a[1] == b[1]) & (a[2] < b[2]))))
 
 
 def canonical_triangles(tris):
     """Sort each triangle's vertices lexicographically by position.
 
     Returns ``(tris_sorted (F, 3, 3), order (F, 3) int32)`` where ``order[f, i]`` is the
-    original vertex slot of sorted vertex ``i`` (ties broken by slot).
+    original vertex slot of sorted vertex ``i`` (ties broken by slot). Written per
+    component with selects (no gather, no reduction over an axis of 3).
     """
-    v = [tris[:, i] for i in range(3)]
-    idx = jnp.arange(3)
+    v = split_tris(tris)
     rank = []
     for i in range(3):
         r = 0
@@ -209,10 +209,14 @@ def canonical_triangles(tris):
                 lt = _lex_less(v[j], v[i])
                 eq = ~lt & ~_lex_less(v[i], v[j])
                 r = r + (lt | (eq & (j < i))).astype(jnp.int32)
-        rank.append(r)
-    rank = jnp.stack(rank, axis=-1)                         # (F, 3): sorted slot of vertex i
-    order = jnp.argmax(rank[:, None, :] == idx[None, :, None], axis=-1).astype(jnp.int32)
-    return jnp.take_along_axis(tris, order[..., None], axis=1), order
+        rank.append(r)                                     # sorted slot of vertex i
+    out, order = [], []
+    for k in range(3):
+        at0, at1 = rank[0] == k, rank[1] == k
+        out.append(jnp.stack([jnp.where(at0, v[0][c], jnp.where(at1, v[1][c], v[2][c]))
+                              for c in range(3)], axis=-1))
+        order.append(jnp.where(at0, 0, jnp.where(at1, 1, 2)).astype(jnp.int32))
+    return jnp.stack(out, axis=-2), jnp.stack(order, axis=-1)
 
 
 def original_barycentrics(order, b1, b2):

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .grid import (CELL_EPS, Grid, cell_ranges, expand_boxes, padded_bounds, plane_overlaps,
-                   sort_into_csr)
+                   sort_into_csr, sort_mode, tri_bits)
 from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
 
@@ -133,9 +133,8 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
         keep2 = keep2 & plane_overlaps(sub[owner], sxyz)
     keep2 = keep2 & (leaf < leaf_capacity)
     leaf = jnp.where(keep2, leaf, leaf_capacity)
-    tri_bits = max(1, int(num_tris - 1).bit_length())
-    packed = int(leaf_capacity).bit_length() + tri_bits <= 31
-    cell_start, tri_ids = sort_into_csr(leaf, tri[owner], leaf_capacity, tri_bits, packed)
+    cell_start, tri_ids = sort_into_csr(leaf, tri[owner], leaf_capacity, tri_bits(num_tris),
+                                        sort_mode(leaf_capacity, num_tris))
     canon, order = canonical_triangles(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
                 num_refs=total.astype(jnp.int32), tris=canon, normals=world_normals(canon),

@@ -30,7 +30,8 @@ SCENES = {
 }
 
 
-BUILD_SCALING = ["toasters", "hand", "ico5", "bunny", "horse", "ico6", "ico7", "buddha"]
+BUILD_SCALING = ["toasters", "hand", "ico5", "brainstem", "bunny", "horse", "ico6", "ico7",
+                 "buddha"]
 
 
 #: subdivided built-in meshes for build scaling (20 * 4**k triangles)

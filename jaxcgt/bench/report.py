@@ -60,12 +60,17 @@ def markdown(result):
                          f"{r['mrays_s']:.2f} |")
     bs = result.get("build_scaling")
     if bs and bs["rows"]:
-        lines += ["", "Grid build scaling:", "",
-                  "| mesh | triangles | grid | refs | build ms | peak MiB (XLA buffers) |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["", "Grid build scaling (per-frame rebuild at a fixed structure):", "",
+                  "| mesh | triangles | grid | refs | sort | build ms (default) | "
+                  "build ms (sharded) | M tris/s | M refs/s | peak MiB |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for r in bs["rows"]:
             lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
-                         f"| {r['refs']} | {r['build_ms']:.1f} | {r.get('peak_mb', 0):.0f} |")
+                         f"| {r['refs']} | {r.get('sort', '-')} | {r['build_ms']:.1f} | "
+                         f"{r.get('build_ms_sharded', float('nan')):.1f} "
+                         f"({r.get('sharded_devices', '-')}) | "
+                         f"{r.get('mtris_s', float('nan')):.2f} | "
+                         f"{r.get('mrefs_s', float('nan')):.2f} | {r.get('peak_mb', 0):.0f} |")
         if bs["ms_per_million_triangles"] is not None:
             lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
     lines += ["", PAPER_NOTES]
@@ -74,8 +79,9 @@ def markdown(result):
 
 def markdown_animated(rows):
     lines = ["| scene | paper scene | tris | grid | motion ms | build ms | raycast fps | full fps | "
-             "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full | "
+             "build share of raycast frame |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pr, pf = PAPER_FPS[r["paper_scene"]]
         rc, fu = r["raycast"], r["full"]
@@ -84,7 +90,8 @@ def markdown_animated(rows):
             f"{'x'.join(map(str, r['resolution']))} | {fu.get('motion_ms', 0.0):.1f} | "
             f"{r['build_ms']:.1f} | {rc['fps']:.2f} | "
             f"{fu['fps']:.2f} | {fu['primary_ms']:.0f} / {fu['shade_ms']:.0f} / "
-            f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} |")
+            f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} | "
+            f"{r['build_ms'] * rc['fps'] / 1e3:.0%} |")
     return "\n".join(lines)
 
 

@@ -14,11 +14,14 @@ from .._src.animate import AnimationRenderer
 from .._src.config import TILES
 from .._src.devices import device_loads
 from .._src.farm import farm
-from .._src.grid import build_grid_static
+from .._src.devices import device_mesh
+from .._src.grid import build_grid_static, build_static, sort_mode
+from .._src.mesh import Mesh
 from .._src.query import intersect
-from .._src.build import build_checked, build_grid, grid_buckets
+from .._src.build import build_checked, build_grid, build_mesh, grid_buckets
 from .._src.scenes import default_camera, icosphere, scene_camera
-from .common import ANIMATED, SCENES, load_animation_named, load_mesh_named, time_runs, validate
+from .common import (ANIMATED, EXTRA_MESHES, ICOSPHERES, SCENES, load_animation_named,
+                     load_mesh_named, time_runs, validate)
 
 def bench_scene(name, width, height, packets, methods, runs, tighten=False, levels="auto"):
     mesh = load_mesh_named(name)
@@ -99,25 +102,49 @@ def bench_devices(name, width, height, runs):
     return {"scene": name, "width": width, "height": height, "rows": rows}
 
 
+def _build_mesh(name):
+    """A mesh to build from: a static scene, or frame 0 of an animated one (BrainStem)."""
+    mesh = load_mesh_named(name) if name in SCENES or name in ICOSPHERES or \
+        name in EXTRA_MESHES else None
+    if mesh is None and name in ANIMATED:
+        anim = load_animation_named(name)
+        if anim is not None:
+            mesh = Mesh(vertices=np.asarray(anim.frame(0.0).vertices),
+                        faces=np.asarray(anim.scene.faces))
+    return mesh
+
+
 def bench_build_scaling(names, runs):
+    """The per-frame rebuild (`build_grid_static` at the structure `build_grid` chose for
+    frame 0: no count, no growth) as `build_grid` runs it by default, and shared over every
+    local device, with the sort it ran, rates and XLA's peak buffer memory."""
     rows = []
+    mesh_all = device_mesh("all")
+    default = build_mesh(None, False)
     for name in names:
-        mesh = load_mesh_named(name)
+        mesh = _build_mesh(name)
         if mesh is None:
             continue
         t0 = time.perf_counter()
-        grid = jax.block_until_ready(build_grid(mesh))
+        grid = jax.block_until_ready(build_grid(mesh, levels=1))
         first = time.perf_counter() - t0
         tris = mesh.triangles
-        _, med = time_runs(lambda: build_grid_static(tris, grid.resolution, grid.capacity), runs)
+        res, cap = grid.resolution, grid.capacity
+        row = {"scene": name, "triangles": mesh.num_triangles, "resolution": list(res),
+               "refs": int(grid.num_refs), "capacity": cap,
+               "sort": sort_mode(int(np.prod(res)), mesh.num_triangles),
+               "devices": 1 if default is None else default.size,
+               "sharded_devices": 1 if mesh_all is None else mesh_all.size}
+        for label, dmesh in (("", default), ("_sharded", mesh_all)):
+            _, med = time_runs(lambda: build_grid_static(tris, res, cap, mesh=dmesh), runs)
+            row["build_ms" + label] = 1e3 * med
         # peak device memory of the build: XLA's buffer assignment (inputs, outputs, temps)
-        mem = build_grid_static.lower(tris, grid.resolution, grid.capacity).compile()
-        ma = mem.memory_analysis()
+        ma = build_static.lower(tris, res, cap, False, "auto", default).compile().memory_analysis()
         peak = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
-        rows.append({"scene": name, "triangles": mesh.num_triangles,
-                     "resolution": list(grid.resolution), "refs": int(grid.num_refs),
-                     "compile_s": first - med, "build_ms": 1e3 * med,
-                     "peak_mb": peak / 2 ** 20})
+        med = row["build_ms"] / 1e3
+        row.update(compile_s=first - med, peak_mb=peak / 2 ** 20,
+                   mtris_s=mesh.num_triangles / med / 1e6, mrefs_s=row["refs"] / med / 1e6)
+        rows.append(row)
     if len(rows) >= 2:
         x = np.array([r["triangles"] for r in rows]) / 1e6
         y = np.array([r["build_ms"] for r in rows])
