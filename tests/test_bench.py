@@ -62,3 +62,14 @@ def test_the_scene_table_keeps_every_figure_whatever_the_methods(methods):
     assert cells[7] == ("3.00 (3.00)" if "cgt" in methods else "-")
     assert cells[8] == ("3.0x" if len(methods) == 2 else "-")
     assert cells[9] == "57.1"
+
+
+def test_the_build_table_has_both_device_settings_the_sort_and_the_peers_or_a_dash():
+    res = bench.bench_build_scaling(["ico5"], runs=1, peers=True)
+    (row,) = res["rows"]
+    assert row["sort"] in ("packed", "wide") and row["refs"] > row["triangles"] == 20480
+    assert row["build_ms"] > 0 and row["build_ms_sharded"] > 0 and row["mtris_s"] > 0
+    line = next(x for x in bench.markdown_builds(res).splitlines() if x.startswith("| ico5 |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert len(cells) == 12 and cells[4] == row["sort"]
+    assert all(c == "-" or float(c) > 0 for c in cells[10:])

@@ -21,7 +21,7 @@ from .animation import Animation
 from .config import RenderConfig, resolve
 from .build import build_checked, grid_buckets
 from .image import FrameWriter, check_video_path, to_uint8
-from .numerics import next_bucket
+from .numerics import next_pow2
 from .camera import untile
 from .render import check_frame, check_image_size, render_tiled
 
@@ -71,11 +71,13 @@ class AnimationRenderer:
         self.width, self.height = check_image_size(width, height, self.config.mode)
         self.tighten = tighten
         # the structure, resolution and buckets come from the first frame (its own build),
-        # the buckets padded by ``headroom`` so that later frames rarely need bigger ones
+        # the buckets padded by ``headroom`` and rounded up to a power of two (not a quarter
+        # octave as a single build's: a character's references vary over its frames, and a
+        # bucket that grows mid-animation costs a compilation)
         first = build_checked(np.asarray(animation.vertices(0.0)), animation.scene.faces,
                               levels=levels, resolution=resolution,
                               cells_per_triangle=cells_per_triangle, tighten=tighten)
-        self.buckets = {k: (next_bucket(max(1024, int(v * headroom))) if k.endswith("capacity")
+        self.buckets = {k: (next_pow2(max(1024, int(v * headroom))) if k.endswith("capacity")
                             else v) for k, v in grid_buckets(first).items()}
 
     @property

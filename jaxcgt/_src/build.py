@@ -110,8 +110,9 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         5; ``density`` is an alias), or `twolevel.TOP_DENSITY` for a top level. Pass it (and
         the buckets, see `grid_buckets`) to keep one compiled build across frames.
       capacity: reference bucket (of the leaves when ``levels=2``); rounded up to a
-        quarter octave (`numerics.next_bucket`); grown when exceeded. ``leaf_capacity``, ``top_capacity``: a two-level
-        grid's buckets of leaves and of top references, likewise.
+        quarter octave (`numerics.next_bucket`); grown when exceeded. ``leaf_capacity``,
+        ``top_capacity``: a two-level grid's buckets of leaves and of top references,
+        likewise.
       tighten: also drop references whose cell the triangle's plane misses.
       memory_budget: bytes (or "8G") a build may use; default ``$JAXCGT_MEMORY_BUDGET`` or
         3/4 of physical memory. A build over budget raises `MemoryBudgetError` before

@@ -13,12 +13,12 @@ Results of past runs, and the scripts that made them, are in the repository's ``
 
 from .cli import main
 from .peers import PEERS, bench_peers
-from .report import (markdown, markdown_animated, markdown_peers, markdown_scale,
-                     markdown_watertight)
+from .report import (markdown, markdown_animated, markdown_builds, markdown_peers,
+                     markdown_scale, markdown_watertight)
 from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_scale,
                      bench_scene, bench_watertight)
 
 __all__ = ["main", "PEERS", "bench_peers", "bench_scene", "bench_devices",
            "bench_build_scaling", "bench_animated", "bench_scale", "bench_watertight",
-           "markdown", "markdown_animated", "markdown_peers", "markdown_scale",
-           "markdown_watertight"]
+           "markdown", "markdown_animated", "markdown_builds", "markdown_peers",
+           "markdown_scale", "markdown_watertight"]

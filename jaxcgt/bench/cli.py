@@ -14,8 +14,8 @@ from .._src.errors import did_you_mean
 from .common import (ANIMATED, BUILD_SCALING, EXTRA_MESHES, SCENES, machine, save_and_check,
                      shared_dir)
 from .peers import bench_incoherent, bench_peers
-from .report import (markdown, markdown_animated, markdown_gradients, markdown_incoherent,
-                     markdown_peers, markdown_scale, markdown_watertight)
+from .report import (markdown, markdown_animated, markdown_builds, markdown_gradients,
+                     markdown_incoherent, markdown_peers, markdown_scale, markdown_watertight)
 from .suites import (bench_animated, bench_build_scaling, bench_devices, bench_gradients,
                      bench_scale, bench_scene, bench_watertight)
 
@@ -58,6 +58,10 @@ def main(argv=None):
     p.add_argument("--incoherent", nargs="?", type=int, const=100_003,
                    help="only a batch of N random rays at the Stanford bunny (hit points and "
                         "normals), jaxcgt next to Embree and Open3D on the same rays")
+    p.add_argument("--builds", nargs="?", const="default",
+                   help="only the grid build scaling table (comma-separated meshes, default: "
+                        + ",".join(BUILD_SCALING) + "); with --peers, Embree's and "
+                        "Mitsuba's builds of the same triangles next to it")
     p.add_argument("--scale", nargs="?", const="default",
                    help="scale-out: 1 vs all devices, tile assignments, farm with 1 vs 2 "
                         "workers (comma-separated animated scenes; --frames: farm frames)")
@@ -68,6 +72,13 @@ def main(argv=None):
         if opt and opt != "default":
             _check_names(p, "animated scene", opt.split(","), list(ANIMATED))
     configure_host_devices()       # one XLA device per core, before JAX starts
+    if a.builds:
+        names = BUILD_SCALING if a.builds == "default" else a.builds.split(",")
+        bs = bench_build_scaling(names, a.runs or 3, peers=a.peers)
+        result = {"machine": machine(), "build_scaling": bs,
+                  "local_devices": len(jax.local_devices())}
+        print(markdown_builds(bs))
+        return save_and_check(result, a.json, [])
     if a.watertight:
         rows = bench_watertight(a.watertight, a.runs or 2)
         print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
@@ -120,7 +131,7 @@ def main(argv=None):
     if not a.quick and "hand" in scenes:
         result["devices"] = bench_devices("hand", w, h, runs)
     if a.build_scaling:
-        result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs)
+        result["build_scaling"] = bench_build_scaling(BUILD_SCALING, runs, peers=a.peers)
     if a.peers:
         result["peers"] = [r for r in (bench_peers(n, w, h, runs) for n in scenes) if r]
     if a.quick:

@@ -95,6 +95,21 @@ PEERS = {"embree (embreex, via trimesh)": _peer_embree, "open3d RaycastingScene"
          "trimesh ray_triangle": _peer_trimesh, "mitsuba 3 llvm_ad_rgb": _peer_mitsuba}
 
 
+def peer_builds(vertices, faces, runs):
+    """Median build seconds of Embree (embreex, one thread, via trimesh) and Mitsuba 3
+    (LLVM) over the same triangles, where installed (None otherwise): each is timed as in
+    `bench_peers`, to the first cast of one ray."""
+    v, f = np.asarray(vertices, np.float32), np.asarray(faces, np.int32)
+    o, d = np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32)
+    out = {}
+    for name, peer in (("embree", _peer_embree), ("mitsuba", _peer_mitsuba)):
+        try:
+            out[name] = statistics.median(peer(v, f, o, d, 1)[0] for _ in range(runs))
+        except ImportError:
+            out[name] = None
+    return out
+
+
 def _with_peers(rows, v, f, o, d, runs, ours):
     """``rows`` (jaxcgt's, the first one the reference) and a row per peer on the same rays
     ``o, d``: build and cast time, Mrays/s, the share of rays on which it hits the same

@@ -58,21 +58,8 @@ def markdown(result):
         for r in dv["rows"]:
             lines.append(f"| {r['method']} | {r['packet']} | {r['devices']} | {r['ms']:.0f} | "
                          f"{r['mrays_s']:.2f} |")
-    bs = result.get("build_scaling")
-    if bs and bs["rows"]:
-        lines += ["", "Grid build scaling (per-frame rebuild at a fixed structure):", "",
-                  "| mesh | triangles | grid | refs | sort | build ms (default) | "
-                  "build ms (sharded) | M tris/s | M refs/s | peak MiB |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for r in bs["rows"]:
-            lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
-                         f"| {r['refs']} | {r.get('sort', '-')} | {r['build_ms']:.1f} | "
-                         f"{r.get('build_ms_sharded', float('nan')):.1f} "
-                         f"({r.get('sharded_devices', '-')}) | "
-                         f"{r.get('mtris_s', float('nan')):.2f} | "
-                         f"{r.get('mrefs_s', float('nan')):.2f} | {r.get('peak_mb', 0):.0f} |")
-        if bs["ms_per_million_triangles"] is not None:
-            lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
+    if result.get("build_scaling"):
+        lines += ["", markdown_builds(result["build_scaling"])]
     lines += ["", PAPER_NOTES]
     return "\n".join(lines)
 
@@ -188,3 +175,22 @@ def markdown_gradients(rows):
                    f"{e['temp_mb']:.0f} | {f['compile_s']:.1f} / {g['compile_s']:.1f} / "
                    f"{e['compile_s']:.1f} |")
     return "\n".join(out)
+
+
+def markdown_builds(bs):
+    """The grid build scaling table (`suites.bench_build_scaling`)."""
+    peer = lambda x: "-" if x is None else f"{x:.1f}"              # noqa: E731
+    lines = ["Grid build scaling (per-frame rebuild at a fixed structure):", "",
+             "| mesh | triangles | grid | refs | sort | build ms (default) | "
+             "build ms (sharded) | M tris/s | M refs/s | peak MiB | Embree ms | Mitsuba ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in bs["rows"]:
+        lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
+                     f"| {r['refs']} | {r.get('sort', '-')} | {r['build_ms']:.1f} | "
+                     f"{r.get('build_ms_sharded', float('nan')):.1f} "
+                     f"({r.get('sharded_devices', '-')}) | {r.get('mtris_s', float('nan')):.2f} | "
+                     f"{r.get('mrefs_s', float('nan')):.2f} | {r.get('peak_mb', 0):.0f} | "
+                     f"{peer(r.get('embree_ms'))} | {peer(r.get('mitsuba_ms'))} |")
+    if bs["ms_per_million_triangles"] is not None:
+        lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
+    return "\n".join(lines)

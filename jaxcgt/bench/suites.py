@@ -12,9 +12,8 @@ import numpy as np
 
 from .._src.animate import AnimationRenderer
 from .._src.config import TILES
-from .._src.devices import device_loads
+from .._src.devices import device_loads, device_mesh
 from .._src.farm import farm
-from .._src.devices import device_mesh
 from .._src.grid import build_grid_static, build_static, sort_mode
 from .._src.mesh import Mesh
 from .._src.query import intersect
@@ -102,7 +101,7 @@ def bench_devices(name, width, height, runs):
     return {"scene": name, "width": width, "height": height, "rows": rows}
 
 
-def _build_mesh(name):
+def _mesh_to_build(name):
     """A mesh to build from: a static scene, or frame 0 of an animated one (BrainStem)."""
     mesh = load_mesh_named(name) if name in SCENES or name in ICOSPHERES or \
         name in EXTRA_MESHES else None
@@ -114,7 +113,7 @@ def _build_mesh(name):
     return mesh
 
 
-def bench_build_scaling(names, runs):
+def bench_build_scaling(names, runs, peers=False):
     """The per-frame rebuild (`build_grid_static` at the structure `build_grid` chose for
     frame 0: no count, no growth) as `build_grid` runs it by default, and shared over every
     local device, with the sort it ran, rates and XLA's peak buffer memory."""
@@ -122,7 +121,7 @@ def bench_build_scaling(names, runs):
     mesh_all = device_mesh("all")
     default = build_mesh(None, False)
     for name in names:
-        mesh = _build_mesh(name)
+        mesh = _mesh_to_build(name)
         if mesh is None:
             continue
         t0 = time.perf_counter()
@@ -142,6 +141,10 @@ def bench_build_scaling(names, runs):
         ma = build_static.lower(tris, res, cap, False, "auto", default).compile().memory_analysis()
         peak = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
         med = row["build_ms"] / 1e3
+        if peers:
+            from .peers import peer_builds
+            for k, sec in peer_builds(mesh.vertices, mesh.faces, runs).items():
+                row[k + "_ms"] = None if sec is None else 1e3 * sec
         row.update(compile_s=first - med, peak_mb=peak / 2 ** 20,
                    mtris_s=mesh.num_triangles / med / 1e6, mrefs_s=row["refs"] / med / 1e6)
         rows.append(row)
