@@ -126,6 +126,27 @@ def test_past_31_bits_the_build_sorts_one_int64_key():
                     assert t in lists[x + nx * (y + ny * z)]
 
 
+def test_the_int64_sort_grows_its_bucket_and_compiles_nothing_for_new_frames():
+    rng = np.random.default_rng(5)
+    tris = random_soup(rng, 20000, size=0.02)
+    v, f = tris.reshape(-1, 3), np.arange(60000).reshape(-1, 3)
+    res = (50, 50, 40)
+    from jaxcgt._src.grid import sort_mode
+    assert sort_mode(int(np.prod(res)), 20000) == "wide"
+    direct = jaxcgt.build_grid(v, f, resolution=res, reuse=False)
+    small = jaxcgt.build_grid(v, f, resolution=res, capacity=1024, reuse=False)
+    assert small.capacity >= int(direct.num_refs) and not bool(small.overflowed)
+    n = int(direct.num_refs)
+    np.testing.assert_array_equal(small.cell_start, direct.cell_start)
+    np.testing.assert_array_equal(np.asarray(small.tri_ids)[:n], np.asarray(direct.tri_ids)[:n])
+    buckets = jaxcgt.grid_buckets(direct)
+    with count_compiles() as n_compiled:
+        for k in range(3):
+            moved = v + np.float32(1e-3 * (k + 1))
+            jaxcgt.build_grid(moved, f, **buckets)
+    assert n_compiled[0] == 0
+
+
 def _odd_soup(rng, n):
     """A soup with what a build must get right: degenerate and NaN triangles, one huge
     triangle among small ones (its references crowd one device's share of the slots)."""
