@@ -94,7 +94,7 @@ def triangle_valid(tris):
     referenced by the grid and never hit.
     """
     # per component, not as (..., 3) vectors: XLA:CPU runs reductions over a minor axis
-    # of 3 about 10x slower than the same arithmetic written out (BENCHMARKS.md)
+    # of 3 several times slower than the same arithmetic written out (BENCHMARKS.md)
     p = [[tris[..., i, c] for c in range(3)] for i in range(3)]
     e1 = [p[1][c] - p[0][c] for c in range(3)]
     e2 = [p[2][c] - p[0][c] for c in range(3)]
