@@ -280,12 +280,21 @@ def sort_references(cell, tri, bits: int, mode: str):
     return lax.sort((cell, tri), num_keys=2)
 
 
+def cell_counts(cell, ncells: int):
+    """``(ncells + 1,)`` references per cell (the last entry: the unused slots)."""
+    return jnp.zeros((ncells + 1,), jnp.int32).at[cell].add(1)
+
+
+def cell_starts(counts):
+    """CSR offsets ``(ncells + 1,)`` from `cell_counts` (the unused slots' count dropped)."""
+    return jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:-1])])
+
+
 def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
     """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
     (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there)."""
     cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode)
-    counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell_sorted].add(1)
-    cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:ncells])])
+    cell_start = cell_starts(cell_counts(cell_sorted, ncells))
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
     return cell_start.astype(jnp.int32), tri_ids
 
@@ -348,15 +357,16 @@ def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=No
     _check_resolution(resolution)
     ncells = int(np.prod(resolution))
     mode = sort_mode(ncells, tris.shape[0], sort)
-    build = _build_sharded if mesh is not None and mesh.size > 1 else _build_one
+    build = (functools.partial(_build_sharded, mesh=mesh) if mesh is not None and mesh.size > 1
+             else _build_one)
     lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals = build(
-        tris, resolution, capacity, tighten, mode, mesh)
+        tris, resolution, capacity, tighten, mode)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
                 num_refs=num_refs.astype(jnp.int32), tris=canon, normals=normals,
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution))
 
 
-def _build_one(tris, resolution, capacity, tighten, mode, mesh=None):
+def _build_one(tris, resolution, capacity, tighten, mode):
     """The build on one device: its arrays, in `Grid` order."""
     valid = triangle_valid(tris)
     lo, hi = padded_bounds(tris, valid)
@@ -410,10 +420,9 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
                                        tighten, first=d * slots)
         cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
         cell, tri = sort_references(cell, tri, bits, mode)
-        counts = jnp.zeros((ncells + 1,), jnp.int32).at[cell].add(1)
+        counts = cell_counts(cell, ncells)
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
-        cell_start = jnp.concatenate([jnp.zeros((1,), jnp.int32),
-                                      jnp.cumsum(jnp.sum(every, axis=0)[:ncells])])
+        cell_start = cell_starts(jnp.sum(every, axis=0))
         lower = jnp.sum(jnp.where(jnp.arange(ndev)[:, None] < d, every, 0), axis=0)
         first = jnp.cumsum(counts) - counts                  # own first slot of each cell
         pos = cell_start[cell] + lower[cell] + jnp.arange(slots, dtype=jnp.int32) - first[cell]
