@@ -37,6 +37,45 @@ def test_plain_vmapped_driver_equals_persistent_slots(teapot):
     np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
 
 
+@pytest.mark.parametrize("batch, refill", [(8, 1), (8, 3), (5, 8)])
+def test_slots_refilled_a_few_at_a_time_give_the_same_hits(teapot, batch, refill):
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    mesh, grid, o, d = teapot
+    t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+    a, sa = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True))
+    b, sb = trace_cgt(grid, o, d, t0, t1, CGTConfig(batch=batch, refill=refill, stats=True))
+    np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
+    # each packet ran the same walk, whichever slot it waited for
+    np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
+
+
+def test_packets_that_miss_the_grid_never_take_a_slot(teapot):
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    mesh, grid, o, d = teapot
+    o, d = np.asarray(o).reshape(-1, 64, 3), np.asarray(d).reshape(-1, 64, 3)
+    centre = len(o) // 2 + 4                       # packets that see the teapot
+    o, d = o[centre - 6:centre + 6].copy(), d[centre - 6:centre + 6].copy()
+    # packets 0, 4, 8 keep their camera rays; 1, 5, 9 end before the grid; the others
+    # point away from it
+    k = np.arange(12) % 4
+    d[k >= 2] *= -1
+    t1 = np.repeat(np.where(k == 1, 1e-3, np.inf), 64).astype(np.float32)
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    n = len(o)
+    hits, st = trace_cgt(grid, jnp.asarray(o), jnp.asarray(d), jnp.zeros(n), jnp.asarray(t1),
+                         CGTConfig(stats=True, batch=4, refill=2))
+    st = np.asarray(st)
+    ref = jaxcgt.intersect(grid, o, d, method="brute", tmax=t1)
+    np.testing.assert_array_equal(np.asarray(hits.prim), np.asarray(ref.prim))
+    hit_packets = np.asarray(hits.prim).reshape(12, 64).max(1) >= 0
+    assert hit_packets[k == 0].all() and not hit_packets[k != 0].any()
+    assert np.all(st[k != 0] == 0)                  # never loaded, nothing done
+    assert np.all(st[k == 0, 0] > 0)
+
+
 def test_mailbox_and_culling_change_statistics_not_hits(teapot):
     mesh, grid, o, d = teapot
     runs = {}

@@ -23,6 +23,8 @@ from jaxcgt.cli import main as cli_main
     (lambda: RenderConfig(mode="fancy"), "mode must be one of"),
     (lambda: CGTConfig(fetch=0), "fetch must be a positive int"),
     (lambda: CGTConfig(window=2.5), "window must be a positive int"),
+    (lambda: CGTConfig(mailbox_size=48), "mailbox_size must be a power of 2"),
+    (lambda: CGTConfig(refill=0), "refill must be a positive int"),
 ])
 def test_a_bad_value_fails_when_the_config_is_made(make, match):
     with pytest.raises(ValueError, match=match):
@@ -124,11 +126,14 @@ def test_compaction_puts_the_kth_candidate_in_the_kth_slot():
 
 
 def test_mailbox_drops_what_was_tested_and_repeats_within_a_fetch():
-    cfg = CGTConfig(fetch=6, mailbox_size=4)
-    mail = np.array([7, 3, -1, -1], np.int32)
-    tri = np.array([3, 5, 5, 9, 7, 9], np.int32)
-    cand = np.array([1, 1, 1, 1, 1, 0], bool)
+    # the mailbox is a table indexed by an id's low bits: 7 sits in entry 7 & 3 = 3
+    cfg = CGTConfig(fetch=7, mailbox_size=4)
+    mail = np.array([-1, -1, -1, 7], np.int32)
+    tri = np.array([3, 5, 5, 9, 7, 9, 13], np.int32)
+    cand = np.array([1, 1, 1, 1, 1, 0, 1], bool)
     boxed = np.asarray(_mailbox(cfg, mail, tri, cand)).tolist()
-    assert boxed == [True, False, True, False, True, False]
+    # 3 shares 7's entry but is not 7: tested; the second 5 repeats the first; 7 was
+    # tested; 13 shares the first 9's entry within the fetch but is not 9: tested
+    assert boxed == [False, False, True, False, True, False, False]
     off = dataclasses.replace(cfg, mailbox=False)
     assert not np.asarray(_mailbox(off, mail, tri, cand)).any()

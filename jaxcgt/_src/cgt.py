@@ -38,12 +38,11 @@ import numpy as np
 from jax import lax
 
 from .config import CGTConfig
-from .dda import clip_to_grid, dda_search
+from .dda import clip_axes, clip_to_grid, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
-from .triangle import (intersect_canonical, permute_xyz, ray_dir, ray_frame, split_tris,
-                       split_xyz, frame_normals)
+from .triangle import intersect_canonical, permute_xyz, ray_dir, split_tris, frame_normals
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 
@@ -83,8 +82,13 @@ class _Setup(NamedTuple):
     foot: jax.Array     # (4,) u_lo, u_hi, v_lo, v_hi footprint of all segments
     n: jax.Array        # (3,) int32 resolution
     stride: jax.Array   # (3,) int32 cell strides
-    og: jax.Array       # (R, 3) origins in grid coordinates
-    dg: jax.Array       # (R, 3) directions in grid coordinates
+    og: list            # 3 x (R,) origins in grid coordinates
+    dg: list            # 3 x (R,) directions in grid coordinates
+
+
+def _pick(x3, k):
+    """Component ``k`` (a traced scalar) of 3 per-axis arrays, by selects."""
+    return jnp.where(k == 0, x3[0], jnp.where(k == 1, x3[1], x3[2]))
 
 
 def _setup(grid, o, d, tmin, tmax, active):
@@ -92,26 +96,30 @@ def _setup(grid, o, d, tmin, tmax, active):
     res = n.astype(jnp.float32)
     stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
                          jnp.int32)
-    og = (o - grid.lo) * grid.inv_cell
-    dg = d * grid.inv_cell
-    tin, tout, inside = clip_to_grid(og, dg, tmin, tmax, res)
+    # per coordinate throughout: XLA:CPU runs (R,) arithmetic several times faster than
+    # the same over (R, 3) (a set-up runs for every packet a slot loads)
+    o3, d3 = [o[:, i] for i in range(3)], [d[:, i] for i in range(3)]
+    og = [(o3[i] - grid.lo[i]) * grid.inv_cell[i] for i in range(3)]
+    dg = [d3[i] * grid.inv_cell[i] for i in range(3)]
+    tin, tout, inside = clip_axes(og, dg, tmin, tmax, [res[i] for i in range(3)])
     # major axis and sign: the commonest (dominant world axis, sign) of the packet's rays.
     # A ray is tested in its own shear frame (kz = its dominant axis, as in the single-ray
     # methods) or not at all: in another frame the shear (up to SLOPE_MAX) magnifies the
     # edge functions' rounding along some edges by |d| / |d_K|, which the edge-on rule and
     # the tests' tolerances are not made for.
-    kz = ray_frame(d).perm[:, 2]
-    neg_d = jnp.take_along_axis(d, kz[:, None], axis=-1)[:, 0] < 0
+    ax, ay, az = (jnp.abs(x) for x in d3)
+    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))    # argmax |d|
+    neg_d = _pick(d3, kz) < 0
     bin_ = kz * 2 + neg_d.astype(jnp.int32)
-    votes = jnp.sum((bin_[:, None] == jnp.arange(6)[None]) & active[:, None], axis=0)
+    votes = jnp.stack([jnp.sum((bin_ == b) & active) for b in range(6)])
     best_bin = jnp.argmax(votes)
     K = best_bin // 2
     sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
     U = jnp.where(K == 0, 1, 0)
     V = jnp.where(K == 2, 1, 2)
-    dk = dg[:, K] * sgn
-    su = dg[:, U] / jnp.where(dk > 0, dk, 1.0)
-    sv = dg[:, V] / jnp.where(dk > 0, dk, 1.0)
+    dk = _pick(dg, K) * sgn
+    su = _pick(dg, U) / jnp.where(dk > 0, dk, 1.0)
+    sv = _pick(dg, V) / jnp.where(dk > 0, dk, 1.0)
     ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
     live = active & inside & ok
     fallback = active & inside & ~ok
@@ -133,13 +141,14 @@ def _setup(grid, o, d, tmin, tmax, active):
     fallback = fallback | (live & ~coherent)
     live = live & coherent
     j_last = jnp.where(coherent, j_last, -1.0)
-    fr = ray_frame(d, kz=K)
-    o_p = jnp.take_along_axis(o, fr.perm, axis=-1)
+    # every ray in the packet's shear frame (kz = K; the others are not traced here)
+    perm = jnp.stack([(K + 1) % 3, (K + 2) % 3, K])
+    d_p = [_pick(d3, perm[i])[None] for i in range(3)]
+    o_p = [_pick(o3, perm[i])[None] for i in range(3)]
+    sh = [d_p[0] / d_p[2], d_p[1] / d_p[2], 1.0 / d_p[2]]
     # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU
-    d_p = ray_dir(split_xyz(jnp.take_along_axis(d, fr.perm, axis=-1)[None]))
-    setup = _Setup(o_p=split_xyz(o_p[None]), sh=split_xyz(fr.s[None]), d_p=d_p,
-                   perm=fr.perm[0], tmin=tmin, tmax=tmax, live=live, tin=tin_s,
-                   tout=tout_s, kin=kin, inv_dk=f["inv_dk"], K=K, U=U,
+    setup = _Setup(o_p=o_p, sh=sh, d_p=ray_dir(d_p), perm=perm, tmin=tmin, tmax=tmax,
+                   live=live, tin=tin_s, tout=tout_s, kin=kin, inv_dk=f["inv_dk"], K=K, U=U,
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
                    og=og, dg=dg)
@@ -148,31 +157,30 @@ def _setup(grid, o, d, tmin, tmax, active):
 
 def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
     """The slices and the incremental overlap box of the ``live`` rays' segments
-    ``[tin, tout]`` through the grid ``[0, res]`` (grid coordinates, axes K, U, V)."""
-    dk = dg[:, K] * sgn
-    su = dg[:, U] / jnp.where(dk > 0, dk, 1.0)
-    sv = dg[:, V] / jnp.where(dk > 0, dk, 1.0)
+    ``[tin, tout]`` through the grid ``[0, res]`` (grid coordinates as 3 per-axis arrays,
+    axes K, U, V)."""
+    dk = _pick(dg, K) * sgn
+    su = _pick(dg, U) / jnp.where(dk > 0, dk, 1.0)
+    sv = _pick(dg, V) / jnp.where(dk > 0, dk, 1.0)
     nK = res[K]
-    kc = lambda p: jnp.where(sgn > 0, p[..., K], nK - p[..., K])      # noqa: E731
+    kc = lambda p: jnp.where(sgn > 0, p, nK - p)                     # noqa: E731
     tin_s = jnp.where(live, tin, 0.0)
     tout_s = jnp.where(live, tout, 0.0)
-    p_in = og + tin_s[:, None] * dg
-    p_out = og + tout_s[:, None] * dg
-    kin, kout = kc(p_in), kc(p_out)
+    at = lambda t, k: _pick(og, k) + t * _pick(dg, k)                # noqa: E731
+    kin, kout = kc(at(tin_s, K)), kc(at(tout_s, K))
+    uin, uout, vin, vout = at(tin_s, U), at(tout_s, U), at(tin_s, V), at(tout_s, V)
     big = jnp.float32(3e38)
     lmin = lambda x: jnp.min(jnp.where(live, x, big))                # noqa: E731
     lmax = lambda x: jnp.max(jnp.where(live, x, -big))               # noqa: E731
     j_first = jnp.clip(jnp.floor(lmin(kin) - CELL_EPS), 0, nK - 1)
     j_last = jnp.clip(jnp.floor(lmax(kout) + CELL_EPS), 0, nK - 1)
     j_last = jnp.where(jnp.any(live), j_last, -1.0)
-    au = p_in[:, U] + (j_first - kin) * su        # u on the plane k = j_first
-    av = p_in[:, V] + (j_first - kin) * sv
+    au = uin + (j_first - kin) * su               # u on the plane k = j_first
+    av = vin + (j_first - kin) * sv
     box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
                      lmin(av), lmax(av), lmin(sv), lmax(sv)])
-    foot = jnp.stack([lmin(jnp.minimum(p_in[:, U], p_out[:, U])),
-                      lmax(jnp.maximum(p_in[:, U], p_out[:, U])),
-                      lmin(jnp.minimum(p_in[:, V], p_out[:, V])),
-                      lmax(jnp.maximum(p_in[:, V], p_out[:, V]))])
+    foot = jnp.stack([lmin(jnp.minimum(uin, uout)), lmax(jnp.maximum(uin, uout)),
+                      lmin(jnp.minimum(vin, vout)), lmax(jnp.maximum(vin, vout))])
     return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "j_first": j_first,
             "j_last": j_last, "box": box, "foot": foot, "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
 
@@ -309,15 +317,22 @@ def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched, off=0.0, scale=1.
 
 def _mailbox(cfg: CGTConfig, mail, tri, cand):
     """Mailboxing (Kirk & Arvo 1991): ``(C,)`` True for candidates this packet already
-    tested (in ``mail``, the ids of the last ``M`` tested, newest first) or that repeat
-    an earlier candidate of the same fetch. Found by comparison, which XLA:CPU
-    vectorises, instead of hashed scatters, which it runs element by element."""
+    tested or that repeat an earlier candidate of the same fetch. ``mail`` is a table of
+    ``mailbox_size`` ids indexed by an id's low bits: a collision only forgets an entry (a
+    triangle may be tested twice, never skipped). Repeats within the fetch are found by a
+    scatter-min of positions per table entry. Measured 8-10% faster per frame than
+    comparing the fetch with a list of recent ids and with itself (32 x 64 + 32 x 32
+    comparisons per packet and iteration)."""
     if not cfg.mailbox:
         return jnp.zeros(tri.shape, bool)
+    H = cfg.mailbox_size
+    h = tri & (H - 1)
+    seen = mail[h] == tri
     c = jnp.arange(tri.shape[0], dtype=jnp.int32)
-    seen = jnp.any(tri[:, None] == mail[None, :], axis=1)
-    earlier = (tri[:, None] == tri[None, :]) & (c[None, :] < c[:, None]) & cand[None, :]
-    return cand & (seen | jnp.any(earlier, axis=1))
+    first = jnp.full((H,), tri.shape[0], jnp.int32).at[jnp.where(cand, h, H)].min(c, mode="drop")
+    f = first[h]
+    dup = (f < c) & (tri[jnp.minimum(f, tri.shape[0] - 1)] == tri)
+    return cand & (seen | dup)
 
 
 def _compact(cfg: CGTConfig, tri, cand, total):
@@ -369,7 +384,7 @@ def _walk(grid, cfg: CGTConfig, s: _Setup, rays: _Setup, mail, best, j, g, r, ba
     cull, mailbox, compact, test against the packet's ``rays``, advance. The cursor only
     moves past references it consumed, so none is dropped. Returns ``(best, mail, (j, g,
     r), counts)``, ``counts`` the stat increments after the first two (None without stats)."""
-    M, T, W = cfg.mailbox_size, cfg.test, cfg.window
+    M, W = cfg.mailbox_size, cfg.window
     win = _window(grid, cfg, s, j, g, r, base)
     tri, fetched = _fetch(grid, cfg, win)
     culled = _cull(grid, cfg, s, best, tri, fetched, off, scale)
@@ -377,7 +392,7 @@ def _walk(grid, cfg: CGTConfig, s: _Setup, rays: _Setup, mail, best, j, g, r, ba
     cand = fetched & ~culled & ~mailboxed
     buf, cut, used = _compact(cfg, tri, cand, win.pinc[-1])
     if cfg.mailbox:
-        mail = jnp.concatenate([buf, mail[:M - T]]) if M > T else buf[:M]
+        mail = mail.at[jnp.where(buf >= 0, buf & (M - 1), M)].set(buf, mode="drop")
     best = _test(grid, cfg, rays, best, buf)
     j, g, r, wstar = _advance(cfg, j, r, win, cut)
     counts = None
@@ -449,9 +464,9 @@ def _sub_frustum(grid, s: _Setup, top, best, any_hit) -> _Sub:
     m = grid.sub_res[top]
     mf = m.astype(jnp.float32)
     off, scale = grid.sub_off[top], grid.sub_scale[top]
-    og = (s.og - off) * scale                    # as the build computes leaf coordinates
-    dg = s.dg * scale
-    tin, tout, inside = clip_to_grid(og, dg, s.tmin, s.tmax, mf)
+    og = [(s.og[i] - off[i]) * scale[i] for i in range(3)]   # as the build computes leaves
+    dg = [s.dg[i] * scale[i] for i in range(3)]
+    tin, tout, inside = clip_axes(og, dg, s.tmin, s.tmax, [mf[i] for i in range(3)])
     open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)   # may still get closer
     live = s.live & inside & open_ & (m[0] > 0)
     f = _frustum(og, dg, tin, tout, live, s.K, s.U, s.V, s.sgn, mf)
@@ -554,54 +569,77 @@ def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     return st.best, fallback, st.stats
 
 
+def _touches_grid(grid, o, d, tmin, tmax, active):
+    """``(Np,)`` True for packets with an active ray whose segment meets the grid's box:
+    the others have nothing to trace (no live ray, no fallback ray)."""
+    res = jnp.asarray(grid.resolution, jnp.float32)
+    _, _, inside = clip_to_grid((o - grid.lo) * grid.inv_cell, d * grid.inv_cell, tmin, tmax,
+                                res)
+    return jnp.any(inside & active, axis=-1)
+
+
 def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     """All packets ``(Np, R, ...)`` through ``cfg.batch`` slots of one while-loop: when a
     slot's packet finishes, its results are written out and the next packet is loaded,
-    so the vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet)."""
+    so the vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet).
+    Packets whose rays all miss the grid are retired before the loop: they never take a
+    slot (a camera frame's background packets). At most ``cfg.refill`` slots are loaded
+    per iteration (a set-up costs about as much as a step; the others wait one)."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
+    F = min(cfg.refill, S)
     nstat = len(STAT_NAMES) if cfg.stats else 0
     setup = jax.vmap(lambda *a: _setup(grid, *a))
     init1, step1 = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
+    touch = _touches_grid(grid, o, d, tmin, tmax, active)
+    queue = jnp.nonzero(touch, size=Np, fill_value=0)[0].astype(jnp.int32)
+    nq = jnp.sum(touch.astype(jnp.int32))
 
-    def load(pid):
-        q = jnp.clip(pid, 0, Np - 1)
-        s, fb = setup(o[q], d[q], tmin[q], tmax[q], active[q] & (pid >= 0)[:, None])
-        return s, fb, init(s)
+    def load(first, count):
+        """Set-ups of queue positions ``first .. first+count-1`` (``count`` static) and
+        their packets (``Np`` past the queue)."""
+        pos = first + jnp.arange(count, dtype=jnp.int32)
+        ok = pos < nq
+        q = queue[jnp.minimum(pos, Np - 1)]
+        s, fb = setup(o[q], d[q], tmin[q], tmax[q], active[q] & ok[:, None])
+        return s, fb, init(s), jnp.where(ok, q, Np)
 
-    pid0 = jnp.arange(S, dtype=jnp.int32)
-    s0, fb0, st0 = load(pid0)
+    s0, fb0, st0, q0 = load(jnp.int32(0), S)
+    pid0 = jnp.where(q0 < Np, q0, -1)
     out_t = jnp.full((Np, R), jnp.inf)
     out_p = jnp.full((Np, R), -1, jnp.int32)
-    out_fb = jnp.zeros((Np, R), bool).at[pid0].set(fb0)
+    out_fb = jnp.zeros((Np, R), bool).at[q0].set(fb0, mode="drop")
     out_st = jnp.zeros((Np, nstat), jnp.int32)
 
     def cond(c):
-        return jnp.any(c[0] >= 0)
+        return jnp.any(c[0] >= 0) | (c[1] < nq)
 
     def body(c):
-        pid, nxt, s, st, out_t, out_p, out_fb, out_st = c
+        pid, nxt, s, st, out_t, out_p, out_fb, out_st = c       # pid: packet, -1 free
         st = step(s, st)
         fin = st.done & (pid >= 0)
         tgt = jnp.where(fin, pid, Np)
         out_t = out_t.at[tgt].set(st.best[0], mode="drop")
         out_p = out_p.at[tgt].set(st.best[1], mode="drop")
         out_st = out_st.at[tgt].set(st.stats, mode="drop")
-        # refill the finished slots with the next packets, in slot order
-        rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
-        new = jnp.where(fin, nxt + rank, pid)
-        new = jnp.where(fin & (new >= Np), -1, new)
-        nxt = nxt + jnp.sum(fin)
-        ns, nfb, nst = load(new)
-        out_fb = out_fb.at[jnp.where(fin & (new >= 0), new, Np)].set(nfb, mode="drop")
-        pick = lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        # the next packets of the queue into the first F free slots, in slot order
+        free = fin | (pid < 0)
+        rank = jnp.cumsum(free.astype(jnp.int32)) - 1
+        ns, nfb, nst, nq_ = load(nxt, F)
+        take = free & (rank < F)
+        take = take & (nq_[jnp.clip(rank, 0, F - 1)] < Np)
+        ntake = jnp.sum(take.astype(jnp.int32))
+        out_fb = out_fb.at[jnp.where(jnp.arange(F) < ntake, nq_, Np)].set(nfb, mode="drop")
+        r = jnp.clip(rank, 0, F - 1)
+        pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
         st = jax.tree.map(pick, nst, st)
-        return new, nxt, s, st, out_t, out_p, out_fb, out_st
+        pid = jnp.where(take, nq_[r], jnp.where(fin, -1, pid))
+        return pid, nxt + ntake, s, st, out_t, out_p, out_fb, out_st
 
-    c = (pid0, jnp.int32(S), s0, st0, out_t, out_p, out_fb, out_st)
+    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, out_t, out_p, out_fb, out_st)
     _, _, _, _, out_t, out_p, out_fb, out_st = lax.while_loop(cond, body, c)
     return (out_t, out_p), out_fb, out_st
 

@@ -64,11 +64,11 @@ class CGTConfig:
     speed and never change a hit."""
 
     packet_size: int = 8      # P: packets are P x P rays
-    fetch: int = 64           # references fetched per iteration
+    fetch: int = 32           # references fetched per iteration
     test: int = 16            # triangles tested against the packet per iteration
-    window: int = 16          # cell runs (segments) visible to one fetch
-    lookahead: int = 4        # slices visible to one fetch
-    mailbox_size: int = 64    # per-packet mailbox: ids of the last tested triangles
+    window: int = 32          # cell runs (segments) visible to one fetch
+    lookahead: int = 16       # slices visible to one fetch
+    mailbox_size: int = 64    # per-packet mailbox: a table of tested ids (a power of 2)
     mailbox: bool = True
     cull: bool = True
     any_hit: bool = False
@@ -76,14 +76,17 @@ class CGTConfig:
     batch: int = 32           # packet slots (persistent) or packets per vmapped while-loop
     dda_batch: int = 256      # lanes of the fallback DDA (rays in flight at once)
     persistent: bool = True   # refill a finished packet's slot with the next packet
+    refill: int = 16          # most slots refilled per iteration (persistent)
 
     def __post_init__(self):
         one_of("packet_size", self.packet_size, PACKET_SIZES)
         for name in ("fetch", "test", "window", "lookahead", "mailbox_size", "batch",
-                     "dda_batch"):
+                     "dda_batch", "refill"):
             _positive_int(name, getattr(self, name))
         for name in ("mailbox", "cull", "any_hit", "stats", "persistent"):
             _flag(name, getattr(self, name))
+        if self.mailbox_size & (self.mailbox_size - 1):
+            raise ValueError(f"mailbox_size must be a power of 2, got {self.mailbox_size}")
 
 
 @dataclasses.dataclass(frozen=True)

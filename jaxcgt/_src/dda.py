@@ -23,20 +23,30 @@ from .hits import closest, merge
 from .record import finish_hits, frame_tris
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
-__all__ = ["trace_dda", "dda_search", "clip_to_grid"]
+__all__ = ["trace_dda", "dda_search", "clip_to_grid", "clip_axes"]
 
 
 def clip_to_grid(og, dg, tmin, tmax, res):
     """Slab test of grid-space rays against the box ``[0, res]``; returns ``tin, tout, alive``."""
-    nz = dg != 0
-    inv = jnp.where(nz, 1.0 / jnp.where(nz, dg, 1.0), 0.0)
-    t0 = jnp.where(nz, (0.0 - og) * inv, -jnp.inf)
-    t1 = jnp.where(nz, (res - og) * inv, jnp.inf)
-    inside = jnp.where(nz, True, (og >= 0) & (og <= res))
-    tin = jnp.maximum(tmin, jnp.max(jnp.minimum(t0, t1), axis=-1))
-    tout = jnp.minimum(tmax, jnp.min(jnp.maximum(t0, t1), axis=-1))
-    alive = jnp.all(inside, axis=-1) & (tin <= tout)
-    return tin, tout, alive
+    return clip_axes([og[..., i] for i in range(3)], [dg[..., i] for i in range(3)], tmin,
+                     tmax, [res[..., i] for i in range(3)])
+
+
+def clip_axes(og, dg, tmin, tmax, res):
+    """`clip_to_grid` with origins, directions and resolution as 3 per-axis arrays (XLA:CPU
+    runs arithmetic per coordinate several times faster than over a minor axis of 3)."""
+    lo_t, hi_t, alive = [], [], True
+    for o_, d_, r_ in zip(og, dg, res):
+        nz = d_ != 0
+        inv = jnp.where(nz, 1.0 / jnp.where(nz, d_, 1.0), 0.0)
+        t0 = jnp.where(nz, (0.0 - o_) * inv, -jnp.inf)
+        t1 = jnp.where(nz, (r_ - o_) * inv, jnp.inf)
+        lo_t.append(jnp.minimum(t0, t1))
+        hi_t.append(jnp.maximum(t0, t1))
+        alive = alive & jnp.where(nz, True, (o_ >= 0) & (o_ <= r_))
+    tin = jnp.maximum(tmin, jnp.maximum(jnp.maximum(lo_t[0], lo_t[1]), lo_t[2]))
+    tout = jnp.minimum(tmax, jnp.minimum(jnp.minimum(hi_t[0], hi_t[1]), hi_t[2]))
+    return tin, tout, alive & (tin <= tout)
 
 
 def _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk):
