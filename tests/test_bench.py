@@ -73,3 +73,17 @@ def test_the_build_table_has_both_device_settings_the_sort_and_the_peers_or_a_da
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert len(cells) == 12 and cells[4] == row["sort"]
     assert all(c == "-" or float(c) > 0 for c in cells[10:])
+
+
+def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():
+    res = bench.bench_scene("marbles", 64, 64, [8], ("cgt",), runs=1)
+    w = res["tests_per_ray"]["mailbox=True,cull=True"]
+    assert 0 < w["test_occupancy"] <= 1
+    # the default camera frames the scene with a margin: corner packets miss the grid
+    assert 0 < w["packets_loaded"] < 1
+    assert w["iterations_per_loaded_packet"] >= 1
+    result = {"machine": {"cpu": "cpu", "cores": 2, "jax": "0", "date": "today"},
+              "local_devices": 2, "packets": [8], "scenes": [res]}
+    row = next(line for line in bench.markdown(result).split("Work per packet")[1].splitlines()
+               if line.startswith("| marbles |"))
+    assert row.strip().endswith(f"| {w['test_occupancy']:.1%} |")

@@ -7,8 +7,8 @@ in closed form so it cannot drift), clamped to the grid and to the packet's foot
 
 One `lax.while_loop` iteration does a packet's worth of work (the point of CGT): it fetches
 ``fetch`` references from a window of up to ``window`` cell runs spanning up to ``lookahead``
-slices, rejects those outside the frustum (culling) or already tested (a mailbox of the
-packet's recently tested ids), compacts the survivors, and tests up to ``test`` triangles
+slices, rejects those outside the frustum (culling) or already tested (a small hashed
+mailbox of the packet's tested ids), compacts the survivors, and tests up to ``test`` triangles
 against all rays of the packet at once. The cursor only advances past references it has consumed, so nothing is dropped. The
 packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
 or the cursor leaves the packet's slice range.
@@ -211,7 +211,7 @@ class _State(NamedTuple):
     j: jax.Array        # cursor slice (mirrored index)
     g: jax.Array        # cursor segment within the slice
     r: jax.Array        # cursor reference offset within the segment
-    mail: jax.Array     # (M,) mailbox of triangle ids
+    mail: jax.Array     # (M,) mailbox: tested ids, each at entry id & (M - 1)
     best: tuple         # (t (R,), prim (R,))
     done: jax.Array     # () bool
     stats: jax.Array    # (len(STAT_NAMES),) int32 (shape (0,) when stats are off)

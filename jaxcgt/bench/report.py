@@ -40,6 +40,17 @@ def markdown(result):
                      f"{g(False, True):.1f} | {g(False, False):.1f} | "
                      f"{g(False, True) / max(g(True, True), 1e-9):.2f}x | "
                      f"{g(True, False) / max(g(True, True), 1e-9):.2f}x |")
+    lines += ["", "Work per packet (CGT, P = 8, mailbox and culling; packets that miss the grid "
+              "are never loaded):", "",
+              "| scene | packets loaded | iterations per loaded packet | cells per packet | "
+              "triangles per packet | test-buffer occupancy |", "|---|---|---|---|---|---|"]
+    for s in result["scenes"]:
+        w = (s.get("tests_per_ray") or {}).get("mailbox=True,cull=True")
+        if not w or "test_occupancy" not in w:
+            continue
+        lines.append(f"| {s['scene']} | {w['packets_loaded']:.0%} | "
+                     f"{w['iterations_per_loaded_packet']:.2f} | {w['cells_per_packet']:.1f} | "
+                     f"{w['triangles_per_packet']:.2f} | {w['test_occupancy']:.1%} |")
     lines += ["", "Compile time (s, first call minus a warm call):", "",
               "| scene | build | DDA | " + " | ".join(f"CGT{P}" for P in result["packets"]) + " |",
               "|" + "---|" * (3 + len(result["packets"]))]

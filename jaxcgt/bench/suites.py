@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from .._src.animate import AnimationRenderer
-from .._src.config import TILES
+from .._src.config import TILES, CGTConfig
 from .._src.devices import device_loads, device_mesh
 from .._src.farm import farm
 from .._src.grid import build_grid_static, build_static, sort_mode
@@ -71,7 +71,12 @@ def bench_scene(name, width, height, packets, methods, runs, tighten=False, leve
                 _, st = intersect(grid, o, d, method="cgt", packet_size=P, stats=True,
                                   mailbox=mb, cull=cull)
                 s = {k: int(np.sum(np.asarray(v))) for k, v in st.items()}
+                loaded = int(np.sum(np.asarray(st["iterations"]) > 0))
                 tests[f"mailbox={mb},cull={cull}"] = {
+                    # share of the test buffer's slots that held a triangle
+                    "test_occupancy": s["tested"] / max(s["iterations"] * CGTConfig().test, 1),
+                    "packets_loaded": loaded / (len(o) // P ** 2),
+                    "iterations_per_loaded_packet": s["iterations"] / max(loaded, 1),
                     "ray_tests_per_ray": s["ray_tests"] / nrays,
                     "triangles_per_packet": s["tested"] / (len(o) // P ** 2),
                     "iterations_per_packet": s["iterations"] / (len(o) // P ** 2),
