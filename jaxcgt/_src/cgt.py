@@ -627,16 +627,16 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         # the next packets of the queue into the first F free slots, in slot order
         free = fin | (pid < 0)
         rank = jnp.cumsum(free.astype(jnp.int32)) - 1
-        ns, nfb, nst, nq_ = load(nxt, F)
+        ns, nfb, nst, npk = load(nxt, F)
         take = free & (rank < F)
-        take = take & (nq_[jnp.clip(rank, 0, F - 1)] < Np)
+        take = take & (npk[jnp.clip(rank, 0, F - 1)] < Np)
         ntake = jnp.sum(take.astype(jnp.int32))
-        out_fb = out_fb.at[jnp.where(jnp.arange(F) < ntake, nq_, Np)].set(nfb, mode="drop")
+        out_fb = out_fb.at[jnp.where(jnp.arange(F) < ntake, npk, Np)].set(nfb, mode="drop")
         r = jnp.clip(rank, 0, F - 1)
         pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
         st = jax.tree.map(pick, nst, st)
-        pid = jnp.where(take, nq_[r], jnp.where(fin, -1, pid))
+        pid = jnp.where(take, npk[r], jnp.where(fin, -1, pid))
         return pid, nxt + ntake, s, st, out_t, out_p, out_fb, out_st
 
     c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, out_t, out_p, out_fb, out_st)
