@@ -117,7 +117,7 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
     rays = tuple(jax.device_put(r) for r in (fill(on, 0.0), fill(dn, 1.0), fill(t0n, 1.0),
                                              fill(t1n, 0.0)))
     # one compiled pass over the padded batch finds whether anything is wrong (measured
-    # 9 ms against 111 ms for the NumPy checks on 1M rays); only then do they name it
+    # 6-8 ms against 73 ms for the NumPy checks on 1M rays); only then do they name it
     if int(_ray_code(*rays, n)):
         _check_rays(on, dn, t0n, t1n)
     if bool(grid.overflowed):
