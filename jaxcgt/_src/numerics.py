@@ -11,9 +11,34 @@ def safe_div(a, b, eps=EPS):
     return a / b_safe
 
 
+def sum_last(x, keepdims=False):
+    """Sum over the last axis; a short one (3-vectors) by explicit adds: XLA:CPU runs a
+    reduction over a minor axis of 3 through a generic kernel several times slower than
+    the same adds fused into their producers (a frame's shadow rays: 117 -> 20 ms)."""
+    if x.shape[-1] > 4:
+        return jnp.sum(x, axis=-1, keepdims=keepdims)
+    out = x[..., 0]
+    for k in range(1, x.shape[-1]):
+        out = out + x[..., k]
+    return out[..., None] if keepdims else out
+
+
+def max_last(x):
+    """Maximum over a short last axis by explicit maxima (see `sum_last`)."""
+    if x.shape[-1] > 4:
+        return jnp.max(x, axis=-1)
+    out = x[..., 0]
+    for k in range(1, x.shape[-1]):
+        out = jnp.maximum(out, x[..., k])
+    return out
+
+
 def safe_norm(x, axis=-1, keepdims=False, eps=EPS):
     """Euclidean norm whose gradient is finite at zero."""
-    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    if axis in (-1, x.ndim - 1):
+        sq = sum_last(x * x, keepdims=keepdims)
+    else:
+        sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     return jnp.sqrt(jnp.maximum(sq, eps * eps))
 
 

@@ -16,7 +16,7 @@ from jax import lax
 
 from .hits import Hits
 from .mesh import vertex_normals
-from .numerics import safe_normalize
+from .numerics import max_last, safe_normalize, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, frame_normals, intersect_canonical,
                        original_barycentrics, permute_xyz, ray_dir, ray_frame, split_tris,
                        split_xyz)
@@ -63,7 +63,7 @@ def winner_triangles(grid, prim):
 
 
 def _dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+    return sum_last(a * b)
 
 
 def _straight_through(exact, smooth):
@@ -112,7 +112,7 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
     tri, o, d = stand_in(hit, winner_triangles(grid, hits.prim), origins, directions)
     # directions scaled to about unit length by a power of two (exact): nothing below
     # overflows for the magnitudes a query accepts
-    scale = lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1))
+    scale = lax.stop_gradient(max_last(jnp.abs(d)))
     k = jnp.exp2(-jnp.floor(jnp.log2(jnp.where(scale > 0, scale, 1.0))))
     t_s, u_s, v_s, e1, e2 = moller_trumbore(tri, o, d * k[:, None])
     t_s = t_s * k
@@ -131,7 +131,7 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
         corner = jnp.where(hit[:, None, None], corner, ng[:, None, :])
         w = jnp.stack([1.0 - u - v, u, v], axis=-1)[..., None]
         raw = jnp.sum(w * corner, axis=1)
-        flat = jnp.sum(raw * raw, axis=-1) < 1e-12
+        flat = sum_last(raw * raw) < 1e-12
         ns = jnp.where(flat[:, None], ng, safe_normalize(raw))
     else:
         ns = ng

@@ -85,12 +85,12 @@ def _primary(camera, width, height, packet_size):
     return camera.rays(width, height, packet_size)
 
 
-def _surface_body(scene, frame, grid, o, d, prim, mode, normals=None):
-    surf = surface(scene, frame.vertices, o, d, prim, normals)
+def _surface_body(scene, frame, grid, o, d, prim, mode, packet):
+    surf = surface(scene, frame.vertices, o, d, prim)
     if mode != "full":
         return surf, None
     extent = jnp.max(grid.hi - grid.lo)
-    return surf, shadow_rays(surf, frame.lights, extent)
+    return surf, shadow_rays(surf, frame.lights, extent, packet)
 
 
 def _shade_body(scene, frame, surf, d, vis, mode):
@@ -99,25 +99,25 @@ def _shade_body(scene, frame, surf, d, vis, mode):
     return shade(scene, surf, d, frame.lights, vis)
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "chunk", "devmesh"))
-def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, chunk=None, devmesh=None):
-    """Surface record, and shadow rays ``(L * N, ...)`` in light-major order."""
+@functools.partial(jax.jit, static_argnames=("mode", "packet", "chunk", "devmesh"))
+def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, packet, chunk=None,
+                             devmesh=None):
+    """Surface record, and shadow rays ``(L * N, ...)`` in tile-major order
+    (`shadow_rays` with ``packet``: the rows a device shaded are the rows it traces)."""
     if chunk is None:
-        return _surface_body(scene, frame, grid, o, d, prim, mode)
+        return _surface_body(scene, frame, grid, o, d, prim, mode, packet)
     normals = vertex_normals(frame.vertices, scene.faces)
-
-    def body(scene, frame, grid, normals, o, d, prim):
-        surf, sr = _surface_body(scene, frame, grid, o, d, prim, mode, normals)
-        if sr is None:
-            return surf, None
-        n, nl = o.shape[0], frame.lights.count      # per pixel: (n, L, ...)
-        rays = tuple(x.reshape((nl, n) + x.shape[1:]).swapaxes(0, 1) for x in sr[:4])
-        return surf, rays + (sr[4].T,)
-    surf, sr = by_pixel(body, chunk, devmesh, (scene, frame, grid, normals), (o, d, prim))
-    if sr is None:
+    surf = by_pixel(lambda sc, fr, nv, o, d, p: surface(sc, fr.vertices, o, d, p, nv),
+                    chunk, devmesh, (scene, frame, normals), (o, d, prim))
+    if mode != "full":
         return surf, None
-    sr = tuple(x.swapaxes(0, 1) for x in sr)
-    return surf, tuple(x.reshape((-1,) + x.shape[2:]) for x in sr[:4]) + (sr[4],)
+    return surf, shadow_rays(surf, frame.lights, jnp.max(grid.hi - grid.lo), packet)
+
+
+@functools.partial(jax.jit, static_argnames=("lights", "packet"))
+def _light_major(occluded, lights, packet):
+    """Tile-major shadow results (`shadow_rays` with ``packet``) as ``(L * N,)``."""
+    return occluded.reshape(-1, lights, packet).swapaxes(0, 1).reshape(-1)
 
 
 @functools.partial(jax.jit, static_argnames=("mode", "chunk", "devmesh"))
@@ -188,13 +188,15 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         o, d = jax.device_put(o, rows), jax.device_put(d, rows)
     hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config)
     prim = lap("primary", hits.prim)
+    packet = config.packet_size ** 2
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
-                                           chunk, devmesh)
+                                           packet, chunk, devmesh)
     occ = None
     if config.mode == "full" and config.shadows and frame.lights.count > 0:
         lap("shade", srays)
         so, sd, t0, t1, _ = (f32(x) for x in srays)
-        occ = lap("shadows", trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0)
+        occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
+        occ = lap("shadows", _light_major(occ, frame.lights.count, packet))
     rgb = _shade(scene, frame, surf, d, occ, config.mode, chunk, devmesh)
     code = None
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))

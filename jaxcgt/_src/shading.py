@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .mesh import vertex_normals
-from .numerics import safe_div, safe_norm, safe_normalize
+from .numerics import max_last, safe_div, safe_norm, safe_normalize, sum_last
 from .record import moller_trumbore, stand_in
 
 __all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
@@ -58,7 +58,7 @@ class Surface:
 
 
 def _dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+    return sum_last(a * b)
 
 
 def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface:
@@ -133,12 +133,13 @@ def texture_lookup(materials, material, uv):
 def shadow_offset(position, extent):
     """Distance to push a shadow ray's origin off its surface: above float32 rounding of
     ``position`` (a few ulps of its magnitude) and of the scene (``extent``)."""
-    mag = jnp.max(jnp.abs(position), axis=-1)
+    mag = max_last(jnp.abs(position))
     return 1e-4 * extent + 4e-6 * mag
 
 
-def shadow_rays(surf: Surface, lights, extent):
-    """Shadow rays, one per light per hit, as ``(L * N, ...)`` arrays in light-major order.
+def shadow_rays(surf: Surface, lights, extent, packet: int | None = None):
+    """Shadow rays, one per light per hit: ``origins, directions, tmin, tmax`` as
+    ``(L * N, ...)`` arrays and ``active (L, N)``.
 
     Each ray is the segment from the light (origin) to the hit point pushed off its surface,
     towards the viewer's side, by `shadow_offset` (``t`` in ``[0, 1]``). Starting every ray
@@ -147,20 +148,33 @@ def shadow_rays(surf: Surface, lights, extent):
     (measured on Marbles). The surface itself lies beyond ``t = 1`` and cannot shadow
     itself. A light behind the surface is not tested (its term is zero anyway); inactive
     rays (misses, back-lit) get an empty interval ``tmin > tmax``.
-    Returns ``origins, directions, tmin, tmax, active (L, N)``.
+
+    Order: light-major (light ``l``'s rays are rows ``l * N ... (l + 1) * N``), or with
+    ``packet`` (rays per packet, dividing ``N``, the hits in tile order) tile-major: the
+    ``L`` packets of one tile follow each other, so the rows a device shaded are the rows
+    it traces (the light-major order moved every shadow ray between devices: a frame's
+    surface records and shadow rays took 130 against 80 ms on Hand's two lights).
     """
     pos = jax.lax.stop_gradient(surf.position)
     ng = jax.lax.stop_gradient(surf.geometric)
     lp = jax.lax.stop_gradient(lights.position)
-    eps = shadow_offset(pos, extent)[:, None]
-    target = pos + eps * ng                                     # (N, 3)
-    from_light = target[None] - lp[:, None, :]                  # (L, N, 3)
-    active = surf.hit[None] & (_dot(from_light, ng[None]) < 0)
+    n, nl = surf.hit.shape[0], lights.count
+    P = n if packet is None else int(packet)
+    if P < 1 or n % P:
+        raise ValueError(f"packet={packet} does not divide the {n} hits")
+    # (tiles, lights, rays of a tile, ...); light-major is the case of one tile
+    tiles = lambda x: x.reshape((n // P, 1, P) + x.shape[1:])        # noqa: E731
+    eps = tiles(shadow_offset(pos, extent))[..., None]
+    ng = tiles(ng)
+    from_light = tiles(pos) + eps * ng - lp[None, :, None, :]
+    active = tiles(surf.hit) & (_dot(from_light, ng) < 0)
     d = jnp.where(active[..., None], from_light, 1.0)
-    o = jnp.where(active[..., None], jnp.broadcast_to(lp[:, None, :], d.shape), 0.0)
+    o = jnp.where(active[..., None], jnp.broadcast_to(lp[None, :, None, :], d.shape), 0.0)
     t0 = jnp.where(active, 0.0, 1.0)
     t1 = jnp.where(active, SHADOW_TMAX, 0.0)
-    return o.reshape(-1, 3), d.reshape(-1, 3), t0.reshape(-1), t1.reshape(-1), active
+    flat = lambda x: x.reshape((nl * n,) + x.shape[3:])            # noqa: E731
+    return (flat(o), flat(d), flat(t0), flat(t1),
+            active.transpose(1, 0, 2).reshape(nl, n))
 
 
 def _safe_pow(x, s):
