@@ -96,12 +96,51 @@ def test_frames_after_the_first_compile_nothing():
     assert all(n <= r.capacity for n in refs)
 
 
+def test_submitted_frames_read_nothing_back_until_their_image():
+    anim = jaxcgt.builtin_animation("marbles")
+    r = jaxcgt.AnimationRenderer(anim, 32, 24, mode="full")
+    times = anim.times(5)
+    expected = [np.asarray(r.render(t)[0]) for t in times]    # compiles the stages
+    r.submit(times[0]).result()                                # and the on-device checks
+    with count_compiles() as n, jax.transfer_guard_device_to_host("disallow"):
+        pending = [r.submit(t) for t in times[1:]]             # dispatch only
+    assert n[0] == 0
+    for p, want in zip(pending, expected[1:]):
+        img, timing = p.result()                               # the one transfer
+        np.testing.assert_array_equal(img, want)               # the same picture
+        assert timing.pipelined and timing.refs > 0
+
+
+def test_a_submitted_frame_that_outgrew_its_bucket_is_rendered_again():
+    anim = jaxcgt.builtin_animation("marbles")
+    r = jaxcgt.AnimationRenderer(anim, 32, 24, mode="full")
+    want = np.asarray(r.render(0.5)[0])
+    r.buckets["capacity"] = 1024               # far below the frame's references
+    img, timing = r.submit(0.5).result()
+    np.testing.assert_array_equal(img, want)   # never the truncated grid's picture
+    assert not timing.pipelined and r.capacity >= timing.refs > 1024
+
+
+def test_a_submitted_frame_with_bad_values_raises_on_its_result():
+    anim = jaxcgt.builtin_animation("marbles")
+    r = jaxcgt.AnimationRenderer(anim, 16, 16, mode="full")
+    r.render(0.0)
+    good = anim.vertices
+    anim.vertices = lambda t: good(t).at[3, 1].set(jnp.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        r.submit(0.2).result()
+    anim.vertices = lambda t: good(t).at[0, 0].set(3e18)
+    with pytest.raises(ValueError, match="beyond"):
+        r.submit(0.2, encode=True).result()
+
+
 def test_animate_writes_png_frames_and_timings(tmp_path):
     anim = jaxcgt.builtin_animation("toys")
     stats = jaxcgt.animate(anim, tmp_path / "toys.gif", frames=2, width=24, height=16,
                            frames_dir=tmp_path / "frames", progress=False)
-    assert len(stats) == 2 and all(s.total >= s.build + s.primary for s in stats)
-    assert all(s.shadows > 0 for s in stats)
+    assert len(stats) == 2 and stats[0].total >= stats[0].build + stats[0].primary
+    assert stats[0].shadows > 0 and not stats[0].pipelined      # frame 1: stage by stage
+    assert stats[1].pipelined and stats[1].total > 0 and stats[1].refs > 0
     pngs = sorted(p.name for p in (tmp_path / "frames").iterdir())
     assert pngs == ["frame_0000.png", "frame_0001.png"]
     with Image.open(tmp_path / "toys.gif") as im:
@@ -148,9 +187,10 @@ def _toys_frames(times):
 
 
 def test_a_plain_build_and_intersect_loop_compiles_nothing_after_the_first_frames():
-    from jaxcgt._src.build import default_resolution
+    from jaxcgt._src.build import _RECENT, default_resolution
 
-    anim, frames = _toys_frames([0.0, 0.3, 0.6, 0.9, 1.2])
+    _RECENT.clear()                         # whatever earlier tests in this process built
+    anim, frames = _toys_frames([0.0, 0.3, 0.6, 0.9, 1.2, 1.5])
     faces = anim.scene.faces
     heuristic = {default_resolution(np.asarray(f.vertices)[np.asarray(faces)])
                  for f in frames}
@@ -160,9 +200,12 @@ def test_a_plain_build_and_intersect_loop_compiles_nothing_after_the_first_frame
     def step(frame):
         grid = jaxcgt.build_grid(frame.vertices, faces)
         return grid, jaxcgt.intersect(grid, o, d, packet_size=8)
+    # the first frames: frame 2 needs 17% more references than frame 1's bucket (a quarter
+    # octave over its count) holds, and grows it once
     step(frames[0])
+    step(frames[1])
     with count_compiles() as compiles:
-        results = [step(frame) for frame in frames[1:]]
+        results = [step(frame) for frame in frames[2:]]
     assert compiles[0] == 0
     for grid, hits in results:                        # and the hits are still exact
         ref = jaxcgt.intersect(grid, o, d, method="brute")
@@ -228,13 +271,13 @@ def test_frames_are_written_as_rendered_and_a_failed_run_writes_no_video(tmp_pat
             np.testing.assert_array_equal(np.asarray(im), to_uint8(r.render(t)[0]))
     with Image.open(tmp_path / "m.gif") as im:
         assert im.n_frames == 3 and im.size == (24, 16)
-    real = jaxcgt.AnimationRenderer.render
+    real = jaxcgt.AnimationRenderer.submit         # frames 2..N are submitted
 
-    def fails_on_the_third(self, t):
+    def fails_on_the_third(self, t, **kw):
         if t > anim.times(3)[1]:
             raise KeyboardInterrupt
-        return real(self, t)
-    monkeypatch.setattr(jaxcgt.AnimationRenderer, "render", fails_on_the_third)
+        return real(self, t, **kw)
+    monkeypatch.setattr(jaxcgt.AnimationRenderer, "submit", fails_on_the_third)
     with pytest.raises(KeyboardInterrupt):
         jaxcgt.animate(anim, tmp_path / "n.gif", frames=3, width=24, height=16,
                        mode="raycast", frames_dir=tmp_path / "g", progress=False)

@@ -149,9 +149,15 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
                   cells_per_triangle: float = 4.0, capacity: int | None = None,
                   leaf_capacity: int | None = None, top_capacity: int | None = None,
                   tighten: bool = False, density: float | None = None,
-                  memory_budget=None, reuse: bool = True, devices=None) -> Grid:
+                  memory_budget=None, reuse: bool = True, devices=None,
+                  deferred: bool = False) -> Grid:
     """`build_grid` over arrays that were validated already (a `Scene`'s faces when it was
-    made, a frame's vertices by its per-frame check): no host copy of them here."""
+    made, a frame's vertices by its per-frame check): no host copy of them here.
+
+    ``deferred`` (with static buckets, as under jit): nothing is read back, not even the
+    reference count, so the build never waits for the device; the caller must check
+    ``grid.overflowed`` before it uses what the grid gave (`AnimationRenderer.submit`
+    checks it with the frame's image and renders an overflowed frame again)."""
     levels = "auto" if levels is None else levels
     if levels not in LEVELS:
         raise ValueError(f"levels must be one of {LEVELS}, got {levels!r}")
@@ -183,8 +189,9 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
             grid = _build_reusing(tris, levels, cells_per_triangle, tighten, memory_budget,
                                   mesh)
         else:
-            grid = _build(tris, traced, levels, resolution, cells_per_triangle, capacity,
-                          leaf_capacity, top_capacity, tighten, memory_budget, mesh)
+            grid = _build(tris, traced or deferred, levels, resolution, cells_per_triangle,
+                          capacity, leaf_capacity, top_capacity, tighten, memory_budget,
+                          mesh)
     return dataclasses.replace(grid, vertices=vertices, faces=faces)
 
 

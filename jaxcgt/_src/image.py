@@ -37,8 +37,14 @@ def to_uint8(img, gamma: bool = True) -> np.ndarray:
         raise ValueError(f"image must have shape (H, W, 3), got {tuple(shape)}")
     a = img if isinstance(img, jax.Array) else jax.device_put(np.asarray(img, np.float32))
     out, nan = _encode(a.astype(jnp.float32), gamma)
-    _no_nan(int(nan))
+    no_nan(int(nan))
     return np.asarray(out)
+
+
+def encode_srgb(img, gamma: bool = True):
+    """`to_uint8`'s encoding left on the device, nothing read back: ``(bytes, NaN pixel
+    count)`` as device arrays (`AnimationRenderer.submit`)."""
+    return _encode(img.astype(jnp.float32), gamma)
 
 
 @functools.partial(jax.jit, static_argnames=("gamma",))
@@ -51,7 +57,8 @@ def _encode(a, gamma):
     return (a * 255 + 0.5).astype(jnp.uint8), nan
 
 
-def _no_nan(count: int) -> None:
+def no_nan(count: int) -> None:
+    """Raise ValueError when an image about to be written has NaN pixels."""
     if count:
         raise ValueError(f"image has {count} NaN pixels (a failed render is NaN on purpose: "
                          "check its result code)")
@@ -68,7 +75,7 @@ def save_image(path, img, gamma: bool = True) -> None:
         a = np.asarray(img, np.float32)
         if a.ndim != 3 or a.shape[-1] not in (3, 4):
             raise ValueError(f"image must have shape (H, W, 3), got {a.shape}")
-        _no_nan(int(np.isnan(a).any(axis=-1).sum()))
+        no_nan(int(np.isnan(a).any(axis=-1).sum()))
         path = _prepare_path(path)
         if ext == ".npy":
             np.save(path, a)

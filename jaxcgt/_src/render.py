@@ -31,7 +31,7 @@ from .build import build_checked, build_grid
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
 from .query import intersect, trace
-from .scene import Frame, Material, Scene, check_lights, headlight, make_scene
+from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
 from .shading import (shade, shade_eye_light, shade_eye_light_scene, shadow_rays, surface,
                       vertex_normals)
 from .visibility import attach
@@ -64,9 +64,11 @@ def check_image_size(width, height, mode="full", budget=None):
     return width, height
 
 
-def check_frame(scene, frame, width, height, mode="full", errors="raise"):
+def check_frame(scene, frame, width, height, mode="full", errors="raise", values=True):
     """The per-frame checks, once per frame: types, image size, vertex positions (on the
-    host unless traced), camera and lights. Returns ``(width, height)`` as ints."""
+    host unless traced), camera and lights. ``values=False`` checks types and shapes only
+    (no device array is read; the frame's result code checks the values on the device).
+    Returns ``(width, height)`` as ints."""
     one_of("errors", errors, ERRORS)
     if not isinstance(scene, Scene) or not isinstance(frame, Frame):
         raise TypeError("render_frame needs a jaxcgt.Scene and a jaxcgt.Frame")
@@ -74,6 +76,11 @@ def check_frame(scene, frame, width, height, mode="full", errors="raise"):
     if tuple(frame.vertices.shape) != (scene.num_vertices, 3):
         raise ValueError(f"frame.vertices must have shape ({scene.num_vertices}, 3), got "
                          f"{tuple(frame.vertices.shape)}")
+    if not values:
+        if not isinstance(frame.camera, Camera) or not isinstance(frame.lights, Lights):
+            raise TypeError("frame.camera must be a jaxcgt.Camera and frame.lights "
+                            "jaxcgt.Lights")
+        return width, height
     check_vertices(frame.vertices, "frame.vertices")
     check_camera(frame.camera)
     check_lights(frame.lights)
