@@ -93,10 +93,8 @@ def _animate(args):
           f"{args.width}x{args.height} {args.mode} -> {args.output}")
     print("frame  motion ms   build ms  primary ms  shade ms  shadows ms  total ms     refs")
     for k, s in enumerate(stats):
-        stages = (f"{'(pipelined: no stage times)':>55}" if s.pipelined else
-                  f"{1e3 * s.motion:10.1f} {1e3 * s.build:10.1f} {1e3 * s.primary:11.1f} "
-                  f"{1e3 * s.shade:9.1f} {1e3 * s.shadows:11.1f}")
-        print(f"{k:5d} {stages} {1e3 * s.total:9.1f} {s.refs:8d}")
+        print(f"{k:5d} {1e3 * s.motion:10.1f} {1e3 * s.build:10.1f} {1e3 * s.primary:11.1f} "
+              f"{1e3 * s.shade:9.1f} {1e3 * s.shadows:11.1f} {1e3 * s.total:9.1f} {s.refs:8d}")
     if len(stats) > 1:
         rest = stats[1:]
         mean = sum(s.total for s in rest) / len(rest)

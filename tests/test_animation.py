@@ -102,13 +102,13 @@ def test_submitted_frames_read_nothing_back_until_their_image():
     times = anim.times(5)
     expected = [np.asarray(r.render(t)[0]) for t in times]    # compiles the stages
     r.submit(times[0]).result()                                # and the on-device checks
-    with count_compiles() as n, jax.transfer_guard_device_to_host("disallow"):
-        pending = [r.submit(t) for t in times[1:]]             # dispatch only
-    assert n[0] == 0
-    for p, want in zip(pending, expected[1:]):
+    for t, want in zip(times[1:], expected[1:]):
+        with count_compiles() as n, jax.transfer_guard_device_to_host("disallow"):
+            p = r.submit(t)                                    # dispatch only
+        assert n[0] == 0
         img, timing = p.result()                               # the one transfer
         np.testing.assert_array_equal(img, want)               # the same picture
-        assert timing.pipelined and timing.refs > 0
+        assert timing.submitted and timing.refs > 0
 
 
 def test_a_submitted_frame_that_outgrew_its_bucket_is_rendered_again():
@@ -118,7 +118,7 @@ def test_a_submitted_frame_that_outgrew_its_bucket_is_rendered_again():
     r.buckets["capacity"] = 1024               # far below the frame's references
     img, timing = r.submit(0.5).result()
     np.testing.assert_array_equal(img, want)   # never the truncated grid's picture
-    assert not timing.pipelined and r.capacity >= timing.refs > 1024
+    assert not timing.submitted and r.capacity >= timing.refs > 1024
 
 
 def test_a_submitted_frame_with_bad_values_raises_on_its_result():
@@ -138,9 +138,9 @@ def test_animate_writes_png_frames_and_timings(tmp_path):
     anim = jaxcgt.builtin_animation("toys")
     stats = jaxcgt.animate(anim, tmp_path / "toys.gif", frames=2, width=24, height=16,
                            frames_dir=tmp_path / "frames", progress=False)
-    assert len(stats) == 2 and stats[0].total >= stats[0].build + stats[0].primary
-    assert stats[0].shadows > 0 and not stats[0].pipelined      # frame 1: stage by stage
-    assert stats[1].pipelined and stats[1].total > 0 and stats[1].refs > 0
+    assert len(stats) == 2 and all(s.total >= s.build + s.primary for s in stats)
+    assert all(s.shadows > 0 for s in stats)
+    assert not stats[0].submitted and stats[1].submitted and stats[1].refs > 0
     pngs = sorted(p.name for p in (tmp_path / "frames").iterdir())
     assert pngs == ["frame_0000.png", "frame_0001.png"]
     with Image.open(tmp_path / "toys.gif") as im:

@@ -6,11 +6,11 @@ only grow, so frames 2..N reuse the compiled build, traversals and shading even 
 reference count changes between frames (a grown bucket compiles once more, and never drops
 a triangle).
 
-`AnimationRenderer.render` times a frame stage by stage (each stage waits for the
-device). `AnimationRenderer.submit` dispatches a frame without reading anything back: its
-checks (vertex values, camera, lights, the reference bucket) run on the device and come
-back with its image, so `animate` renders frame k+1 while frame k's bytes travel to the
-writer.
+`AnimationRenderer.render` checks a frame on the host and times it stage by stage.
+`AnimationRenderer.submit` renders a frame reading nothing back: its checks (vertex
+values, camera, lights, the reference bucket) run on the device and come back with its
+image in one transfer (`animate` renders frames 2..N so, and writes each on a thread
+while the next renders).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class FrameTiming:
 
     ``motion``: evaluating the frame's vertices, camera and lights (a glTF scene's
     skinning); ``total`` includes it. A frame from `AnimationRenderer.submit`
-    (``pipelined``) has no stage times (0): its ``total`` runs from its submission to its
+    (``submitted``) has no stage times (0): its ``total`` runs from its submission to its
     image on the host, overlapping the frames around it."""
 
     time: float
@@ -53,7 +53,7 @@ class FrameTiming:
     refs: int
     capacity: int
     motion: float = 0.0
-    pipelined: bool = False
+    submitted: bool = False
 
 
 class AnimationRenderer:
@@ -129,28 +129,37 @@ class AnimationRenderer:
 
 
     def submit(self, t, encode: bool = False) -> "PendingFrame":
-        """Dispatch the frame at time ``t`` and return at once: nothing is read back from
-        the device (no reference count, no value checks on the host; they run on the
-        device and come back with the image). Call it after a first `render` (which
-        compiles, and checks the first frame on the host). ``encode``: the image comes
-        back as sRGB ``uint8`` bytes, encoded on the device."""
+        """Render the frame at time ``t`` on the device and read nothing back (no reference
+        count, no value checks on the host: they run on the device and come back with
+        the image, `PendingFrame.result`). Call it after a first `render` (which compiles
+        and checks the first frame on the host). ``encode``: the image comes back as sRGB
+        ``uint8`` bytes, encoded on the device.
+
+        Stages are waited for one by one (a wait, not a transfer) and timed, as in
+        `render`: dispatched all at once, XLA:CPU's two host devices deadlocked in a
+        frame's collectives (2 runs of 6 at 1024x1024: each device's thread waiting in a
+        different program's all-gather)."""
         start = time.perf_counter()
         scene, frame = self.animation.scene, self.animation.frame(t)
+        jax.block_until_ready(frame.vertices)
+        timings = {"motion": time.perf_counter() - start}
         check_frame(scene, frame, self.width, self.height, self.config.mode, values=False)
         grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
                              deferred=True, **self.buckets)
+        jax.block_until_ready(grid)
+        timings["build"] = time.perf_counter() - start - timings["motion"]
         rgb, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
-                                        grid, errors="return")
+                                        grid, timings, errors="return")
         img = untile(rgb, self.width, self.height, self.config.packet_size)
         nan = None
         if encode:
             img, nan = encode_srgb(img)
-        return PendingFrame(self, float(t), img, code, grid.num_refs, nan, start)
+        return PendingFrame(self, float(t), img, code, grid.num_refs, nan, start, timings)
 
 
 @dataclasses.dataclass
 class PendingFrame:
-    """A frame `AnimationRenderer.submit` dispatched; `result` waits for it."""
+    """A frame `AnimationRenderer.submit` rendered; `result` reads it back."""
 
     renderer: AnimationRenderer
     time: float
@@ -159,6 +168,7 @@ class PendingFrame:
     refs: jax.Array
     nan: jax.Array | None
     start: float
+    timings: dict
 
     def result(self):
         """``(image, FrameTiming)``, the image a NumPy array (one transfer: image, result
@@ -175,9 +185,12 @@ class PendingFrame:
             raise ValueError(f"frame at t={self.time}: {describe(code)}")
         if nan is not None:
             no_nan(int(nan))
-        return img, FrameTiming(time=self.time, build=0.0, primary=0.0, shade=0.0,
-                                shadows=0.0, total=time.perf_counter() - self.start,
-                                refs=int(refs), capacity=r.capacity, pipelined=True)
+        tm = self.timings
+        return img, FrameTiming(time=self.time, build=tm["build"],
+                                primary=tm.get("primary", 0.0), shade=tm.get("shade", 0.0),
+                                shadows=tm.get("shadows", 0.0),
+                                total=time.perf_counter() - self.start, refs=int(refs),
+                                capacity=r.capacity, motion=tm["motion"], submitted=True)
 
 
 def animate(animation: Animation, output=None, *, frames: int | None = None, width: int = 256,
@@ -192,9 +205,8 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
       frames_dir: also write ``frame_0000.png``, ... there.
       fps: playback rate (default: the animation's).
     Returns:
-      list of `FrameTiming`, one per frame: the first rendered stage by stage (it includes
-      compilation), the others pipelined (`AnimationRenderer.submit`: frame k+1 renders
-      while frame k is written; their ``total`` is the frame interval).
+      list of `FrameTiming`, one per frame (the first includes compilation; the others
+      are `AnimationRenderer.submit`'s, read back once).
     """
     check_video_path(output)                           # before any work
     r = AnimationRenderer(animation, width, height, **renderer_kw)
@@ -204,10 +216,9 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
     # the first frame compiles: it is shown apart, and left out of the bar's rate and ETA
     bar = tqdm(total=1, desc=f"{animation.name}: compiling frame 1", unit="frame",
                disable=not progress)
-    # the first frame is rendered stage by stage (it compiles, and is checked on the
-    # host); each later one is submitted before the previous one's bytes are fetched, so
-    # the device renders frame k+1 while frame k is encoded (sRGB on the device) and
-    # written on a thread
+    # the first frame compiles and is checked on the host; each later one is read back
+    # once, its bytes encoded (sRGB on the device) and written on a thread while the next
+    # frame renders
     with FrameWriter(output, fps, frames_dir) as writer:
         img, timing = r.render(times[0])
         stats.append(timing)
@@ -215,28 +226,10 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
         bar.update(1)
         bar.reset(total=len(times) - 1)
         bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
-        pending, last = [], [time.perf_counter()]
         for k, t in enumerate(times[1:], 1):
-            try:
-                pending.append((k, r.submit(t, encode=True)))
-            except BaseException:                   # the frames rendered are still written
-                for item in pending:
-                    _finish(*item, writer, stats, bar, last)
-                raise
-            if len(pending) > 1:
-                _finish(*pending.pop(0), writer, stats, bar, last)
-        for item in pending:
-            _finish(*item, writer, stats, bar, last)
+            img, timing = r.submit(t, encode=True).result()
+            stats.append(timing)
+            writer.add(k, img)
+            bar.update(1)
     bar.close()
     return stats
-
-
-def _finish(k, frame, writer, stats, bar, last):
-    img, timing = frame.result()
-    now = time.perf_counter()
-    if timing.pipelined:                         # the frame interval (frames overlap)
-        timing = dataclasses.replace(timing, total=now - last[0])
-    last[0] = now
-    stats.append(timing)
-    writer.add(k, img)
-    bar.update(1)
