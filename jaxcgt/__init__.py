@@ -15,7 +15,7 @@ Importing jaxcgt changes no global state. On a multi-core CPU call
 core runs the traversal 1.6-2.6x faster than XLA's own threads (see `devices`).
 """
 
-from ._src.animate import AnimationRenderer, FrameTiming, animate
+from ._src.animate import AnimationRenderer, FrameTiming, PendingFrame, animate
 from ._src.animation import (Animation, Keyframes, RigidMotion, compose, flying_objects,
                              interpolate_keyframes, load_animation, orbit_camera, view_camera)
 from ._src.camera import Camera, untile
@@ -62,7 +62,7 @@ __all__ = [
     # animation
     "Animation", "Keyframes", "RigidMotion", "compose", "flying_objects",
     "interpolate_keyframes", "load_animation", "orbit_camera", "view_camera",
-    "AnimationRenderer", "FrameTiming", "animate",
+    "AnimationRenderer", "FrameTiming", "PendingFrame", "animate",
     "read_gltf", "GltfFile", "GltfMotion", "Pose", "axis_angle_quaternion", "quaternion_multiply",
     # scale-out
     "configure_host_devices", "configure_compilation_cache", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",

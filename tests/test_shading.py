@@ -164,6 +164,28 @@ def test_shadow_rays_never_hit_their_own_surface(path):
     assert 0 < occ.mean() < 1
 
 
+def test_tile_major_shadow_rays_are_the_light_major_ones_regrouped():
+    mesh = jaxcgt.load_mesh(shared_scene("keenan_spot", "spot_triangulated.obj"))
+    scene, verts = jaxcgt.make_scene([(mesh, jaxcgt.Material())])
+    grid = jaxcgt.build_grid(verts, scene.faces)
+    lo, hi = np.asarray(grid.lo), np.asarray(grid.hi)
+    lights = jaxcgt.point_lights(hi + (hi - lo) * np.array([[0.5, 1.0, 0.2], [-2.0, 0.3, 1.0],
+                                                             [0.1, -1.5, 2.0]]))
+    o, d = jaxcgt.view_camera(lo, hi).rays(32, 32, 8)
+    surf = jaxcgt.surface(scene, verts, o, d, jaxcgt.intersect(grid, o, d).prim)
+    major = jaxcgt.shadow_rays(surf, lights, 1.0)
+    tiles = jaxcgt.shadow_rays(surf, lights, 1.0, packet=64)
+    n, nl = o.shape[0], 3
+    # row (tile k, light l, ray r) of the tile-major order is row (l, k * 64 + r)
+    for a, b in zip(major[:4], tiles[:4]):
+        a = np.asarray(a).reshape((nl, n // 64, 64) + a.shape[1:]).swapaxes(0, 1)
+        np.testing.assert_array_equal(a.reshape(np.shape(b)), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(major[4]), np.asarray(tiles[4]))   # (L, N)
+    assert 0 < np.asarray(tiles[4]).mean() < 1
+    with pytest.raises(ValueError, match="does not divide"):
+        jaxcgt.shadow_rays(surf, lights, 1.0, packet=48)
+
+
 def test_smooth_normals_interpolate_and_flat_materials_do_not():
     v, f = jaxcgt.icosphere(2)
     cam = jaxcgt.Camera(eye=[0.0, 0.0, 3.0], target=[0.0, 0.0, 0.0], fov=40.0)
