@@ -1,5 +1,6 @@
 """Animation sources, per-frame rebuilds without recompiles, and video output."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -100,14 +101,14 @@ def test_submitted_frames_read_nothing_back_until_their_image():
     anim = jaxcgt.builtin_animation("marbles")
     r = jaxcgt.AnimationRenderer(anim, 32, 24, mode="full")
     times = anim.times(5)
-    expected = [np.asarray(r.render(t)[0]) for t in times]    # compiles the stages
-    r.submit(times[0]).result()                                # and the on-device checks
-    for t, want in zip(times[1:], expected[1:]):
-        with count_compiles() as n, jax.transfer_guard_device_to_host("disallow"):
-            p = r.submit(t)                                    # dispatch only
+    r.submit(times[0], host_checks=True).result()     # animate's frame 1: compiles it all
+    for t in times[1:]:
+        with count_compiles() as n:
+            with jax.transfer_guard_device_to_host("disallow"):
+                p = r.submit(t)                       # renders, reads nothing back
+            img, timing = p.result()                  # the one transfer
         assert n[0] == 0
-        img, timing = p.result()                               # the one transfer
-        np.testing.assert_array_equal(img, want)               # the same picture
+        np.testing.assert_array_equal(img, np.asarray(r.render(t)[0]))   # the same picture
         assert timing.submitted and timing.refs > 0
 
 
@@ -132,6 +133,14 @@ def test_a_submitted_frame_with_bad_values_raises_on_its_result():
     anim.vertices = lambda t: good(t).at[0, 0].set(3e18)
     with pytest.raises(ValueError, match="beyond"):
         r.submit(0.2, encode=True).result()
+    anim.vertices = good
+    cam = anim.frame(0.0).camera
+    for bad in (dataclasses.replace(cam, target=cam.eye),           # no view direction
+                dataclasses.replace(cam, up=cam.target - cam.eye),  # up along the view
+                dataclasses.replace(cam, fov=180.0)):
+        anim.camera = bad
+        with pytest.raises(ValueError, match="no view"):
+            r.submit(0.2).result()
 
 
 def test_animate_writes_png_frames_and_timings(tmp_path):
@@ -140,7 +149,7 @@ def test_animate_writes_png_frames_and_timings(tmp_path):
                            frames_dir=tmp_path / "frames", progress=False)
     assert len(stats) == 2 and all(s.total >= s.build + s.primary for s in stats)
     assert all(s.shadows > 0 for s in stats)
-    assert not stats[0].submitted and stats[1].submitted and stats[1].refs > 0
+    assert all(s.submitted and s.refs > 0 for s in stats)
     pngs = sorted(p.name for p in (tmp_path / "frames").iterdir())
     assert pngs == ["frame_0000.png", "frame_0001.png"]
     with Image.open(tmp_path / "toys.gif") as im:
@@ -200,8 +209,8 @@ def test_a_plain_build_and_intersect_loop_compiles_nothing_after_the_first_frame
     def step(frame):
         grid = jaxcgt.build_grid(frame.vertices, faces)
         return grid, jaxcgt.intersect(grid, o, d, packet_size=8)
-    # the first frames: frame 2 needs 17% more references than frame 1's bucket (a quarter
-    # octave over its count) holds, and grows it once
+    # the first frames: frame 2 needs 17% more references than frame 1, 8% over frame 1's
+    # bucket (a quarter octave over its count), and grows it once
     step(frames[0])
     step(frames[1])
     with count_compiles() as compiles:

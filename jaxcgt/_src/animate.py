@@ -9,7 +9,7 @@ a triangle).
 `AnimationRenderer.render` checks a frame on the host and times it stage by stage.
 `AnimationRenderer.submit` renders a frame reading nothing back: its checks (vertex
 values, camera, lights, the reference bucket) run on the device and come back with its
-image in one transfer (`animate` renders frames 2..N so, and writes each on a thread
+image in one transfer (`animate` renders every frame so, and writes each on a thread
 while the next renders).
 """
 
@@ -40,9 +40,8 @@ class FrameTiming:
     """Seconds spent on one frame, by stage; ``refs`` references, ``capacity`` bucket.
 
     ``motion``: evaluating the frame's vertices, camera and lights (a glTF scene's
-    skinning); ``total`` includes it. A frame from `AnimationRenderer.submit`
-    (``submitted``) has no stage times (0): its ``total`` runs from its submission to its
-    image on the host, overlapping the frames around it."""
+    skinning); ``total`` includes it. ``submitted``: rendered by
+    `AnimationRenderer.submit` (checked on the device, read back once)."""
 
     time: float
     build: float
@@ -127,23 +126,22 @@ class AnimationRenderer:
                                 refs=int(grid.num_refs), capacity=grid.capacity,
                                 motion=timings["motion"])
 
-
-    def submit(self, t, encode: bool = False) -> "PendingFrame":
+    def submit(self, t, encode: bool = False, host_checks: bool = False) -> "PendingFrame":
         """Render the frame at time ``t`` on the device and read nothing back (no reference
         count, no value checks on the host: they run on the device and come back with
-        the image, `PendingFrame.result`). Call it after a first `render` (which compiles
-        and checks the first frame on the host). ``encode``: the image comes back as sRGB
-        ``uint8`` bytes, encoded on the device.
+        the image, `PendingFrame.result`). ``encode``: the image comes back as sRGB
+        ``uint8`` bytes, encoded on the device. ``host_checks``: also check the frame's
+        values on the host first, with `render`'s messages (`animate` does for frame 1).
 
         Stages are waited for one by one (a wait, not a transfer) and timed, as in
         `render`: dispatched all at once, XLA:CPU's two host devices deadlocked in a
-        frame's collectives (2 runs of 6 at 1024x1024: each device's thread waiting in a
-        different program's all-gather)."""
+        frame's collectives (5 runs of 9 at 1024x1024, BENCHMARKS.md)."""
         start = time.perf_counter()
         scene, frame = self.animation.scene, self.animation.frame(t)
         jax.block_until_ready(frame.vertices)
         timings = {"motion": time.perf_counter() - start}
-        check_frame(scene, frame, self.width, self.height, self.config.mode, values=False)
+        check_frame(scene, frame, self.width, self.height, self.config.mode,
+                    values=host_checks)
         grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
                              deferred=True, **self.buckets)
         jax.block_until_ready(grid)
@@ -205,8 +203,8 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
       frames_dir: also write ``frame_0000.png``, ... there.
       fps: playback rate (default: the animation's).
     Returns:
-      list of `FrameTiming`, one per frame (the first includes compilation; the others
-      are `AnimationRenderer.submit`'s, read back once).
+      list of `FrameTiming`, one per frame (the first includes compilation), from
+      `AnimationRenderer.submit`: each frame is read back once.
     """
     check_video_path(output)                           # before any work
     r = AnimationRenderer(animation, width, height, **renderer_kw)
@@ -216,20 +214,19 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
     # the first frame compiles: it is shown apart, and left out of the bar's rate and ETA
     bar = tqdm(total=1, desc=f"{animation.name}: compiling frame 1", unit="frame",
                disable=not progress)
-    # the first frame compiles and is checked on the host; each later one is read back
-    # once, its bytes encoded (sRGB on the device) and written on a thread while the next
-    # frame renders
+    # every frame is read back once, its bytes encoded (sRGB on the device) and written on
+    # a thread while the next frame renders; the first is also checked on the host, and
+    # compiles everything the others run
     with FrameWriter(output, fps, frames_dir) as writer:
-        img, timing = r.render(times[0])
-        stats.append(timing)
-        writer.add(0, to_uint8(img))
-        bar.update(1)
-        bar.reset(total=len(times) - 1)
-        bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
-        for k, t in enumerate(times[1:], 1):
-            img, timing = r.submit(t, encode=True).result()
+        for k, t in enumerate(times):
+            img, timing = r.submit(t, encode=True, host_checks=(k == 0)).result()
             stats.append(timing)
             writer.add(k, img)
-            bar.update(1)
+            if k == 0:
+                bar.update(1)
+                bar.reset(total=len(times) - 1)
+                bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
+            else:
+                bar.update(1)
     bar.close()
     return stats

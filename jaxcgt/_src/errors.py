@@ -43,7 +43,7 @@ class ResultCode(enum.IntFlag):
     COORD_RANGE = 32            # a vertex or origin coordinate beyond +-COORD_MAX
     TINY_DIRECTION = 64         # a direction whose largest component is denormal
     T_RANGE = 128               # a hit's t does not fit float32 in the caller's units
-    BAD_FRAME = 256             # NaN / inf in the camera or lights, or negative intensity
+    BAD_FRAME = 256             # bad camera or lights (NaN / inf, no view, negative intensity)
 
     @property
     def message(self) -> str:
@@ -62,8 +62,9 @@ _MESSAGES = {
                             "origin or rescale it)",
     ResultCode.TINY_DIRECTION: "directions shorter than 1.2e-38 (denormal: XLA flushes them "
                                "to zero; scale them up)",
-    ResultCode.BAD_FRAME: "the camera or lights contain NaN or inf, or a light intensity is "
-                          "negative",
+    ResultCode.BAD_FRAME: "the camera or lights contain NaN or inf, a light intensity is "
+                          "negative, or the camera has no view (eye at its target, up along "
+                          "the view, fov outside (0, 180))",
     ResultCode.T_RANGE: "a hit's t overflows or underflows float32 in the units of its "
                         "direction (scale the directions towards unit length)",
 }

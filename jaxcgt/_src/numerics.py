@@ -14,7 +14,7 @@ def safe_div(a, b, eps=EPS):
 def sum_last(x, keepdims=False):
     """Sum over the last axis; a short one (3-vectors) by explicit adds: XLA:CPU runs a
     reduction over a minor axis of 3 through a generic kernel several times slower than
-    the same adds fused into their producers (a frame's shadow rays: 117 -> 20 ms)."""
+    the same adds fused into their producers (Hand's shadow rays on one device: 117 -> 50 ms)."""
     if x.shape[-1] > 4:
         return jnp.sum(x, axis=-1, keepdims=keepdims)
     out = x[..., 0]

@@ -143,8 +143,15 @@ def _shade(scene, frame, surf, d, occluded, mode, chunk=None, devmesh=None):
 def _frame_code(grid, frame):
     """Result code of a frame's values (checked on device: under jit they are unknown)."""
     cam = frame.camera
+    fwd = jnp.asarray(cam.target, jnp.float32) - jnp.asarray(cam.eye, jnp.float32)
+    up = jnp.asarray(cam.up, jnp.float32)
+    norm = lambda x: jnp.sqrt(jnp.sum(x * x))                    # noqa: E731
+    # what `check_camera` refuses on the host: no view direction, up along it (to float32
+    # rounding: the cross product of parallel vectors is a few ulps here), a bad fov
+    no_view = (norm(fwd) == 0) | (norm(jnp.cross(fwd, up)) <= 1e-6 * norm(fwd) * norm(up))
     bad_cam = ~(jnp.all(jnp.isfinite(cam.eye)) & jnp.all(jnp.isfinite(cam.target))
-                & jnp.all(jnp.isfinite(cam.up)) & jnp.isfinite(cam.fov))
+                & jnp.all(jnp.isfinite(cam.up)) & jnp.isfinite(cam.fov)
+                & (cam.fov > 0) & (cam.fov < 180)) | no_view
     bad_lights = ~(jnp.all(jnp.isfinite(frame.lights.position))
                    & jnp.all(jnp.isfinite(frame.lights.intensity))
                    & jnp.all(frame.lights.intensity >= 0))

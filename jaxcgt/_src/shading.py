@@ -159,7 +159,7 @@ def shadow_rays(surf: Surface, lights, extent, packet: int | None = None):
     ng = jax.lax.stop_gradient(surf.geometric)
     lp = jax.lax.stop_gradient(lights.position)
     n, nl = surf.hit.shape[0], lights.count
-    P = n if packet is None else int(packet)
+    P = max(n, 1) if packet is None else int(packet)
     if P < 1 or n % P:
         raise ValueError(f"packet={packet} does not divide the {n} hits")
     # (tiles, lights, rays of a tile, ...); light-major is the case of one tile
