@@ -102,29 +102,10 @@ class AnimationRenderer:
         return self.config.devices
 
     def render(self, t):
-        """``(image (H, W, 3), FrameTiming)`` of the frame at time ``t``."""
-        start = time.perf_counter()
-        scene, frame = self.animation.scene, self.animation.frame(t)
-        jax.block_until_ready(frame.vertices)
-        timings = {"motion": time.perf_counter() - start}
-        check_frame(scene, frame, self.width, self.height, self.config.mode)   # once
-        grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
-                             **self.buckets)
-        grown = grid_buckets(grid)                               # buckets only grow
-        self.buckets = {k: max(v, grown[k]) if k.endswith("capacity") else v
-                        for k, v in self.buckets.items()}
-        jax.block_until_ready(grid)
-        timings["build"] = time.perf_counter() - start - timings["motion"]
-        rgb = render_tiled(scene, frame, self.width, self.height, self.config, grid,
-                           timings)[0]
-        img = untile(rgb, self.width, self.height, self.config.packet_size)
-        total = time.perf_counter() - start
-        return img, FrameTiming(time=float(t), build=timings["build"],
-                                primary=timings.get("primary", 0.0),
-                                shade=timings.get("shade", 0.0),
-                                shadows=timings.get("shadows", 0.0), total=total,
-                                refs=int(grid.num_refs), capacity=grid.capacity,
-                                motion=timings["motion"])
+        """``(image (H, W, 3), FrameTiming)`` of the frame at time ``t``, checked on the
+        host (a bucket the frame outgrows is grown before it is used)."""
+        img, _, grid, timings, start = self._frame(t, host_checks=True, deferred=False)
+        return img, self._timing(t, timings, start, grid.num_refs, submitted=False)
 
     def submit(self, t, encode: bool = False, host_checks: bool = False) -> "PendingFrame":
         """Render the frame at time ``t`` on the device and read nothing back (no reference
@@ -136,6 +117,16 @@ class AnimationRenderer:
         Stages are waited for one by one (a wait, not a transfer) and timed, as in
         `render`: dispatched all at once, XLA:CPU's two host devices deadlocked in a
         frame's collectives (5 runs of 9 at 1024x1024, BENCHMARKS.md)."""
+        img, code, grid, timings, start = self._frame(t, host_checks, deferred=True)
+        nan = None
+        if encode:
+            img, nan = encode_srgb(img)
+        return PendingFrame(self, float(t), img, code, grid.num_refs, nan, start, timings)
+
+    def _frame(self, t, host_checks, deferred):
+        """The frame at ``t`` built and rendered stage by stage: ``(image, code, grid,
+        timings, start)``; ``code`` is the on-device result code when ``deferred`` (the
+        build then reads nothing back and the buckets stay), else None."""
         start = time.perf_counter()
         scene, frame = self.animation.scene, self.animation.frame(t)
         jax.block_until_ready(frame.vertices)
@@ -143,16 +134,27 @@ class AnimationRenderer:
         check_frame(scene, frame, self.width, self.height, self.config.mode,
                     values=host_checks)
         grid = build_checked(frame.vertices, scene.faces, tighten=self.tighten,
-                             deferred=True, **self.buckets)
+                             deferred=deferred, **self.buckets)
+        if not deferred:
+            grown = grid_buckets(grid)                           # buckets only grow
+            self.buckets = {k: max(v, grown[k]) if k.endswith("capacity") else v
+                            for k, v in self.buckets.items()}
         jax.block_until_ready(grid)
         timings["build"] = time.perf_counter() - start - timings["motion"]
         rgb, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
-                                        grid, timings, errors="return")
+                                        grid, timings,
+                                        errors="return" if deferred else "raise")
         img = untile(rgb, self.width, self.height, self.config.packet_size)
-        nan = None
-        if encode:
-            img, nan = encode_srgb(img)
-        return PendingFrame(self, float(t), img, code, grid.num_refs, nan, start, timings)
+        return img, code, grid, timings, start
+
+    def _timing(self, t, timings, start, refs, submitted):
+        return FrameTiming(time=float(t), build=timings["build"],
+                           primary=timings.get("primary", 0.0),
+                           shade=timings.get("shade", 0.0),
+                           shadows=timings.get("shadows", 0.0),
+                           total=time.perf_counter() - start, refs=int(refs),
+                           capacity=self.capacity, motion=timings["motion"],
+                           submitted=submitted)
 
 
 @dataclasses.dataclass
@@ -183,12 +185,7 @@ class PendingFrame:
             raise ValueError(f"frame at t={self.time}: {describe(code)}")
         if nan is not None:
             no_nan(int(nan))
-        tm = self.timings
-        return img, FrameTiming(time=self.time, build=tm["build"],
-                                primary=tm.get("primary", 0.0), shade=tm.get("shade", 0.0),
-                                shadows=tm.get("shadows", 0.0),
-                                total=time.perf_counter() - self.start, refs=int(refs),
-                                capacity=r.capacity, motion=tm["motion"], submitted=True)
+        return img, r._timing(self.time, self.timings, self.start, refs, submitted=True)
 
 
 def animate(animation: Animation, output=None, *, frames: int | None = None, width: int = 256,

@@ -15,7 +15,7 @@ import numpy as np
 
 from .numerics import safe_normalize
 
-__all__ = ["Camera", "check_camera", "pixel_order", "untile"]
+__all__ = ["Camera", "check_camera", "bad_camera", "pixel_order", "untile"]
 
 
 @jax.tree_util.register_dataclass
@@ -106,6 +106,21 @@ def check_camera(camera) -> None:
         raise ValueError("camera.up is parallel to the view direction")
     if not 0 < float(fov) < 180:
         raise ValueError(f"camera.fov must be in (0, 180) degrees, got {float(fov)}")
+
+
+def bad_camera(camera):
+    """``() bool``: what `check_camera` refuses, computed on the device (under jit, or
+    for a frame that is not read back): non-finite values, the eye at the target, up
+    along the view (to float32 rounding: the cross product of parallel vectors is a few
+    ulps here, where the host's float64 test sees 0), a fov outside (0, 180)."""
+    eye, target, up = (jnp.asarray(x, jnp.float32) for x in (camera.eye, camera.target,
+                                                            camera.up))
+    fwd = target - eye
+    norm = jnp.linalg.norm
+    finite = (jnp.all(jnp.isfinite(eye)) & jnp.all(jnp.isfinite(target))
+              & jnp.all(jnp.isfinite(up)) & jnp.isfinite(camera.fov))
+    no_view = (norm(fwd) == 0) | (norm(jnp.cross(fwd, up)) <= 1e-6 * norm(fwd) * norm(up))
+    return ~(finite & (camera.fov > 0) & (camera.fov < 180)) | no_view
 
 
 def pixel_order(hp: int, wp: int, P: int):

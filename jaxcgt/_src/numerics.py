@@ -1,5 +1,7 @@
 """Safe arithmetic shared by every stage, so no stage invents its own epsilon."""
 
+import functools
+
 import jax.numpy as jnp
 
 EPS = 1e-12
@@ -14,12 +16,11 @@ def safe_div(a, b, eps=EPS):
 def sum_last(x, keepdims=False):
     """Sum over the last axis; a short one (3-vectors) by explicit adds: XLA:CPU runs a
     reduction over a minor axis of 3 through a generic kernel several times slower than
-    the same adds fused into their producers (Hand's shadow rays on one device: 117 -> 50 ms)."""
+    the same adds fused into their producers (Hand's shadow rays on one device: 117 -> 50
+    ms)."""
     if x.shape[-1] > 4:
         return jnp.sum(x, axis=-1, keepdims=keepdims)
-    out = x[..., 0]
-    for k in range(1, x.shape[-1]):
-        out = out + x[..., k]
+    out = functools.reduce(jnp.add, [x[..., k] for k in range(x.shape[-1])])
     return out[..., None] if keepdims else out
 
 
@@ -27,10 +28,7 @@ def max_last(x):
     """Maximum over a short last axis by explicit maxima (see `sum_last`)."""
     if x.shape[-1] > 4:
         return jnp.max(x, axis=-1)
-    out = x[..., 0]
-    for k in range(1, x.shape[-1]):
-        out = jnp.maximum(out, x[..., k])
-    return out
+    return functools.reduce(jnp.maximum, [x[..., k] for k in range(x.shape[-1])])
 
 
 def safe_norm(x, axis=-1, keepdims=False, eps=EPS):

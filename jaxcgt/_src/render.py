@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from .camera import Camera, check_camera, untile
+from .camera import Camera, bad_camera, check_camera, untile
 from .config import MODES, RenderConfig, one_of, resolve
 from .devices import by_pixel, device_mesh, pixel_plan
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
@@ -92,14 +92,6 @@ def _primary(camera, width, height, packet_size):
     return camera.rays(width, height, packet_size)
 
 
-def _surface_body(scene, frame, grid, o, d, prim, mode, packet):
-    surf = surface(scene, frame.vertices, o, d, prim)
-    if mode != "full":
-        return surf, None
-    extent = jnp.max(grid.hi - grid.lo)
-    return surf, shadow_rays(surf, frame.lights, extent, packet)
-
-
 def _shade_body(scene, frame, surf, d, vis, mode):
     if mode == "raycast":
         return shade_eye_light_scene(scene, surf, d)
@@ -110,12 +102,13 @@ def _shade_body(scene, frame, surf, d, vis, mode):
 def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, packet, chunk=None,
                              devmesh=None):
     """Surface record, and shadow rays ``(L * N, ...)`` in tile-major order
-    (`shadow_rays` with ``packet``: the rows a device shaded are the rows it traces)."""
+    (`shadow_rays` with ``packet``: computed on the rows each device shaded)."""
     if chunk is None:
-        return _surface_body(scene, frame, grid, o, d, prim, mode, packet)
-    normals = vertex_normals(frame.vertices, scene.faces)
-    surf = by_pixel(lambda sc, fr, nv, o, d, p: surface(sc, fr.vertices, o, d, p, nv),
-                    chunk, devmesh, (scene, frame, normals), (o, d, prim))
+        surf = surface(scene, frame.vertices, o, d, prim)
+    else:
+        normals = vertex_normals(frame.vertices, scene.faces)
+        surf = by_pixel(lambda sc, fr, nv, o, d, p: surface(sc, fr.vertices, o, d, p, nv),
+                        chunk, devmesh, (scene, frame, normals), (o, d, prim))
     if mode != "full":
         return surf, None
     return surf, shadow_rays(surf, frame.lights, jnp.max(grid.hi - grid.lo), packet)
@@ -142,16 +135,7 @@ def _shade(scene, frame, surf, d, occluded, mode, chunk=None, devmesh=None):
 
 def _frame_code(grid, frame):
     """Result code of a frame's values (checked on device: under jit they are unknown)."""
-    cam = frame.camera
-    fwd = jnp.asarray(cam.target, jnp.float32) - jnp.asarray(cam.eye, jnp.float32)
-    up = jnp.asarray(cam.up, jnp.float32)
-    norm = lambda x: jnp.sqrt(jnp.sum(x * x))                    # noqa: E731
-    # what `check_camera` refuses on the host: no view direction, up along it (to float32
-    # rounding: the cross product of parallel vectors is a few ulps here), a bad fov
-    no_view = (norm(fwd) == 0) | (norm(jnp.cross(fwd, up)) <= 1e-6 * norm(fwd) * norm(up))
-    bad_cam = ~(jnp.all(jnp.isfinite(cam.eye)) & jnp.all(jnp.isfinite(cam.target))
-                & jnp.all(jnp.isfinite(cam.up)) & jnp.isfinite(cam.fov)
-                & (cam.fov > 0) & (cam.fov < 180)) | no_view
+    bad_cam = bad_camera(frame.camera)
     bad_lights = ~(jnp.all(jnp.isfinite(frame.lights.position))
                    & jnp.all(jnp.isfinite(frame.lights.intensity))
                    & jnp.all(frame.lights.intensity >= 0))

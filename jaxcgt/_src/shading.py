@@ -151,9 +151,10 @@ def shadow_rays(surf: Surface, lights, extent, packet: int | None = None):
 
     Order: light-major (light ``l``'s rays are rows ``l * N ... (l + 1) * N``), or with
     ``packet`` (rays per packet, dividing ``N``, the hits in tile order) tile-major: the
-    ``L`` packets of one tile follow each other, so the rows a device shaded are the rows
-    it traces (the light-major order moved every shadow ray between devices: a frame's
-    surface records and shadow rays took 130 against 80 ms on Hand's two lights).
+    ``L`` packets of one tile follow each other, so each device makes the shadow rays of
+    the rows it shaded where they lie (laying them out light by light moved every shadow
+    ray between devices: a frame's surface records and shadow rays took 130 against 80 ms
+    on Hand's two lights; the trace then deals packets to devices as for primary rays).
     """
     pos = jax.lax.stop_gradient(surf.position)
     ng = jax.lax.stop_gradient(surf.geometric)
