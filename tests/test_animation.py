@@ -75,6 +75,64 @@ def test_builtin_animations_keep_topology_and_move(name):
     assert lo <= anim.scene.num_triangles <= 2 * lo
 
 
+def _rodrigues64(axis, angle):
+    """float64 NumPy rotations about unit ``axis (n, 3)`` by ``angle (n,)``: the reference."""
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    K = np.zeros((len(axis), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K = K - np.transpose(K, (0, 2, 1))
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def test_rigid_motion_in_jax_matches_the_float64_formula_and_runs_compiled():
+    rng = np.random.default_rng(3)
+    rest = rng.normal(size=(300, 3)) * 2.0
+    labels = rng.integers(0, 7, 300)
+    axes, rates, vel = rng.normal(size=(7, 3)), rng.uniform(-3, 3, 7), rng.normal(size=(7, 3))
+    pose = lambda t: (jaxcgt._src.animation.rotation(axes, rates * t), vel * t)  # noqa: E731
+    motion = jaxcgt.RigidMotion(rest=rest, labels=labels, pose=pose)
+    anim = jaxcgt.compose([(jaxcgt.Mesh(vertices=rest, faces=np.array([[0, 1, 2]])), None,
+                            motion)])
+    assert anim.motion_on_device
+    piv = np.stack([rest[labels == k].mean(0) for k in range(7)])
+    for t in (0.0, 0.37, 2.5):
+        R = _rodrigues64(axes, rates * t)[labels]
+        want = np.einsum("vij,vj->vi", R, rest - piv[labels]) + piv[labels] + (vel * t)[labels]
+        np.testing.assert_allclose(np.asarray(anim.vertices_at(t)), want, rtol=0,
+                                   atol=2e-6 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("name", ["marbles", "toys", "hand"])
+def test_built_in_motion_is_traced_once_and_runs_compiled_every_frame(name):
+    anim = jaxcgt.builtin_animation(name)
+    traced, real = [], anim.vertices
+
+    def vertices(t):
+        traced.append(isinstance(t, jax.core.Tracer))
+        return real(t)
+    anim.vertices = vertices
+    r = jaxcgt.AnimationRenderer(anim, 16, 16, mode="raycast")
+    r.submit(0.0, host_checks=True).result()
+    with count_compiles() as n:
+        for t in (0.3, 0.6, 0.9):
+            v = anim.frame(t).vertices
+            r.submit(t).result()
+    assert traced == [True] and n[0] == 0         # Python ran the motion once: to trace it
+    np.testing.assert_allclose(np.asarray(v), np.asarray(real(0.9)), rtol=0, atol=1e-5)
+
+
+def test_a_numpy_motion_still_plays_on_the_host():
+    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    wobble = lambda t: base + np.float32(np.sin(float(t)))          # noqa: E731 -- NumPy
+    anim = jaxcgt.compose([(jaxcgt.Mesh(vertices=base, faces=np.array([[0, 1, 2]])), None,
+                            wobble)])
+    assert not anim.motion_on_device
+    np.testing.assert_allclose(np.asarray(anim.frame(0.7).vertices), wobble(0.7))
+    img, timing = jaxcgt.AnimationRenderer(anim, 16, 16, mode="raycast").submit(0.7).result()
+    assert np.all(np.isfinite(img)) and timing.refs > 0
+
+
 def _count_compiles(fn):
     with count_compiles() as n:
         fn()

@@ -83,7 +83,7 @@ class AnimationRenderer:
         # the buckets padded by ``headroom`` and rounded up to a power of two (not a quarter
         # octave as a single build's: a character's references vary over its frames, and a
         # bucket that grows mid-animation costs a compilation)
-        first = build_checked(np.asarray(animation.vertices(0.0)), animation.scene.faces,
+        first = build_checked(np.asarray(animation.vertices_at(0.0)), animation.scene.faces,
                               levels=levels, resolution=resolution,
                               cells_per_triangle=cells_per_triangle, tighten=tighten)
         self.buckets = {k: (next_pow2(max(1024, int(v * headroom))) if k.endswith("capacity")

@@ -15,9 +15,11 @@ reuses the same compiled build, traversal and shading. Sources:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +31,11 @@ from .scene import (Frame, Lights, Material, Scene, headlight, load_scene, make_
 
 __all__ = ["Animation", "Keyframes", "RigidMotion", "compose", "interpolate_keyframes",
            "load_animation", "connected_components", "flying_objects", "orbit_camera"]
+
+
+#: what tracing a NumPy (or otherwise untraceable) motion raises
+_NOT_TRACEABLE = (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
+                  jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError)
 
 
 def interpolate_keyframes(times, keys, t, loop: bool = False):
@@ -87,21 +94,25 @@ class Keyframes:
 
 
 def rotation(axis, angle):
-    """``(n, 3, 3)`` rotations about unit ``axis (n, 3)`` by ``angle (n,)`` (Rodrigues)."""
+    """``(n, 3, 3)`` rotations about ``axis (n, 3)`` (fixed, normalised here) by ``angle
+    (n,)`` (Rodrigues), in `jax.numpy`: ``angle`` may be traced (motion runs compiled)."""
     axis = np.asarray(axis, np.float64)
-    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    axis = (axis / np.linalg.norm(axis, axis=-1, keepdims=True)).astype(np.float32)
     x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
-    c, s = np.cos(angle), np.sin(angle)
+    angle = jnp.asarray(angle, jnp.float32)
+    c, s = jnp.cos(angle), jnp.sin(angle)
     C = 1 - c
-    return np.stack([np.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
-                     np.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
-                     np.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1)], -2)
+    return jnp.stack([jnp.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s], -1),
+                      jnp.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s], -1),
+                      jnp.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C], -1)], -2)
 
 
 @dataclasses.dataclass(frozen=True)
 class RigidMotion:
     """Rigid per-object motion: ``pose(t) -> (R (n, 3, 3), T (n, 3))`` moves each object's
-    rest vertices about its ``pivot``: ``x(t) = R (x0 - pivot) + pivot + T``."""
+    rest vertices about its ``pivot``: ``x(t) = R (x0 - pivot) + pivot + T``. Written in
+    `jax.numpy` (a ``pose`` in it too runs compiled on the device, `Animation.vertices_at`);
+    a NumPy ``pose`` still works, on the host."""
 
     rest: np.ndarray            # (V, 3)
     labels: np.ndarray          # (V,) object of each vertex
@@ -115,12 +126,20 @@ class RigidMotion:
         np.add.at(acc, self.labels, self.rest)
         return acc / np.maximum(cnt, 1)
 
-    def __call__(self, t):
-        R, T = self.pose(float(t))
+    @functools.cached_property
+    def _local(self):
+        """Rest vertices about their object's pivot, and the pivots (float32)."""
         piv = self.pivots
-        x = self.rest - piv[self.labels]
-        out = np.einsum("vij,vj->vi", R[self.labels], x) + piv[self.labels] + T[self.labels]
-        return jnp.asarray(out.astype(np.float32))
+        local = np.asarray(self.rest, np.float64) - piv[self.labels]
+        return local.astype(np.float32), piv.astype(np.float32)
+
+    def __call__(self, t):
+        R, T = self.pose(t)
+        x, piv = self._local
+        Rv = jnp.asarray(R, jnp.float32)[self.labels]                     # (V, 3, 3)
+        # three explicit products: XLA:CPU runs a reduction over a minor axis of 3 slowly
+        out = Rv[:, :, 0] * x[:, 0:1] + Rv[:, :, 1] * x[:, 1:2] + Rv[:, :, 2] * x[:, 2:3]
+        return out + (piv + jnp.asarray(T, jnp.float32))[self.labels]
 
 
 def connected_components(faces, num_vertices: int):
@@ -164,15 +183,40 @@ class Animation:
             raise ValueError(f"num_frames must be positive, got {n}")
         return np.arange(n, dtype=np.float64) * (self.duration / n)
 
+    _compiled: tuple = dataclasses.field(default=(None, None), init=False, repr=False,
+                                         compare=False)
+
+    def vertices_at(self, t):
+        """``vertices(t)`` as float32, by one compiled program traced once per animation:
+        the frame's motion runs on the device, with no host work or vertex transfer per
+        frame. A ``vertices`` that cannot be traced (NumPy code, Python branches on ``t``)
+        is called on the host instead (`motion_on_device` then says False)."""
+        fn, compiled = self._compiled
+        if fn is not self.vertices:                    # first call, or a new ``vertices``
+            fn, compiled = self.vertices, jax.jit(
+                lambda t, f=self.vertices: jnp.asarray(f(t), jnp.float32))
+            self._compiled = (fn, compiled)
+        if compiled is not None:
+            try:
+                return compiled(np.float32(t))
+            except _NOT_TRACEABLE:
+                self._compiled = (fn, None)
+        return jnp.asarray(self.vertices(t), jnp.float32)
+
+    @property
+    def motion_on_device(self) -> bool:
+        """Whether `vertices_at` runs ``vertices`` compiled (traced once) on the device."""
+        self.vertices_at(0.0)
+        return self._compiled[1] is not None
+
     def frame(self, t) -> Frame:
         cam = self.camera(t) if callable(self.camera) else self.camera
         lights = self.lights(t) if callable(self.lights) else self.lights
-        v = jnp.asarray(self.vertices(t), jnp.float32)
-        return Frame(vertices=v, camera=cam, lights=lights)
+        return Frame(vertices=self.vertices_at(t), camera=cam, lights=lights)
 
     def bounds(self, samples: int = 8):
         """World bounds ``(lo, hi)`` over a few frames."""
-        vs = [np.asarray(self.vertices(t)) for t in
+        vs = [np.asarray(self.vertices_at(t)) for t in
               np.linspace(0, self.duration, samples, endpoint=False)]
         return (np.min([v.min(0) for v in vs], 0), np.max([v.max(0) for v in vs], 0))
 
@@ -201,7 +245,7 @@ def _default_view(anim: Animation) -> Animation:
     """Fill in a missing camera (fixed, framing what a few frames hold) and a headlight."""
     if anim.camera is None or anim.lights is None:
         lo, hi = anim.bounds()
-        pts = np.concatenate([np.asarray(anim.vertices(t)) for t in
+        pts = np.concatenate([np.asarray(anim.vertices_at(t)) for t in
                               np.linspace(0, anim.duration, 4, endpoint=False)])
         cam = view_camera(lo, hi, points=pts)
         if anim.camera is None:
@@ -271,7 +315,7 @@ def flying_objects(mesh: Mesh, material: Material | None = None, seed: int = 0,
 
     def pose(t):
         R = rotation(axes, rates * t)
-        T = vel * (np.sin(w * t + phase) - np.sin(phase))[:, None] / w
+        T = vel * (jnp.sin(w * t + phase) - np.sin(phase))[:, None] / w
         return R, T
     motion = RigidMotion(rest=v, labels=labels, pose=pose)
     return compose([(mesh, material or Material(diffuse=(0.75, 0.7, 0.6),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import jax.numpy as jnp
 import numpy as np
 
 from .animation import (RigidMotion, compose, flying_objects, load_animation,
@@ -176,8 +177,8 @@ def _open_box(lo, hi, uv_repeat=4.0):
 def _triangle_wave(x, a, b):
     """Reflect ``x`` into ``[a, b]`` (a ball bouncing between two walls)."""
     L = b - a
-    u = np.mod(x - a, 2 * L)
-    return a + L - np.abs(u - L)
+    u = jnp.mod(x - a, 2 * L)
+    return a + L - jnp.abs(u - L)
 
 
 _PALETTE = [(0.8, 0.2, 0.2), (0.2, 0.6, 0.9), (0.9, 0.75, 0.2), (0.3, 0.8, 0.4),
@@ -269,9 +270,9 @@ def toys_animation(n_side: int = 6, seed: int = 1, duration: float = 4.0, fps: f
         hop, phase = rng.uniform(0.3, 0.8, m), rng.uniform(0, 2 * np.pi, m)
 
         def pose(t, axes=axes, rates=rates, hop=hop, phase=phase, m=m):
-            y = hop * np.abs(np.sin(np.pi * t / duration * 4 + phase))
-            drift = 0.2 * np.stack([np.cos(2 * np.pi * t / duration + phase), y / 0.2,
-                                    np.sin(2 * np.pi * t / duration + phase)], -1)
+            y = hop * jnp.abs(jnp.sin(np.pi * t / duration * 4 + phase))
+            drift = 0.2 * jnp.stack([jnp.cos(2 * np.pi * t / duration + phase), y / 0.2,
+                                     jnp.sin(2 * np.pi * t / duration + phase)], -1)
             return rotation(axes, rates * t), drift
         parts.append((Mesh(vertices=rest, faces=faces),
                       Material(diffuse=_PALETTE[k], specular=(0.4, 0.4, 0.4),
@@ -323,22 +324,24 @@ def hand_animation(rings: int = 48, segs: int = 20, duration: float = 3.0, fps: 
     joints = np.array([0.05, 0.42, 0.72])
 
     def finger_vertices(t, base, heading, length, radius, phase):
-        curl = 0.5 - 0.5 * np.cos(2 * np.pi * t / duration - phase)
-        theta = curl * np.array([0.7, 0.9, 0.7])
-        phi = np.sum(theta[None] / (1 + np.exp(-(s[:, None] - joints[None]) / 0.03)), -1)
-        fwd = np.array([np.sin(heading), 0.0, np.cos(heading)])
-        up = np.array([0.0, 1.0, 0.0])
+        curl = 0.5 - 0.5 * jnp.cos(2 * np.pi * t / duration - phase)
+        theta = curl * np.array([0.7, 0.9, 0.7], np.float32)
+        sig = (1 / (1 + np.exp(-(s[:, None] - joints[None]) / 0.03))).astype(np.float32)
+        phi = theta[0] * sig[:, 0] + theta[1] * sig[:, 1] + theta[2] * sig[:, 2]
+        fwd = np.array([np.sin(heading), 0.0, np.cos(heading)], np.float32)
+        up = np.array([0.0, 1.0, 0.0], np.float32)
         side = np.cross(up, fwd)
-        tang = np.cos(phi)[:, None] * fwd - np.sin(phi)[:, None] * up
-        nrm = np.sin(phi)[:, None] * fwd + np.cos(phi)[:, None] * up
+        tang = jnp.cos(phi)[:, None] * fwd - jnp.sin(phi)[:, None] * up
+        nrm = jnp.sin(phi)[:, None] * fwd + jnp.cos(phi)[:, None] * up
         ds = length / (rings - 1)
-        centre = np.asarray(base) + np.concatenate(
-            [np.zeros((1, 3)), np.cumsum(0.5 * (tang[1:] + tang[:-1]) * ds, 0)])
-        r = radius * (1.0 - 0.25 * s)                       # tapering towards the tip
-        ring = (centre[:, None] + r[:, None, None] * (np.cos(a)[None, :, None] * side
-                                                      + np.sin(a)[None, :, None] * nrm[:, None]))
-        caps = np.stack([centre[0] - 0.02 * tang[0], centre[-1] + radius * 0.6 * tang[-1]])
-        return np.concatenate([ring.reshape(-1, 3), caps]).astype(np.float32)
+        centre = np.asarray(base, np.float32) + jnp.concatenate(
+            [jnp.zeros((1, 3)), jnp.cumsum(0.5 * (tang[1:] + tang[:-1]) * ds, 0)])
+        r = (radius * (1.0 - 0.25 * s)).astype(np.float32)  # tapering towards the tip
+        ca, sa = np.cos(a).astype(np.float32), np.sin(a).astype(np.float32)
+        ring = (centre[:, None] + r[:, None, None] * (ca[None, :, None] * side
+                                                      + sa[None, :, None] * nrm[:, None]))
+        caps = jnp.stack([centre[0] - 0.02 * tang[0], centre[-1] + radius * 0.6 * tang[-1]])
+        return jnp.concatenate([ring.reshape(-1, 3), caps]).astype(jnp.float32)
 
     parts = [(Mesh(vertices=pv, faces=pf), Material(diffuse=(0.85, 0.65, 0.55),
                                                     specular=(0.15, 0.15, 0.15)), None)]
@@ -389,10 +392,10 @@ def _placed(motion, scale, heading0, path):
     """A keyframed character scaled, and moved along ``path(t) -> (position, heading)``."""
 
     def at(t):
-        v = np.asarray(motion(t), np.float64) * scale
+        v = jnp.asarray(motion(t), jnp.float32) * scale
         pos, heading = path(t)
-        R = rotation(np.array([[0.0, 1.0, 0.0]]), np.array([heading + heading0]))[0]
-        return (v @ R.T + pos).astype(np.float32)
+        R = rotation(np.array([[0.0, 1.0, 0.0]]), jnp.reshape(heading + heading0, (1,)))[0]
+        return v[:, 0:1] * R[:, 0] + v[:, 1:2] * R[:, 1] + v[:, 2:3] * R[:, 2] + pos
     return at
 
 
@@ -430,8 +433,8 @@ def shared_animation(name: str, root=None):
         def circle(radius, centre, speed, phase):
             def path(t):
                 a = phase + speed * t
-                return (np.array([centre[0] + radius * np.cos(a), floor,
-                                  centre[1] + radius * np.sin(a)]), -a)
+                return (jnp.stack([centre[0] + radius * jnp.cos(a), jnp.full_like(a, floor),
+                                   centre[1] + radius * jnp.sin(a)]), -a)
             return path
         fox_motion = _placed(fox.vertices, 0.03, np.pi, circle(3.0, (-6.0, 0.0), 1.2, 0.0))
         horse_motion = _placed(horse.vertices, 0.012, np.pi, circle(4.0, (4.0, 0.0), -0.9, 1.0))
