@@ -349,8 +349,49 @@ def test_frames_are_written_as_rendered_and_a_failed_run_writes_no_video(tmp_pat
         jaxcgt.animate(anim, tmp_path / "n.gif", frames=3, width=24, height=16,
                        mode="raycast", frames_dir=tmp_path / "g", progress=False)
     assert not (tmp_path / "n.gif").exists()               # never a truncated video
+    assert not (tmp_path / "n.gif.part").exists()
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["frame_0000.png",
                                                                   "frame_0001.png"]
+
+
+def _gradient(channel, n=48):
+    img = np.zeros((n, n, 3), np.uint8)
+    img[..., channel] = (np.arange(n)[None] * 255 // (n - 1)).astype(np.uint8)
+    img[..., 2] = 40
+    return img
+
+
+def test_gif_frames_are_encoded_as_they_come_on_one_palette_and_loop(tmp_path):
+    from jaxcgt._src.image import FrameWriter
+
+    red, green = _gradient(0), _gradient(1)
+    shifted = np.roll(red, 5, axis=1)                      # the first frame's colours
+    frames = [red, shifted, green, red]
+    with FrameWriter(tmp_path / "v.gif", fps=24.0) as w:
+        for k, f in enumerate(frames):
+            w.add(k, f)
+    assert not (tmp_path / "v.gif.part").exists()
+    with Image.open(tmp_path / "v.gif") as im:
+        assert im.n_frames == 4 and im.size == (48, 48) and im.info["loop"] == 0
+        durations = []
+        for k, want in enumerate(frames):
+            im.seek(k)
+            durations.append(im.info["duration"])
+            err = np.abs(np.asarray(im.convert("RGB"), np.int16) - want)
+            if k in (1, 3):  # mapped to the first frame's palette (Pillow's mapping: close)
+                assert err.mean() < 1.0 and err.max() <= 8
+            else:           # 48 colours: exact in a palette of their own (the green frame
+                assert err.max() == 0                   # has no colour of the first one)
+    assert sum(durations) == pytest.approx(4 * 1000 / 24, abs=10)   # whole centiseconds
+
+
+def test_a_gif_left_unfinished_leaves_no_file(tmp_path):
+    from jaxcgt._src.image import FrameWriter
+
+    w = FrameWriter(tmp_path / "v.gif", fps=10.0)
+    w.add(0, _gradient(0))
+    w.close(finish=False)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_failed_frame_write_is_raised():

@@ -10,7 +10,9 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import functools
+import io
 import os
+import struct
 import warnings
 
 import jax
@@ -104,7 +106,7 @@ class FrameWriter:
             os.makedirs(self.frames_dir, exist_ok=True)
         self._pool = concurrent.futures.ThreadPoolExecutor(1, "jaxcgt-writer")
         self._pending = []
-        self._gif, self._mp4 = [], None
+        self._gif, self._mp4 = None, None
         self._video, self._fps = (None if video is None else _prepare_path(video)), fps
         if self._video is not None and self._video.lower().endswith(".mp4"):
             import imageio.v2 as imageio
@@ -126,29 +128,134 @@ class FrameWriter:
         if self._mp4 is not None:
             with _quiet_fork():                   # the first frame starts ffmpeg
                 self._mp4.append_data(image)
-        elif self._video is not None:        # GIF: the palette now, the file at the end
-            self._gif.append(Image.fromarray(image).convert("P",
-                                                            palette=Image.Palette.ADAPTIVE))
+        elif self._video is not None:        # GIF: each frame encoded as it comes
+            if self._gif is None:
+                self._gif = GifStream(self._video + ".part", image.shape[1], image.shape[0],
+                                      self._fps)
+            self._gif.add(image)
 
     def close(self, finish: bool = True) -> None:
         """Wait for the frames added; ``finish=False`` (the render failed or was stopped)
-        leaves out the GIF, which is written only whole."""
+        leaves out the GIF, which appears only whole (it is written to ``.part`` first)."""
+        written = False
         try:
             for f in self._pending:
                 f.result()
+            written = True
         finally:
             self._pool.shutdown()
             if self._mp4 is not None:
                 self._mp4.close()
-        if self._gif and finish:
-            self._gif[0].save(self._video, save_all=True, append_images=self._gif[1:],
-                              duration=1000.0 / self._fps, loop=0)
+            if self._gif is not None:
+                self._gif.close(self._video if finish and written else None)
 
     def __enter__(self):
         return self
 
     def __exit__(self, kind, value, tb):
         self.close(finish=kind is None)
+
+
+class GifStream:
+    """A looping GIF written frame by frame (`FrameWriter`'s, on its thread): every frame
+    is mapped to the first frame's adaptive palette (Pillow's median cut, once: 70 ms at
+    1024x1024, against 2 ms to map a frame to it; a frame that palette fits much worse
+    than the first gets its own) and LZW-encoded by Pillow as it comes, so nothing is left
+    to do at the end. ``close(path)`` moves the file to ``path``;
+    ``close(None)`` deletes it. Frame delays are whole centiseconds (GIF's unit), rounded
+    so that they add up to the frame times."""
+
+    def __init__(self, path: str, width: int, height: int, fps: float):
+        self.path, self.size, self.fps = path, (width, height), float(fps)
+        self._palette = None
+        self._count = 0
+        self._file = open(path, "wb")
+
+    def add(self, image) -> None:
+        from PIL import Image
+
+        im = Image.fromarray(np.asarray(image, np.uint8))
+        if im.size != self.size:
+            raise ValueError(f"GIF frames must all be {self.size}, got {im.size}")
+        if self._palette is None:
+            self._palette = im.convert("P", palette=Image.Palette.ADAPTIVE)
+            self._error = _palette_error(im, self._palette)
+            im = self._palette
+        else:
+            q = im.quantize(palette=self._palette, dither=Image.Dither.NONE)
+            # colours the first frame lacked (something new came into view): this frame
+            # gets a palette of its own
+            im = (q if _palette_error(im, q) <= max(2 * self._error, 2.0)
+                  else im.convert("P", palette=Image.Palette.ADAPTIVE))
+        buf = io.BytesIO()
+        im.save(buf, format="GIF", optimize=False)
+        table, desc, data = _gif_image(buf.getvalue())
+        if self._count == 0:
+            self._table = table
+            w, h = self.size
+            self._file.write(b"GIF89a" + struct.pack("<HHBBB", w, h, 0xF0 | _table_bits(table),
+                                                     0, 0) + table
+                             + b"\x21\xff\x0bNETSCAPE2.0\x03\x01\x00\x00\x00")   # loop
+        k = self._count
+        delay = round(100 * (k + 1) / self.fps) - round(100 * k / self.fps)
+        self._file.write(b"\x21\xf9\x04\x04" + struct.pack("<H", max(delay, 1)) + b"\x00\x00")
+        if table == self._table:                                  # the global colour table
+            self._file.write(desc[:9] + bytes([desc[9] & 0x40]) + data)
+        else:                                                     # a local one
+            self._file.write(desc[:9] + bytes([0x80 | (desc[9] & 0x40) | _table_bits(table)])
+                             + table + data)
+        self._count += 1
+
+    def close(self, path=None) -> None:
+        if self._file.closed:
+            return
+        self._file.write(b"\x3b")
+        self._file.close()
+        if path is not None and self._count:
+            os.replace(self.path, path)
+        else:
+            os.remove(self.path)
+
+
+def _palette_error(rgb, indexed, step: int = 4) -> float:
+    """Mean absolute difference (levels) between an RGB image and its palette version, on
+    every ``step``-th pixel of every ``step``-th row (1 ms at 1024x1024, not 12)."""
+    a = np.asarray(rgb, np.int16)[::step, ::step]
+    pal = np.asarray(indexed.getpalette(), np.int16).reshape(-1, 3)
+    b = pal[np.asarray(indexed)[::step, ::step]]
+    return float(np.abs(a - b).mean())
+
+
+def _table_bits(table: bytes) -> int:
+    """GIF's size field of a colour table of ``len(table) / 3 = 2 ** (bits + 1)`` entries."""
+    return (len(table) // 3).bit_length() - 2
+
+
+def _gif_image(data: bytes):
+    """``(colour table, image descriptor, image data)`` of a one-frame GIF (Pillow's): the
+    frame's table (its local one, else the global one), the descriptor's 10 bytes, and the
+    LZW code size with the data sub-blocks."""
+    if data[:6] not in (b"GIF87a", b"GIF89a"):
+        raise ValueError("not a GIF")
+    flags, pos, table = data[10], 13, b""
+    if flags & 0x80:
+        n = 3 << ((flags & 7) + 1)
+        table, pos = data[pos:pos + n], pos + n
+    while data[pos] == 0x21:                                      # extensions
+        pos += 2
+        while data[pos]:
+            pos += data[pos] + 1
+        pos += 1
+    if data[pos] != 0x2C:
+        raise ValueError("GIF without an image")
+    desc, pos = data[pos:pos + 10], pos + 10
+    if desc[9] & 0x80:
+        n = 3 << ((desc[9] & 7) + 1)
+        table, pos = data[pos:pos + n], pos + n
+    start, pos = pos, pos + 1
+    while data[pos]:
+        pos += data[pos] + 1
+    return table, desc, data[start:pos + 1]
 
 
 def _imageio_writes(ext: str) -> bool:
