@@ -122,6 +122,14 @@ def test_built_in_motion_is_traced_once_and_runs_compiled_every_frame(name):
     np.testing.assert_allclose(np.asarray(v), np.asarray(real(0.9)), rtol=0, atol=1e-5)
 
 
+def test_an_animation_that_ran_its_motion_still_pickles_for_the_farm():
+    cloudpickle = pytest.importorskip("cloudpickle")
+    anim = jaxcgt.builtin_animation("hand")
+    want = np.asarray(anim.vertices_at(0.4))               # compiled, kept on the animation
+    copy = cloudpickle.loads(cloudpickle.dumps(anim))      # how the farm sends it to workers
+    np.testing.assert_array_equal(np.asarray(copy.vertices_at(0.4)), want)
+
+
 def test_a_numpy_motion_still_plays_on_the_host():
     base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
     wobble = lambda t: base + np.float32(np.sin(float(t)))          # noqa: E731 -- NumPy

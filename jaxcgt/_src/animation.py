@@ -203,6 +203,9 @@ class Animation:
                 self._compiled = (fn, None)
         return jnp.asarray(self.vertices(t), jnp.float32)
 
+    def __getstate__(self):                 # the compiled motion stays in its process
+        return {**self.__dict__, "_compiled": (None, None)}
+
     @property
     def motion_on_device(self) -> bool:
         """Whether `vertices_at` runs ``vertices`` compiled (traced once) on the device."""

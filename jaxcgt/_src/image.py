@@ -167,7 +167,7 @@ class GifStream:
 
     def __init__(self, path: str, width: int, height: int, fps: float):
         self.path, self.size, self.fps = path, (width, height), float(fps)
-        self._palette = None
+        self._palette, self._error, self._table = None, 0.0, b""
         self._count = 0
         self._file = open(path, "wb")
 
