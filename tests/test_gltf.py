@@ -398,7 +398,7 @@ def test_frames_after_the_first_compile_nothing():
     anim = jaxcgt.load_animation(shared_scene("gltf_fox", "Fox.glb"), clip="Walk")
     r = jaxcgt.AnimationRenderer(anim, 32, 32, mode="full")
     r.render(0.0)                          # its motion: compiled once (vertices_at)
-    anim.vertices(0.0), anim.vertices.pose(0.0)   # and the motion's own programs, called directly
+    anim.vertices(0.0), anim.vertices.pose(0.0)   # the motion's own programs, called directly
     with count_compiles() as compiles:
         for t in (0.1, 0.37, 5.0):                               # 5.0 wraps round
             img, timing = r.render(t)

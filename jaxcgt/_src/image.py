@@ -1,8 +1,9 @@
 """Images and videos out: linear radiance to sRGB bytes, PNG frames, GIF / MP4 files.
 
 The sRGB encoding runs as one jitted XLA program (17 ms against NumPy's 39 ms on a 1024x1024
-frame here), and `FrameWriter` encodes PNG frames and video frames on a thread of its own while the next
-frame renders.
+frame here), and `FrameWriter` encodes PNG frames and video frames on a thread of its own
+while the next frame renders (a GIF frame by frame, `GifStream`: nothing is left to encode
+when the last frame is done).
 """
 
 from __future__ import annotations
