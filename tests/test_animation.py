@@ -127,6 +127,7 @@ def test_an_animation_that_ran_its_motion_still_pickles_for_the_farm():
     anim = jaxcgt.builtin_animation("hand")
     want = np.asarray(anim.vertices_at(0.4))               # compiled, kept on the animation
     copy = cloudpickle.loads(cloudpickle.dumps(anim))      # how the farm sends it to workers
+    assert copy._compiled == (None, None)                  # the compiled motion stays here
     np.testing.assert_array_equal(np.asarray(copy.vertices_at(0.4)), want)
 
 

@@ -219,11 +219,9 @@ def animate(animation: Animation, output=None, *, frames: int | None = None, wid
             img, timing = r.submit(t, encode=True, host_checks=(k == 0)).result()
             stats.append(timing)
             writer.add(k, img)
+            bar.update(1)
             if k == 0:
-                bar.update(1)
                 bar.reset(total=len(times) - 1)
                 bar.set_description(f"{animation.name} (frame 1: {timing.total:.1f} s)")
-            else:
-                bar.update(1)
     bar.close()
     return stats

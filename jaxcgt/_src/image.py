@@ -220,7 +220,8 @@ class GifStream:
 
 def _palette_error(rgb, indexed, step: int = 4) -> float:
     """Mean absolute difference (levels) between an RGB image and its palette version, on
-    every ``step``-th pixel of every ``step``-th row (1 ms at 1024x1024, not 12)."""
+    every ``step``-th pixel of every ``step``-th row (3 ms at 1024x1024, against 21 for
+    every pixel)."""
     a = np.asarray(rgb, np.int16)[::step, ::step]
     pal = np.asarray(indexed.getpalette(), np.int16).reshape(-1, 3)
     b = pal[np.asarray(indexed)[::step, ::step]]
