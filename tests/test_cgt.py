@@ -117,6 +117,37 @@ def test_statistics_are_consistent(teapot):
     assert np.all(fb <= minority) and fb.sum() <= 0.01 * len(o)
 
 
+def test_only_rays_that_reach_the_grid_choose_the_packet_axis():
+    """16 rays of a packet go up (+y) through a sphere; the other 48 point along +x but
+    miss the grid, or have an empty interval (as shadow rays that need no test come to
+    the traversal). The packet walks along +y and traces all 16 itself: the others do not
+    vote (when they did, the 16 went to the DDA fallback)."""
+    import jax.numpy as jnp
+    v, f = jaxcgt.icosphere(3)
+    grid = jaxcgt.build_grid(v, f)
+    g = np.linspace(-0.3, 0.3, 4, dtype=np.float32)
+    up_o = np.stack(np.meshgrid(g, [-3.0], g, indexing="ij"), -1).reshape(-1, 3)
+    up_d = np.tile(np.float32([0.01, 1.0, 0.02]), (16, 1))
+    side_o = np.tile(np.float32([-3.0, 5.0, 0.0]), (48, 1))     # above the grid, along +x
+    side_d = np.tile(np.float32([1.0, 0.1, 0.05]), (48, 1))
+    o = np.concatenate([side_o, up_o]).astype(np.float32)
+    d = np.concatenate([side_d, up_d]).astype(np.float32)
+    h, st = jaxcgt.intersect(grid, o, d, method="cgt", stats=True, packet_size=8)
+    assert int(st["fallback_rays"][0]) == 0
+    assert np.all(np.asarray(h.hit)[48:]) and not np.any(np.asarray(h.hit)[:48])
+    assert_hits_match(h, v[f], o, d)
+    # empty intervals: rays through the sphere along +x, given tmin > tmax
+    o2 = np.concatenate([np.tile(np.float32([-3.0, 0.0, 0.0]), (48, 1)), up_o])
+    d2 = np.concatenate([np.tile(np.float32([1.0, 0.0, 0.0]), (48, 1)), up_d])
+    t0 = jnp.asarray(np.r_[np.ones(48), np.zeros(16)], jnp.float32)
+    t1 = jnp.asarray(np.r_[np.zeros(48), np.full(16, np.inf)], jnp.float32)
+    h2, st2 = trace_cgt(grid, jnp.asarray(o2), jnp.asarray(d2), t0, t1,
+                        jaxcgt.CGTConfig(stats=True))
+    assert int(np.asarray(st2)[0, -1]) == 0
+    np.testing.assert_array_equal(np.asarray(h2.prim)[48:], np.asarray(h.prim)[48:])
+    assert np.all(np.asarray(h2.prim)[:48] == -1)
+
+
 def test_incoherent_packets_fall_back_and_stay_exact():
     v, f = jaxcgt.icosphere(2)
     grid = jaxcgt.build_grid(v, f)

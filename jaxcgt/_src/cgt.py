@@ -111,7 +111,10 @@ def _setup(grid, o, d, tmin, tmax, active):
     kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))    # argmax |d|
     neg_d = _pick(d3, kz) < 0
     bin_ = kz * 2 + neg_d.astype(jnp.int32)
-    votes = jnp.stack([jnp.sum((bin_ == b) & active) for b in range(6)])
+    # only rays that reach the grid vote: a packet's misses and empty intervals (shadow
+    # rays that need no test) used to choose its axis too, and sent the rays it does trace
+    # to the fallback (Toys' shadow rays: 11,168 such rays against 2,040 now)
+    votes = jnp.stack([jnp.sum((bin_ == b) & active & inside) for b in range(6)])
     best_bin = jnp.argmax(votes)
     K = best_bin // 2
     sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
