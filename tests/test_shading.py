@@ -131,6 +131,37 @@ def test_checker_texture_maps_to_the_right_texels():
     np.testing.assert_allclose(img[well_inside], colours[i, j][well_inside], atol=1e-6)
 
 
+def test_one_texel_tables_look_up_as_the_general_bilinear_lookup():
+    """A table whose textures are all one texel (an untextured scene's 1x1 stack, or real
+    1x1 textures) takes a shortcut; it must give what the bilinear lookup gives on the
+    same table padded to 3x2 texels, values and gradients (w.r.t. texels and UVs)."""
+    import jax
+    import jax.numpy as jnp
+    from jaxcgt._src.scene import Materials
+    from jaxcgt._src.shading import texture_lookup
+    rng = np.random.default_rng(5)
+    m = 3
+    texel = jnp.asarray(rng.uniform(0.1, 1.0, (m, 1, 1, 3)), jnp.float32)
+    size = jnp.asarray([[1, 1], [0, 0], [1, 1]], jnp.int32)       # material 1: no texture
+    mats = lambda tex: Materials(diffuse=jnp.ones((m, 3)), specular=jnp.zeros((m, 3)),  # noqa
+                                 shininess=jnp.ones(m), smooth=jnp.ones(m, bool),
+                                 texture=tex, texture_size=size)
+    pad = lambda t: jnp.pad(t, ((0, 0), (0, 2), (0, 1), (0, 0)), constant_values=7.0)  # noqa
+    material = jnp.asarray(rng.integers(0, m, 200), jnp.int32)
+    uv = jnp.asarray(rng.uniform(-2.0, 3.0, (200, 2)), jnp.float32)
+    short = texture_lookup(mats(texel), material, uv)
+    general = texture_lookup(mats(pad(texel)), material, uv)
+    np.testing.assert_allclose(short, general, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(short)[np.asarray(material) == 1], 1.0)
+    w = jnp.asarray(rng.normal(size=(200, 3)), jnp.float32)
+    loss = lambda f: lambda t, u: jnp.sum(w * texture_lookup(mats(f(t)), material, u))  # noqa
+    gs = jax.grad(loss(lambda t: t), argnums=(0, 1))(texel, uv)
+    gg = jax.grad(loss(pad), argnums=(0, 1))(texel, uv)
+    np.testing.assert_allclose(gs[0], gg[0], rtol=1e-5)
+    np.testing.assert_array_equal(gs[1], 0.0)
+    np.testing.assert_allclose(gg[1], 0.0, atol=1e-5)
+
+
 @pytest.mark.parametrize("path", [("keenan_spot", "spot_triangulated.obj"),
                                   ("utah_teapot", "teapot.obj")])
 def test_shadow_rays_never_hit_their_own_surface(path):

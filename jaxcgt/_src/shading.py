@@ -112,6 +112,12 @@ def texture_lookup(materials, material, uv):
     ``u = (j + 0.5) / W``, ``v = 1 - (i + 0.5) / H``."""
     size = materials.texture_size[material]
     has = size[:, 0] > 0
+    tex = materials.texture
+    if tex.shape[1:3] == (1, 1):
+        # every texture (if any) is one texel, the common case of an untextured scene:
+        # the four taps coincide and their weights sum to 1, so the lookup is the texel
+        # (Hand at 1024x1024, one device: shade 45 -> 27 ms)
+        return jnp.where(has[:, None], tex[material, 0, 0], 1.0)
     h = jnp.maximum(size[:, 0], 1)
     w = jnp.maximum(size[:, 1], 1)
     x = uv[:, 0] * w.astype(uv.dtype) - 0.5
@@ -121,7 +127,6 @@ def texture_lookup(materials, material, uv):
     x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
     ix0, ix1 = jnp.mod(x0, w), jnp.mod(x0 + 1, w)
     iy0, iy1 = jnp.mod(y0, h), jnp.mod(y0 + 1, h)
-    tex = materials.texture
 
     def at(iy, ix):
         return tex[material, iy, ix]
