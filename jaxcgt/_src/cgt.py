@@ -647,6 +647,40 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     return (out_t, out_p), out_fb, out_st
 
 
+#: rays whose packets the fallback compacts at a time (see `_trace_fallback`)
+FALLBACK_CHUNK = 16384
+
+
+def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best):
+    """``best`` with the rays flagged in ``fallback (Np, R)`` traced by the DDA's
+    persistent lanes. The packets that have any are listed, and their rays compacted and
+    traced ``FALLBACK_CHUNK // R`` packets at a time, so a frame with a few such rays pays
+    for those rays and a scan of the packets' flags, not for a compaction of every ray:
+    compacting all of a 1M-ray batch to trace its 30 fallback rays took 31-35 ms (Marbles'
+    shadow rays). Nothing is traced when there are none."""
+    Np, R = fallback.shape
+    C = max(1, min(Np, FALLBACK_CHUNK // R))
+    flagged = jnp.any(fallback, axis=1)
+    nflag = jnp.sum(flagged.astype(jnp.int32))
+    plist = jnp.nonzero(flagged, size=Np + C, fill_value=Np)[0].astype(jnp.int32)
+    lane = jnp.arange(R, dtype=jnp.int32)
+
+    def chunk(c):
+        first, best = c
+        pk = lax.dynamic_slice(plist, (first,), (C,))
+        pc = jnp.minimum(pk, Np - 1)
+        flag = (fallback[pc] & (pk < Np)[:, None]).reshape(-1)
+        count = jnp.sum(flag.astype(jnp.int32))
+        ids = (pc[:, None] * R + lane).reshape(-1)[jnp.nonzero(flag, size=C * R,
+                                                               fill_value=0)[0]]
+        h, _ = dda_search(grid, *(r[ids] for r in rays), any_hit=cfg.any_hit,
+                          batch=cfg.dda_batch, count=count)
+        tgt = jnp.where(jnp.arange(C * R) < count, ids, Np * R)
+        return first + C, jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
+
+    return lax.while_loop(lambda c: c[0] < nflag, chunk, (jnp.int32(0), best))[1]
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig()):
     """CGT over ``origins/directions (N, 3)`` taken as consecutive packets of ``P*P`` rays.
@@ -675,20 +709,9 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     best = jax.tree.map(lambda a: a.reshape(-1), best)
     fallback = fallback.reshape(-1)
 
-    # rays the frustum cannot carry: compact them and trace them with the DDA's persistent
-    # lanes (the first nfb of the compacted list; nothing is traced when there are none)
-    o_all, d_all, t0_all, t1_all = (a.reshape((npad,) + a.shape[3:]) for a in args[:4])
-    nfb = jnp.sum(fallback.astype(jnp.int32))
-
-    def with_fallback(best):
-        idx = jnp.nonzero(fallback, size=npad, fill_value=0)[0]
-        h, _ = dda_search(grid, o_all[idx], d_all[idx], t0_all[idx], t1_all[idx],
-                          any_hit=cfg.any_hit, batch=cfg.dda_batch, count=nfb)
-        tgt = jnp.where(jnp.arange(npad) < nfb, idx, npad)
-        return jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
-
-    # camera frames rarely have any: then not even the compaction's gathers are paid
-    best = lax.cond(nfb > 0, with_fallback, lambda b: b, best)
+    # rays the frustum cannot carry: traced by the DDA, a chunk of packets at a time
+    rays = tuple(a.reshape((npad,) + a.shape[3:]) for a in args[:4])
+    best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best)
     best = finish_hits(grid, origins, directions, best[0][:n], best[1][:n])
     if not cfg.stats:
         return best, None
