@@ -148,6 +148,34 @@ def test_only_rays_that_reach_the_grid_choose_the_packet_axis():
     assert np.all(np.asarray(h2.prim)[:48] == -1)
 
 
+def test_a_packet_across_a_change_of_axis_is_walked_once_per_axis():
+    """Rays from one point fanned across the diagonal between +x and +y: each ray is
+    tested in its own frame, so a packet takes its second (axis, sign) bin in a second
+    walk and leaves only a third bin to the DDA. Same hits as one walk plus the DDA."""
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    mesh = jaxcgt.builtin_scene("marbles")
+    grid = jaxcgt.build_grid(mesh)
+    rng = np.random.default_rng(7)
+    c = np.asarray(grid.lo) - 0.3 * (np.asarray(grid.hi) - np.asarray(grid.lo))
+    # 8 packets, each fanned over angles 0.6..0.97 in the xy plane (pi/4 in the middle)
+    a = np.tile(np.linspace(0.6, 0.97, 64), 8) + 0.01 * rng.random(8 * 64)
+    d = np.stack([np.cos(a), np.sin(a), 0.3 + 0.2 * rng.random(a.size)], -1)
+    d[3::64] = [0.5, 0.5, 1.0]                                     # a third bin (+z)
+    o = np.broadcast_to(c, d.shape).astype(np.float32)
+    d = d.astype(np.float32)
+    t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+    one, st1 = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, two_pass=False))
+    two, st2 = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True))
+    minority = int(np.sum(np.asarray(st1)[:, -1]))
+    assert minority > 8 * 20                       # packets straddle the diagonal
+    assert int(np.sum(np.asarray(st2)[:, -1])) == 8                # only the third bin
+    assert np.sum(np.asarray(two.hit)) > 100
+    np.testing.assert_array_equal(np.asarray(two.prim), np.asarray(one.prim))
+    np.testing.assert_array_equal(np.asarray(two.t), np.asarray(one.t))
+    assert_hits_match(two, np.asarray(mesh.vertices)[np.asarray(mesh.faces)], o, d)
+
+
 def test_incoherent_packets_fall_back_and_stay_exact():
     v, f = jaxcgt.icosphere(2)
     grid = jaxcgt.build_grid(v, f)

@@ -13,13 +13,14 @@ against all rays of the packet at once. The cursor only advances past references
 packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
 or the cursor leaves the packet's slice range.
 
-``K`` and its sign are the commonest dominant axis and sign of the packet's rays. Every ray
-is tested in its own shear frame (its dominant axis, like the single-ray methods), so CGT
-runs exactly the ray/triangle test the DDA and brute force run. Rays whose dominant axis or
-sign differs from the packet's, or too shallow for a finite frustum, are traced by the
-single-ray DDA instead (counted as fallback rays), and so are all rays of an incoherent
-packet, whose frustum would cover more cells than its rays pass through one by one
-(`INCOHERENT`).
+``K`` and its sign are the commonest dominant axis and sign of the packet's rays that reach
+the grid. Every ray is tested in its own shear frame (its dominant axis, like the single-ray
+methods), so CGT runs exactly the ray/triangle test the DDA and brute force run. A packet
+that straddles a change of dominant axis or sign is walked a second time along its second
+commonest (axis, sign), for those rays (``CGTConfig.two_pass``). Rays of a third, or too
+shallow for a finite frustum, are traced by the single-ray DDA instead (counted as fallback
+rays), and so are all rays of an incoherent packet, whose frustum would cover more cells
+than its rays pass through one by one (`INCOHERENT`).
 
 Over a two-level grid the packet walks the top level the same way, one top cell at a time,
 and walks each occupied top cell's sub-grid with the same machinery, using the frustum of
@@ -38,7 +39,7 @@ import numpy as np
 from jax import lax
 
 from .config import CGTConfig
-from .dda import clip_axes, clip_to_grid, dda_search
+from .dda import clip_axes, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits
@@ -91,31 +92,56 @@ def _pick(x3, k):
     return jnp.where(k == 0, x3[0], jnp.where(k == 1, x3[1], x3[2]))
 
 
-def _setup(grid, o, d, tmin, tmax, active):
+def _grid_rays(grid, o, d, tmin, tmax, active):
+    """Per coordinate: the rays in grid coordinates, their clipped intervals, and each
+    ray's bin (dominant world axis * 2 + its sign) and whether it reaches the grid."""
+    res = jnp.asarray(grid.resolution, jnp.float32)
+    # per coordinate throughout: XLA:CPU runs (R,) arithmetic several times faster than
+    # the same over (R, 3) (a set-up runs for every packet a slot loads)
+    o3, d3 = [o[..., i] for i in range(3)], [d[..., i] for i in range(3)]
+    og = [(o3[i] - grid.lo[i]) * grid.inv_cell[i] for i in range(3)]
+    dg = [d3[i] * grid.inv_cell[i] for i in range(3)]
+    tin, tout, inside = clip_axes(og, dg, tmin, tmax, [res[i] for i in range(3)])
+    ax, ay, az = (jnp.abs(x) for x in d3)
+    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))    # argmax |d|
+    bin_ = kz * 2 + (_pick(d3, kz) < 0).astype(jnp.int32)
+    return o3, d3, og, dg, tin, tout, inside & active, kz, bin_
+
+
+def _ranked_bin(bin_, reach):
+    """A packet's commonest and second commonest bins among the rays that reach the grid
+    (over the last axis), and the second one's vote."""
+    votes = jnp.stack([jnp.sum((bin_ == b) & reach, axis=-1) for b in range(6)], axis=-1)
+    first = jnp.argmax(votes, axis=-1)
+    votes2 = jnp.where(jnp.arange(6) == first[..., None], -1, votes)
+    second = jnp.argmax(votes2, axis=-1)
+    return first, second, jnp.max(votes2, axis=-1)
+
+
+def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
+    """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, and whether
+    a second walk must follow.
+
+    ``rank`` 0 walks along the packet's commonest (dominant axis, sign) bin, ``rank`` 1
+    along its second commonest. With ``two_pass`` a packet whose rays fill two bins is
+    walked once per bin (the second bin's rays are not fallback rays of the first walk)."""
     n = jnp.asarray(grid.resolution, jnp.int32)
     res = n.astype(jnp.float32)
     stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
                          jnp.int32)
-    # per coordinate throughout: XLA:CPU runs (R,) arithmetic several times faster than
-    # the same over (R, 3) (a set-up runs for every packet a slot loads)
-    o3, d3 = [o[:, i] for i in range(3)], [d[:, i] for i in range(3)]
-    og = [(o3[i] - grid.lo[i]) * grid.inv_cell[i] for i in range(3)]
-    dg = [d3[i] * grid.inv_cell[i] for i in range(3)]
-    tin, tout, inside = clip_axes(og, dg, tmin, tmax, [res[i] for i in range(3)])
-    # major axis and sign: the commonest (dominant world axis, sign) of the packet's rays.
+    o3, d3, og, dg, tin, tout, reach, kz, bin_ = _grid_rays(grid, o, d, tmin, tmax, active)
+    # major axis and sign: the commonest (dominant world axis, sign) of the rays that
+    # reach the grid (misses and the empty intervals of shadow rays that need no test
+    # used to vote too, and sent the rays the packet does trace to the fallback: Toys'
+    # shadow rays 11,168 such rays against 2,040).
     # A ray is tested in its own shear frame (kz = its dominant axis, as in the single-ray
     # methods) or not at all: in another frame the shear (up to SLOPE_MAX) magnifies the
     # edge functions' rounding along some edges by |d| / |d_K|, which the edge-on rule and
-    # the tests' tolerances are not made for.
-    ax, ay, az = (jnp.abs(x) for x in d3)
-    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))    # argmax |d|
-    neg_d = _pick(d3, kz) < 0
-    bin_ = kz * 2 + neg_d.astype(jnp.int32)
-    # only rays that reach the grid vote: a packet's misses and empty intervals (shadow
-    # rays that need no test) used to choose its axis too, and sent the rays it does trace
-    # to the fallback (Toys' shadow rays: 11,168 such rays against 2,040 now)
-    votes = jnp.stack([jnp.sum((bin_ == b) & active & inside) for b in range(6)])
-    best_bin = jnp.argmax(votes)
+    # the tests' tolerances are not made for. The rays of the second commonest bin are
+    # walked by a second pass of the packet (``two_pass``), in their own frame too.
+    first, second, second_votes = _ranked_bin(bin_, reach)
+    best_bin = jnp.where(rank == 0, first, second)
+    other = jnp.where(rank == 0, second, first)
     K = best_bin // 2
     sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
     U = jnp.where(K == 0, 1, 0)
@@ -124,8 +150,13 @@ def _setup(grid, o, d, tmin, tmax, active):
     su = _pick(dg, U) / jnp.where(dk > 0, dk, 1.0)
     sv = _pick(dg, V) / jnp.where(dk > 0, dk, 1.0)
     ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
-    live = active & inside & ok
-    fallback = active & inside & ~ok
+    live = reach & ok
+    again = two_pass & (rank == 0) & (second_votes > 0)     # a second walk will follow
+    if two_pass:      # the other walk's rays: the second bin's in the first, the rest
+        mine = jnp.where(rank == 0, ~again | (bin_ != other), bin_ == best_bin)
+    else:
+        mine = True
+    fallback = reach & ~ok & mine
     f = _frustum(og, dg, tin, tout, live, K, U, V, sgn, res)
     kin, kout = f["kin"], f["kout"]
     j_first, j_last, box, foot = f["j_first"], f["j_last"], f["box"], f["foot"]
@@ -155,7 +186,7 @@ def _setup(grid, o, d, tmin, tmax, active):
                    V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
                    og=og, dg=dg)
-    return setup, fallback
+    return setup, fallback, again
 
 
 def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
@@ -566,7 +597,7 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
 
 
 def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
-    s, fallback = _setup(grid, o, d, tmin, tmax, active)
+    s, fallback, _ = _setup(grid, o, d, tmin, tmax, active)
     init, step = _loop(grid, cfg)
     st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
@@ -575,24 +606,30 @@ def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
 def _touches_grid(grid, o, d, tmin, tmax, active):
     """``(Np,)`` True for packets with an active ray whose segment meets the grid's box:
     the others have nothing to trace (no live ray, no fallback ray)."""
-    res = jnp.asarray(grid.resolution, jnp.float32)
-    _, _, inside = clip_to_grid((o - grid.lo) * grid.inv_cell, d * grid.inv_cell, tmin, tmax,
-                                res)
-    return jnp.any(inside & active, axis=-1)
+    reach = _grid_rays(grid, o, d, tmin, tmax, active)[6]
+    return jnp.any(reach, axis=-1)
 
 
 def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     """All packets ``(Np, R, ...)`` through ``cfg.batch`` slots of one while-loop: when a
-    slot's packet finishes, its results are written out and the next packet is loaded,
-    so the vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet).
+    slot's walk finishes, its results are written out and the next walk is loaded, so the
+    vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet).
     Packets whose rays all miss the grid are retired before the loop: they never take a
-    slot (a camera frame's background packets). At most ``cfg.refill`` slots are loaded
-    per iteration (a set-up costs about as much as a step; the others wait one)."""
+    slot (a camera frame's background packets). With ``cfg.two_pass`` a packet whose rays
+    fill two (dominant axis, sign) bins, where it straddles a change of axis, is walked
+    once per bin, each ray in its own frame, and only a third bin's rays are left to the
+    DDA (Marbles' shadow rays: 6,374 fallback rays, about 6 us each in the DDA, became
+    791 more packet iterations: 228 -> 200 ms on one device). A first walk's set-up queues the second walk, so
+    second walks run after every first walk was loaded; the walks of one packet write
+    disjoint rays (the others are ``(inf, -1)``), merged by a scatter-min of ``t`` and a
+    scatter-max of ``prim``. At most ``cfg.refill`` slots are loaded per iteration (a
+    set-up costs about as much as a step; the others wait one)."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
     F = min(cfg.refill, S)
     nstat = len(STAT_NAMES) if cfg.stats else 0
-    setup = jax.vmap(lambda *a: _setup(grid, *a))
+    two = cfg.two_pass
+    setup = jax.vmap(lambda *a: _setup(grid, *a, two_pass=two))
     init1, step1 = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
@@ -600,50 +637,74 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     queue = jnp.nonzero(touch, size=Np, fill_value=0)[0].astype(jnp.int32)
     nq = jnp.sum(touch.astype(jnp.int32))
 
-    def load(first, count):
-        """Set-ups of queue positions ``first .. first+count-1`` (``count`` static) and
-        their packets (``Np`` past the queue)."""
+    def load(first, count, queue2, n2):
+        """Set-ups of walks ``first .. first+count-1`` (``count`` static): queue positions
+        below ``nq`` are first walks, the next ``n2`` second walks of ``queue2``. Returns
+        the set-ups, their fallback rays and states, their entries (packet + Np * rank,
+        ``2 Np`` past the queues) and which want a second walk."""
         pos = first + jnp.arange(count, dtype=jnp.int32)
-        ok = pos < nq
-        q = queue[jnp.minimum(pos, Np - 1)]
-        s, fb = setup(o[q], d[q], tmin[q], tmax[q], active[q] & ok[:, None])
-        return s, fb, init(s), jnp.where(ok, q, Np)
+        first_walk = pos < nq
+        ok = first_walk | (pos < nq + n2)
+        q = jnp.where(first_walk, queue[jnp.minimum(pos, Np - 1)],
+                      queue2[jnp.clip(pos - nq, 0, Np - 1)])
+        rank = jnp.where(first_walk, 0, 1)
+        s, fb, again = setup(o[q], d[q], tmin[q], tmax[q], active[q] & ok[:, None], rank)
+        return s, fb, init(s), jnp.where(ok, q + Np * rank, 2 * Np), again & ok
 
-    s0, fb0, st0, q0 = load(jnp.int32(0), S)
-    pid0 = jnp.where(q0 < Np, q0, -1)
+    def queue_again(queue2, n2, e, again):
+        """``queue2`` with the packets of entries ``e`` that want a second walk appended."""
+        pos = n2 + jnp.cumsum(again.astype(jnp.int32)) - 1
+        queue2 = queue2.at[jnp.where(again, pos, Np)].set(e % Np, mode="drop")
+        return queue2, n2 + jnp.sum(again.astype(jnp.int32))
+
+    def packet(e):
+        return jnp.where(e < 2 * Np, e % Np, Np)                  # Np: dropped
+
+    queue2, n2 = jnp.zeros((Np,), jnp.int32), jnp.int32(0)
+    s0, fb0, st0, e0, again0 = load(jnp.int32(0), S, queue2, n2)
+    queue2, n2 = queue_again(queue2, n2, e0, again0)
+    pid0 = jnp.where(e0 < 2 * Np, e0, -1)
     out_t = jnp.full((Np, R), jnp.inf)
     out_p = jnp.full((Np, R), -1, jnp.int32)
-    out_fb = jnp.zeros((Np, R), bool).at[q0].set(fb0, mode="drop")
+    out_fb = jnp.zeros((Np, R), bool).at[packet(e0)].max(fb0, mode="drop")
     out_st = jnp.zeros((Np, nstat), jnp.int32)
 
     def cond(c):
-        return jnp.any(c[0] >= 0) | (c[1] < nq)
+        return jnp.any(c[0] >= 0) | (c[1] < nq + c[-1])
 
     def body(c):
-        pid, nxt, s, st, out_t, out_p, out_fb, out_st = c       # pid: packet, -1 free
+        pid, nxt, s, st, out_t, out_p, out_fb, out_st, queue2, n2 = c   # pid: entry, -1 free
         st = step(s, st)
         fin = st.done & (pid >= 0)
-        tgt = jnp.where(fin, pid, Np)
-        out_t = out_t.at[tgt].set(st.best[0], mode="drop")
-        out_p = out_p.at[tgt].set(st.best[1], mode="drop")
-        out_st = out_st.at[tgt].set(st.stats, mode="drop")
-        # the next packets of the queue into the first F free slots, in slot order
+        tgt = jnp.where(fin, pid % Np, Np)
+        if two:       # a walk's rays not its own are (inf, -1): the walks of a packet merge
+            out_t = out_t.at[tgt].min(st.best[0], mode="drop")
+            out_p = out_p.at[tgt].max(st.best[1], mode="drop")
+            out_st = out_st.at[tgt].add(st.stats, mode="drop")
+        else:
+            out_t = out_t.at[tgt].set(st.best[0], mode="drop")
+            out_p = out_p.at[tgt].set(st.best[1], mode="drop")
+            out_st = out_st.at[tgt].set(st.stats, mode="drop")
+        # the next walks of the queues into the first F free slots, in slot order
         free = fin | (pid < 0)
         rank = jnp.cumsum(free.astype(jnp.int32)) - 1
-        ns, nfb, nst, npk = load(nxt, F)
+        ns, nfb, nst, npk, again = load(nxt, F, queue2, n2)
         take = free & (rank < F)
-        take = take & (npk[jnp.clip(rank, 0, F - 1)] < Np)
+        take = take & (npk[jnp.clip(rank, 0, F - 1)] < 2 * Np)
         ntake = jnp.sum(take.astype(jnp.int32))
-        out_fb = out_fb.at[jnp.where(jnp.arange(F) < ntake, npk, Np)].set(nfb, mode="drop")
+        taken = jnp.arange(F) < ntake
+        out_fb = out_fb.at[jnp.where(taken, packet(npk), Np)].max(nfb, mode="drop")
+        queue2, n2 = queue_again(queue2, n2, npk, again & taken)
         r = jnp.clip(rank, 0, F - 1)
         pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
         st = jax.tree.map(pick, nst, st)
         pid = jnp.where(take, npk[r], jnp.where(fin, -1, pid))
-        return pid, nxt + ntake, s, st, out_t, out_p, out_fb, out_st
+        return pid, nxt + ntake, s, st, out_t, out_p, out_fb, out_st, queue2, n2
 
-    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, out_t, out_p, out_fb, out_st)
-    _, _, _, _, out_t, out_p, out_fb, out_st = lax.while_loop(cond, body, c)
+    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, out_t, out_p, out_fb, out_st, queue2,
+         n2)
+    _, _, _, _, out_t, out_p, out_fb, out_st, _, _ = lax.while_loop(cond, body, c)
     return (out_t, out_p), out_fb, out_st
 
 
@@ -732,7 +793,7 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     o = jnp.asarray(origins, jnp.float32)
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]
-    s, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
+    s, _, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
                   jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
     js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)

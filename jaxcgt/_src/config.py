@@ -77,13 +77,14 @@ class CGTConfig:
     dda_batch: int = 256      # lanes of the fallback DDA (rays in flight at once)
     persistent: bool = True   # refill a finished packet's slot with the next packet
     refill: int = 16          # most slots refilled per iteration (persistent)
+    two_pass: bool = True     # walk a packet a second time for its second (axis, sign) bin
 
     def __post_init__(self):
         one_of("packet_size", self.packet_size, PACKET_SIZES)
         for name in ("fetch", "test", "window", "lookahead", "mailbox_size", "batch",
                      "dda_batch", "refill"):
             _positive_int(name, getattr(self, name))
-        for name in ("mailbox", "cull", "any_hit", "stats", "persistent"):
+        for name in ("mailbox", "cull", "any_hit", "stats", "persistent", "two_pass"):
             _flag(name, getattr(self, name))
         if self.mailbox_size & (self.mailbox_size - 1):
             raise ValueError(f"mailbox_size must be a power of 2, got {self.mailbox_size}")
