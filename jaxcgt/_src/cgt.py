@@ -619,11 +619,11 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     fill two (dominant axis, sign) bins, where it straddles a change of axis, is walked
     once per bin, each ray in its own frame, and only a third bin's rays are left to the
     DDA (Marbles' shadow rays: 6,374 fallback rays, about 6 us each in the DDA, became
-    791 more packet iterations: 228 -> 200 ms on one device). A first walk's set-up queues the second walk, so
-    second walks run after every first walk was loaded; the walks of one packet write
-    disjoint rays (the others are ``(inf, -1)``), merged by a scatter-min of ``t`` and a
-    scatter-max of ``prim``. At most ``cfg.refill`` slots are loaded per iteration (a
-    set-up costs about as much as a step; the others wait one)."""
+    791 more packet iterations: 228 -> 200 ms on one device). A first walk's set-up
+    queues the second walk, so second walks run after every first walk was loaded; the
+    walks of one packet write disjoint rays (the others are ``(inf, -1)``), merged by a
+    scatter-min of ``t`` and a scatter-max of ``prim``. At most ``cfg.refill`` slots are
+    loaded per iteration (a set-up costs about as much as a step; the others wait one)."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
     F = min(cfg.refill, S)
@@ -794,7 +794,7 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]
     s, _, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
-                  jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
+                     jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
     js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
     nK = s.n[s.K]
