@@ -606,7 +606,7 @@ def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
 def _touches_grid(grid, o, d, tmin, tmax, active):
     """``(Np,)`` True for packets with an active ray whose segment meets the grid's box:
     the others have nothing to trace (no live ray, no fallback ray)."""
-    reach = _grid_rays(grid, o, d, tmin, tmax, active)[6]
+    *_, reach, _, _ = _grid_rays(grid, o, d, tmin, tmax, active)
     return jnp.any(reach, axis=-1)
 
 
@@ -677,14 +677,11 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         st = step(s, st)
         fin = st.done & (pid >= 0)
         tgt = jnp.where(fin, pid % Np, Np)
-        if two:       # a walk's rays not its own are (inf, -1): the walks of a packet merge
-            out_t = out_t.at[tgt].min(st.best[0], mode="drop")
-            out_p = out_p.at[tgt].max(st.best[1], mode="drop")
-            out_st = out_st.at[tgt].add(st.stats, mode="drop")
-        else:
-            out_t = out_t.at[tgt].set(st.best[0], mode="drop")
-            out_p = out_p.at[tgt].set(st.best[1], mode="drop")
-            out_st = out_st.at[tgt].set(st.stats, mode="drop")
+        # a walk's rays not its own are (inf, -1): the walks of a packet merge (with one
+        # walk a packet, the same as setting its row)
+        out_t = out_t.at[tgt].min(st.best[0], mode="drop")
+        out_p = out_p.at[tgt].max(st.best[1], mode="drop")
+        out_st = out_st.at[tgt].add(st.stats, mode="drop")
         # the next walks of the queues into the first F free slots, in slot order
         free = fin | (pid < 0)
         rank = jnp.cumsum(free.astype(jnp.int32)) - 1
