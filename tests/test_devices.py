@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import jaxcgt
-from jaxcgt._src.devices import TILES, device_loads, tile_order
+from jaxcgt._src import render
+from jaxcgt._src.devices import TILES, device_loads, device_mesh, tile_order
 
 
 def test_two_host_devices_are_configured():
@@ -85,6 +86,23 @@ def test_full_frame_on_two_devices_equals_one_device_bit_for_bit():
     one = jaxcgt.render_frame(anim.scene, frame, 48, 40, devices=1)
     two = jaxcgt.render_frame(anim.scene, frame, 48, 40, devices=2, tiles="interleaved")
     np.testing.assert_array_equal(np.asarray(one), np.asarray(two))
+
+
+def test_a_frame_made_in_device_order_gives_every_buffer_back_in_tile_order():
+    """On several devices a frame's rays are made in the order the traversals deal their
+    packets (no regrouping of rays across devices, `render._dealing`); every buffer still
+    comes back in tile order, bit for bit as on one device (Hand's two lights: each
+    light's occlusion too)."""
+    anim = jaxcgt.builtin_animation("hand")
+    frame = anim.frame(0.3)
+    assert frame.lights.count == 2
+    # the path under test: this frame is dealt on the suite's two host devices
+    assert render._dealing(64 * 48, 64, device_mesh("all"), "interleaved") is not None
+    one = jaxcgt.render_buffers(anim.scene, frame, 64, 48, devices=1)
+    two = jaxcgt.render_buffers(anim.scene, frame, 64, 48, devices=2)
+    assert np.asarray(two["occluded"]).any() and np.asarray(two["hit"]).any()
+    for key in one:
+        np.testing.assert_array_equal(np.asarray(one[key]), np.asarray(two[key]), key)
 
 
 @settings(max_examples=40, deadline=None)

@@ -143,7 +143,8 @@ class AnimationRenderer:
         timings["build"] = time.perf_counter() - start - timings["motion"]
         rgb, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
                                         grid, timings,
-                                        errors="return" if deferred else "raise")
+                                        errors="return" if deferred else "raise",
+                                        records=False)
         img = untile(rgb, self.width, self.height, self.config.packet_size)
         return img, code, grid, timings, start
 

@@ -29,7 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import TILES, check_devices, one_of
 
-__all__ = ["shard_rays", "device_mesh", "device_loads", "tile_order",
+__all__ = ["shard_rays", "device_mesh", "device_loads", "tile_order", "reorder_packets",
            "pixel_plan", "by_pixel", "TILES"]
 
 @functools.lru_cache(maxsize=None)
@@ -128,7 +128,7 @@ def _index(a, idx):
     return a[idx]
 
 
-def _packets(a, multiple, order):
+def reorder_packets(a, multiple, order):
     """Rows of ``a`` regrouped as whole packets taken in ``order``."""
     rest = a.shape[1:]
     return a.reshape((-1, multiple) + rest)[order].reshape(a.shape)
@@ -147,7 +147,7 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
     order = tile_order(npk, ndev, tiles)
     inverse = np.argsort(order)
     if tiles != "contiguous":
-        padded = [_packets(r, multiple, order) for r in padded]
+        padded = [reorder_packets(r, multiple, order) for r in padded]
     spec = PartitionSpec("rays")
     body = functools.partial(fn, **dict(static))
     out = jax.shard_map(body, mesh=mesh,
@@ -159,7 +159,7 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
         if a.shape[0] not in (total, ndev * per_pk):
             return a
         if tiles != "contiguous":
-            a = _packets(a, multiple if per_ray else 1, inverse)
+            a = reorder_packets(a, multiple if per_ray else 1, inverse)
         a = a[:n] if per_ray else a[:npk]
         if replicate:
             a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec()))

@@ -14,6 +14,7 @@ through `image`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 
@@ -24,7 +25,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, bad_camera, check_camera, untile
 from .config import MODES, RenderConfig, one_of, resolve
-from .devices import by_pixel, device_mesh, pixel_plan
+from .devices import by_pixel, device_mesh, pixel_plan, reorder_packets, tile_order
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
                      result_code)
 from .build import build_checked, build_grid
@@ -88,8 +89,48 @@ def check_frame(scene, frame, width, height, mode="full", errors="raise", values
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
-def _primary(camera, width, height, packet_size):
-    return camera.rays(width, height, packet_size)
+def _primary(camera, width, height, packet_size, order=None):
+    """A frame's primary rays in tile order, or with ``order`` (packet indices) in that
+    order of their packets (`_dealing`)."""
+    o, d = camera.rays(width, height, packet_size)
+    if order is None:
+        return o, d
+    R = packet_size ** 2
+    return reorder_packets(o, R, order), reorder_packets(d, R, order)
+
+
+def _dealing(n: int, packet: int, devmesh, tiles: str):
+    """``(order, inverse)`` of a frame's packets, when its rays are made in the order the
+    traversals deal packets to devices (``tiles``) instead of tile order, or None.
+
+    A frame's rows are sharded as contiguous blocks (surface, shading and shadow rays run
+    on the rows each device holds), and the traversal deals packets out of them in its
+    interleaved order: every trace regrouped half of its rays across devices and back,
+    through host collectives. Made in that order from the start, the rays are traced as
+    contiguous blocks, every packet still on the device the interleaving gives it; only the
+    results a caller gets are put back in tile order. Marbles' primary rays on 2 devices:
+    190 against 163 ms (the same as contiguous dealing's 167: the interleaving's balance
+    costs nothing here, its shuffle did); Hand's 160 against 146."""
+    if devmesh is None or devmesh.size == 1 or tiles == "contiguous" or n % packet:
+        return None
+    npk = n // packet
+    if npk % devmesh.size:
+        return None
+    order = tile_order(npk, devmesh.size, tiles)
+    return jnp.asarray(order, jnp.int32), jnp.asarray(np.argsort(order), jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("packet",))
+def _undeal(tree, inverse, packet):
+    """Per-row arrays of a dealt frame (`_dealing`) back in tile order."""
+    return jax.tree.map(lambda a: reorder_packets(a, packet, inverse), tree)
+
+
+@functools.partial(jax.jit, static_argnames=("packet",))
+def _undeal_lights(occluded, inverse, packet):
+    """Light-major ``(L * N,)`` results of a dealt frame back in tile order."""
+    per_light = occluded.reshape(-1, inverse.shape[0] * packet)
+    return jax.vmap(lambda a: reorder_packets(a, packet, inverse))(per_light).reshape(-1)
 
 
 def _shade_body(scene, frame, surf, d, vis, mode):
@@ -143,23 +184,26 @@ def _frame_code(grid, frame):
     return code | jnp.where(bad_cam | bad_lights, ResultCode.BAD_FRAME, 0)
 
 
-def _frame_pixel_plan(o, grid, tree, devices):
-    """`pixel_plan` for a frame, or ``(None, None)`` (whole-array stages on one device)
-    under an outer trace (``tree``: any pytree whose tracers rule it out). With several
-    processes each shades the whole frame."""
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((o, grid, tree)))
+def _frame_pixel_plan(n, grid, tree, devices):
+    """`pixel_plan` for a frame of ``n`` rays, or ``(None, None)`` (whole-array stages on
+    one device) under an outer trace (``tree``: any pytree whose tracers rule it out).
+    With several processes each shades the whole frame."""
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, tree)))
     if traced:
         return None, None
     devmesh = device_mesh(devices) if jax.process_count() == 1 else None
-    return pixel_plan(o.shape[0], devmesh)
+    return pixel_plan(n, devmesh)
 
 
 def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: RenderConfig,
                  grid: Grid | None = None, timings: dict | None = None,
-                 grid_kwargs=None, errors: str = "raise"):
+                 grid_kwargs=None, errors: str = "raise", records: bool = True):
     """The frame pipeline on data `check_frame` passed: ``(rgb (N, 3), Surface,
     origins, directions, occluded, code, grid)``, all in tile order (see
-    `jaxcgt.untile`)."""
+    `jaxcgt.untile`). With ``records=False`` the second value is only the surface's hit
+    distance ``t (N,)`` and origins, directions and occluded are None (what an image
+    needs; a frame traced over several devices then puts only those back in tile
+    order, see `_dealing`)."""
     sync = timings is not None
     clock = [time.perf_counter()]
 
@@ -178,15 +222,20 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         raise TypeError(f"grid must be a jaxcgt.Grid, got {type(grid)}")
     grid = lap("build", grid)
     f32 = lambda x: jax.lax.stop_gradient(x).astype(jnp.float32)      # noqa: E731
-    o, d = _primary(frame.camera, int(width), int(height), config.packet_size)
-    n = o.shape[0]
-    chunk, devmesh = _frame_pixel_plan(o, grid, (scene, frame), config.devices)
+    P = config.packet_size
+    n = (-(-int(height) // P) * P) * (-(-int(width) // P) * P)        # as `Camera.rays`
+    packet = P * P
+    chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices)
+    deal = _dealing(n, packet, devmesh, config.tiles)
+    o, d = _primary(frame.camera, int(width), int(height), P,
+                    None if deal is None else deal[0])
+    if deal is not None:             # rays made in the traversal's device order
+        config = dataclasses.replace(config, tiles="contiguous")
     if devmesh is not None:
         rows = NamedSharding(devmesh, PartitionSpec("rays"))
         o, d = jax.device_put(o, rows), jax.device_put(d, rows)
     hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config)
     prim = lap("primary", hits.prim)
-    packet = config.packet_size ** 2
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
                                            packet, chunk, devmesh)
     occ = None
@@ -203,6 +252,11 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
         if errors == "raise":
             rgb = raise_in_jit(code, rgb)
+    if not records:
+        surf, o, d, occ = surf.t, None, None, None
+    if deal is not None:                                  # back in tile order
+        rgb, surf, o, d = _undeal((rgb, surf, o, d), deal[1], packet)
+        occ = None if occ is None else _undeal_lights(occ, deal[1], packet)
     return lap("shade", rgb), surf, o, d, occ, code, grid
 
 
@@ -243,11 +297,11 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     width, height = check_frame(scene, frame, width, height, config.mode, errors)
-    rgb, surf, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
-                                                  timings, grid_kwargs, errors)
+    rgb, t, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
+                                               timings, grid_kwargs, errors, records=False)
     img = untile(rgb, width, height, config.packet_size)
     if config.silhouettes:
-        img = attach(img, scene, frame, grid, surf.t, config)
+        img = attach(img, scene, frame, grid, t, config)
     return (img, code) if errors == "return" else img
 
 
