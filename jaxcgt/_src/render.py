@@ -116,8 +116,15 @@ def _dealing(n: int, packet: int, devmesh, tiles: str):
     npk = n // packet
     if npk % devmesh.size:
         return None
-    order = tile_order(npk, devmesh.size, tiles)
-    return jnp.asarray(order, jnp.int32), jnp.asarray(np.argsort(order), jnp.int32)
+    order, inverse = _deal_order(npk, devmesh.size, tiles)
+    return jnp.asarray(order), jnp.asarray(inverse)
+
+
+@functools.lru_cache(maxsize=16)
+def _deal_order(num_packets: int, num_devices: int, tiles: str):
+    """`tile_order` and its inverse as int32 (made once per frame size, not per frame)."""
+    order = tile_order(num_packets, num_devices, tiles).astype(np.int32)
+    return order, np.argsort(order).astype(np.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("packet",))
