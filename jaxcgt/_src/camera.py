@@ -15,7 +15,13 @@ import numpy as np
 
 from .numerics import safe_normalize
 
-__all__ = ["Camera", "check_camera", "bad_camera", "pixel_order", "untile"]
+__all__ = ["Camera", "check_camera", "bad_camera", "pixel_order", "padded_size", "untile"]
+
+
+def padded_size(width: int, height: int, packet_size: int):
+    """``(Hp, Wp)``: the image rounded up to whole packets (the rays `Camera.rays` makes)."""
+    P = packet_size
+    return -(-height // P) * P, -(-width // P) * P
 
 
 @jax.tree_util.register_dataclass
@@ -55,7 +61,7 @@ class Camera:
         if width < 1 or height < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         P = packet_size
-        hp, wp = -(-height // P) * P, -(-width // P) * P
+        hp, wp = padded_size(width, height, P)
         yy, xx = pixel_order(hp, wp, P)
         return self.rays_at(xx + 0.5, yy + 0.5, width, height)
 
@@ -138,7 +144,7 @@ def untile(values, width: int, height: int, packet_size: int = 8):
     """Inverse of the tile order: ``(Hp * Wp, ...)`` per-ray values -> ``(H, W, ...)``
     (one compiled call per image size)."""
     P = packet_size
-    hp, wp = -(-height // P) * P, -(-width // P) * P
+    hp, wp = padded_size(width, height, P)
     rest = values.shape[1:]
     v = values.reshape((hp // P, wp // P, P, P) + rest)
     v = jnp.moveaxis(v, 2, 1).reshape((hp, wp) + rest)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from .camera import Camera, bad_camera, check_camera, untile
+from .camera import Camera, bad_camera, check_camera, padded_size, untile
 from .config import MODES, RenderConfig, one_of, resolve
 from .devices import by_pixel, device_mesh, pixel_plan, reorder_packets, tile_order
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
@@ -136,8 +136,8 @@ def _undeal(tree, inverse, packet):
 @functools.partial(jax.jit, static_argnames=("packet",))
 def _undeal_lights(occluded, inverse, packet):
     """Light-major ``(L * N,)`` results of a dealt frame back in tile order."""
-    per_light = occluded.reshape(-1, inverse.shape[0] * packet)
-    return jax.vmap(lambda a: reorder_packets(a, packet, inverse))(per_light).reshape(-1)
+    lights = occluded.shape[0] // (inverse.shape[0] * packet)
+    return occluded.reshape(lights, -1, packet)[:, inverse].reshape(-1)
 
 
 def _shade_body(scene, frame, surf, d, vis, mode):
@@ -230,7 +230,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     grid = lap("build", grid)
     f32 = lambda x: jax.lax.stop_gradient(x).astype(jnp.float32)      # noqa: E731
     P = config.packet_size
-    n = (-(-int(height) // P) * P) * (-(-int(width) // P) * P)        # as `Camera.rays`
+    n = int(np.prod(padded_size(int(width), int(height), P)))
     packet = P * P
     chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices)
     deal = _dealing(n, packet, devmesh, config.tiles)
