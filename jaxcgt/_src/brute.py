@@ -13,16 +13,17 @@ import jax.numpy as jnp
 from jax import lax
 
 from .hits import closest, merge
-from .record import finish_hits, frame_tris
+from .record import finish_hits, frame_tris, raw_hits
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
 __all__ = ["trace_brute"]
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "ray_chunk", "tri_chunk"))
+@functools.partial(jax.jit, static_argnames=("any_hit", "ray_chunk", "tri_chunk", "record"))
 def trace_brute(grid, origins, directions, tmin, tmax, any_hit=False, ray_chunk=256,
-                tri_chunk=512):
-    """Closest (or any) hit of ``origins/directions (N, 3)`` against all of ``grid.tris``."""
+                tri_chunk=512, record=True):
+    """Closest (or any) hit of ``origins/directions (N, 3)`` against all of ``grid.tris``
+    (without the winner's record unless ``record``: `record.raw_hits`)."""
     n = origins.shape[0]
     f = grid.tris.shape[0]
     nr = -(-n // ray_chunk) * ray_chunk
@@ -59,4 +60,5 @@ def trace_brute(grid, origins, directions, tmin, tmax, any_hit=False, ray_chunk=
         return best
 
     t, prim = lax.map(ray_block, (o, d, t0, t1))
-    return finish_hits(grid, origins, directions, t.reshape(-1)[:n], prim.reshape(-1)[:n])
+    t, prim = t.reshape(-1)[:n], prim.reshape(-1)[:n]
+    return finish_hits(grid, origins, directions, t, prim) if record else raw_hits(t, prim)

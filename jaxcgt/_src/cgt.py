@@ -42,8 +42,9 @@ from .config import CGTConfig
 from .dda import clip_axes, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
-from .record import finish_hits
-from .triangle import intersect_canonical, permute_xyz, ray_dir, split_tris, frame_normals
+from .record import finish_hits, raw_hits
+from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
+                       pick_xyz as _pick, ray_dir, split_tris)
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 
@@ -87,11 +88,6 @@ class _Setup(NamedTuple):
     dg: list            # 3 x (R,) directions in grid coordinates
 
 
-def _pick(x3, k):
-    """Component ``k`` (a traced scalar) of 3 per-axis arrays, by selects."""
-    return jnp.where(k == 0, x3[0], jnp.where(k == 1, x3[1], x3[2]))
-
-
 def _grid_rays(grid, o, d, tmin, tmax, active):
     """Per coordinate: the rays in grid coordinates, their clipped intervals, and each
     ray's bin (dominant world axis * 2 + its sign) and whether it reaches the grid."""
@@ -102,8 +98,7 @@ def _grid_rays(grid, o, d, tmin, tmax, active):
     og = [(o3[i] - grid.lo[i]) * grid.inv_cell[i] for i in range(3)]
     dg = [d3[i] * grid.inv_cell[i] for i in range(3)]
     tin, tout, inside = clip_axes(og, dg, tmin, tmax, [res[i] for i in range(3)])
-    ax, ay, az = (jnp.abs(x) for x in d3)
-    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))    # argmax |d|
+    kz = dominant_axis(d3)
     bin_ = kz * 2 + (_pick(d3, kz) < 0).astype(jnp.int32)
     return o3, d3, og, dg, tin, tout, inside & active, kz, bin_
 
@@ -739,12 +734,14 @@ def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best):
     return lax.while_loop(lambda c: c[0] < nflag, chunk, (jnp.int32(0), best))[1]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig()):
+@functools.partial(jax.jit, static_argnames=("cfg", "record"))
+def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(),
+              record: bool = True):
     """CGT over ``origins/directions (N, 3)`` taken as consecutive packets of ``P*P`` rays.
 
     Returns ``(Hits, stats)``; ``stats`` is ``(num_packets, len(STAT_NAMES)) int32`` when
-    ``cfg.stats`` (the fallback count is per packet), else ``None``.
+    ``cfg.stats`` (the fallback count is per packet), else ``None``. Without ``record``
+    the hits carry no winner's record (`record.raw_hits`).
     """
     R = cfg.packet_size ** 2
     n = origins.shape[0]
@@ -770,7 +767,8 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     # rays the frustum cannot carry: traced by the DDA, a chunk of packets at a time
     rays = tuple(a.reshape((npad,) + a.shape[3:]) for a in args[:4])
     best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best)
-    best = finish_hits(grid, origins, directions, best[0][:n], best[1][:n])
+    t, prim = best[0][:n], best[1][:n]
+    best = finish_hits(grid, origins, directions, t, prim) if record else raw_hits(t, prim)
     if not cfg.stats:
         return best, None
     stats = stats.reshape(nb * cfg.batch, -1)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .hits import closest, merge
-from .record import finish_hits, frame_tris
+from .record import finish_hits, frame_tris, raw_hits
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
 __all__ = ["trace_dda", "dda_search", "clip_to_grid", "clip_axes"]
@@ -283,8 +283,12 @@ def _lanes(mask, a):
     return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch"))
-def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512):
-    """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``."""
+@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch", "record"))
+def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512,
+              record=True):
+    """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``
+    (without the winner's record unless ``record``: `record.raw_hits`)."""
     (t, prim), iters = dda_search(grid, origins, directions, tmin, tmax, any_hit, chunk, batch)
+    if not record:
+        return raw_hits(t, prim), iters
     return finish_hits(grid, origins, directions, t, prim), iters

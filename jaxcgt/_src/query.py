@@ -214,63 +214,69 @@ def direction_scale(d):
 
 
 def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
-          stats: bool = False):
+          stats: bool = False, record: bool = True):
     """The discrete search behind `intersect` and `occluded` (and a frame's rays), on
-    checked rays: ``(hits, stats or None, bad_t)``. Always in 32 bits: under
+    checked rays: ``(hits, stats or None, bad_t)``. Without ``record`` (and always for
+    ``any_hit``) the hits carry only which triangle each ray hit and the traversal's
+    ``t``, not the winner's record (`record.raw_hits`: a frame recomputes its surface
+    from ``prim``; the record cost 30 ms per 512K rays). Always in 32 bits: under
     ``jax_enable_x64`` (e.g. a float64 gradient check) the traversals are still traced
     with 32-bit defaults, so their loop carries keep one dtype; hits come back as
     float32 / int32.
 
     Directions are scaled to about unit length first (`direction_scale`) and ``t`` is
-    scaled back; a hit whose ``t`` then leaves float32's normal range is flagged in the
-    returned ``bad_t`` (``ResultCode.T_RANGE``) instead of coming back as inf or 0."""
+    scaled back, inside each device's program (one pass over the rays where they are,
+    not two more programs over the whole batch); a hit whose ``t`` then leaves float32's
+    normal range is flagged in the returned ``bad_t`` (``ResultCode.T_RANGE``) instead of
+    coming back as inf or 0."""
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
+    record = record and not any_hit
     with jax.enable_x64(False):
-        ds, t0, t1, scale = _scale_rays(f32(d), f32(t0), f32(t1))
-        hits, st = _trace32(grid, f32(o), ds, t0, t1, config, any_hit, stats)
-        hits, bad_t = _unscale_hits(hits, scale)
-    return hits, st, bad_t
+        rays = tuple(f32(x) for x in (o, d, t0, t1))
+        if config.method == "brute":
+            (hits, bad), st = _brute_fn(grid, *rays, any_hit=any_hit, record=record), None
+        elif config.method == "dda":
+            hits, bad, iters = shard_rays(_dda_fn, grid, rays, 1, config.devices,
+                                          config.tiles, any_hit=any_hit, record=record)
+            st = {"iterations": iters} if stats else None
+        else:
+            hits, bad, st = shard_rays(_cgt_fn, grid, rays, config.packet_size ** 2,
+                                       config.devices, config.tiles,
+                                       cfg=config.traversal(any_hit, stats), record=record)
+            if stats:
+                st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
+    return hits, st, jnp.any(bad)
 
 
-@jax.jit
-def _scale_rays(d, t0, t1):
-    """Directions scaled to about unit length and the interval to match (one compiled
-    call, not a dozen eager ops per batch shape)."""
+def _scaled(search, o, d, t0, t1):
+    """``search(o, d, t0, t1)`` on directions scaled to about unit length (and the
+    interval to match), its ``t`` back in the caller's units: ``(hits, bad_t, rest)``."""
     (a, b), (ia, ib) = jax.tree.map(lax.stop_gradient, direction_scale(d))
-    return d * a[:, None] * b[:, None], t0 * ia * ib, t1 * ia * ib, (a, b)
-
-
-@jax.jit
-def _unscale_hits(hits, scale):
-    """``t`` back in the caller's units, and whether any hit left float32's normal range."""
-    a, b = scale
+    hits, rest = search(o, d * a[:, None] * b[:, None], t0 * ia * ib, t1 * ia * ib)
     t = hits.t * a * b
     under = (t < jnp.finfo(jnp.float32).tiny) & (hits.t > 0)
     bad_t = hits.hit & ((t == jnp.inf) | under)
-    return dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf)), jnp.any(bad_t)
+    return dataclasses.replace(hits, t=jnp.where(hits.hit, t, jnp.inf)), bad_t, rest
 
 
-def _trace32(grid, o, d, t0, t1, config, any_hit, stats):
-    rays = (o, d, t0, t1)
-    if config.method == "brute":
-        return trace_brute(grid, o, d, t0, t1, any_hit=any_hit), None
-    if config.method == "dda":
-        hits, iters = shard_rays(_dda_fn, grid, rays, 1, config.devices, config.tiles,
-                                 any_hit=any_hit)
-        return hits, ({"iterations": iters} if stats else None)
-    hits, st = shard_rays(_cgt_fn, grid, rays, config.packet_size ** 2, config.devices,
-                          config.tiles, cfg=config.traversal(any_hit, stats))
-    if stats:
-        st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
-    return hits, st
+@functools.partial(jax.jit, static_argnames=("any_hit", "record"))
+def _brute_fn(grid, o, d, t0, t1, any_hit, record):
+    search = lambda *r: (trace_brute(grid, *r, any_hit=any_hit, record=record), None)  # noqa: E731
+    return _scaled(search, o, d, t0, t1)[:2]
 
 
-def _dda_fn(grid, o, d, t0, t1, any_hit):
-    return trace_dda(grid, o, d, t0, t1, any_hit=any_hit)
+@functools.partial(jax.jit, static_argnames=("any_hit", "record"))
+def _dda_fn(grid, o, d, t0, t1, any_hit, record):
+    return _scaled(lambda *r: trace_dda(grid, *r, any_hit=any_hit, record=record),
+                   o, d, t0, t1)
 
 
-def _cgt_fn(grid, o, d, t0, t1, cfg):
-    return trace_cgt(grid, o, d, t0, t1, cfg)
+@functools.partial(jax.jit, static_argnames=("cfg", "record"))
+def _cgt_fn(grid, o, d, t0, t1, cfg, record):
+    hits, bad_t, st = _scaled(lambda *r: trace_cgt(grid, *r, cfg, record), o, d, t0, t1)
+    R = cfg.packet_size ** 2
+    per_packet = jnp.pad(bad_t, (0, -bad_t.shape[0] % R)).reshape(-1, R).any(axis=1)
+    return hits, per_packet, st
 
 
 def _differentiated(*trees) -> bool:

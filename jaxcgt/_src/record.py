@@ -17,11 +17,10 @@ from jax import lax
 from .hits import Hits
 from .mesh import vertex_normals
 from .numerics import max_last, safe_normalize, sum_last
-from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, frame_normals, intersect_canonical,
-                       original_barycentrics, permute_xyz, ray_dir, ray_frame, split_tris,
-                       split_xyz)
+from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
+                       permute_xyz, pick_xyz, ray_dir, split_tris, split_xyz)
 
-__all__ = ["finish_hits", "frame_tris", "winner_triangles", "stand_in", "moller_trumbore",
+__all__ = ["finish_hits", "raw_hits", "frame_tris", "winner_triangles", "stand_in", "moller_trumbore",
            "differentiable_hits"]
 
 
@@ -35,22 +34,42 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
 
     ``t`` is recomputed for the winner in the ray's own shear frame (the frame every method
     tests it in), precisely (`triangle.intersect_canonical`), and carries derivatives
-    without the traversal's loop."""
-    fr = ray_frame(directions)
+    without the traversal's loop. Written per coordinate, with selects for the frame's
+    permutation: the same arithmetic through ``(N, 3)`` gathers (`take_along_axis`) and
+    reductions over an axis of 3 took 31 against 21 ms for 512K rays (one device)."""
     hit = prim >= 0
     p = jnp.maximum(prim, 0)
-    o_p = jnp.take_along_axis(origins, fr.perm, axis=-1)
-    tri_p = frame_tris(grid.tris[p], fr.perm)
-    d_p = ray_dir(split_xyz(jnp.take_along_axis(directions, fr.perm, axis=-1)))
+    o3, d3 = split_xyz(origins), split_xyz(directions)
+    kz = dominant_axis(d3)
+    perm = ((kz + 1) % 3, (kz + 2) % 3, kz)
+    o_p = [pick_xyz(o3, k) for k in perm]
+    d_p = [pick_xyz(d3, k) for k in perm]
+    shear = [d_p[0] / d_p[2], d_p[1] / d_p[2], 1.0 / d_p[2]]
+    tri = split_tris(grid.tris[p])
+    tri_p = [[pick_xyz(v, k) for k in perm] for v in tri]
+    n_p = [pick_xyz(split_xyz(grid.normals[p]), k) for k in perm]
     # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
-    d_p[3] = jnp.zeros_like(d_p[3])
-    t_own, b1, b2 = intersect_canonical(split_xyz(o_p), split_xyz(fr.s), -jnp.inf, jnp.inf,
-                                        tri_p, d_p, frame_normals(grid.normals[p], fr.perm),
+    dd = ray_dir(d_p)
+    dd[3] = jnp.zeros_like(dd[3])
+    t_own, b1, b2 = intersect_canonical(o_p, shear, -jnp.inf, jnp.inf, tri_p, dd, n_p,
                                         precise=True)
-    u, v = original_barycentrics(grid.tri_order[p], b1, b2)
+    order = split_xyz(grid.tri_order[p])
+    w = (1.0 - b1 - b2, b1, b2)
+    u = sum(jnp.where(order[i] == 1, w[i], 0.0) for i in range(3))
+    v = sum(jnp.where(order[i] == 2, w[i], 0.0) for i in range(3))
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),
                 u=jnp.where(hit, u, 0.0), v=jnp.where(hit, v, 0.0))
+
+
+def raw_hits(t, prim) -> Hits:
+    """A traversal's own ``(t, prim)`` as `Hits`, without the winner's record (``u = v =
+    0``; ``t`` the traversal's ordering distance, within rounding of `finish_hits`'s):
+    what needs only which triangle was hit (a frame's rays, whose surface is recomputed
+    from ``prim``; shadow rays) skips `finish_hits`."""
+    hit = prim >= 0
+    zero = jnp.zeros_like(t)
+    return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1), u=zero, v=zero)
 
 
 def winner_triangles(grid, prim):

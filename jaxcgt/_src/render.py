@@ -241,7 +241,8 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     if devmesh is not None:
         rows = NamedSharding(devmesh, PartitionSpec("rays"))
         o, d = jax.device_put(o, rows), jax.device_put(d, rows)
-    hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config)
+    hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
+                       record=False)
     prim = lap("primary", hits.prim)
     surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
                                            packet, chunk, devmesh)

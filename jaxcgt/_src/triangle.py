@@ -32,7 +32,7 @@ __all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permut
            "intersect_canonical",
            "canonical_triangles", "original_barycentrics", "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
-           "ray_dir", "EDGE_ON"]
+           "ray_dir", "pick_xyz", "dominant_axis", "EDGE_ON"]
 
 
 #: |cos| between a ray and a triangle's plane normal below which the triangle is seen
@@ -64,6 +64,19 @@ def ray_frame(directions, kz=None) -> RayFrame:
     dp = jnp.take_along_axis(d, perm, axis=-1)
     dz = dp[..., 2]
     return RayFrame(perm, jnp.stack([dp[..., 0] / dz, dp[..., 1] / dz, 1.0 / dz], axis=-1))
+
+
+def pick_xyz(x3, k):
+    """Component ``k`` (an int array broadcasting with them) of 3 per-axis arrays, by
+    selects (no gather, no ``(..., 3)`` layout)."""
+    return jnp.where(k == 0, x3[0], jnp.where(k == 1, x3[1], x3[2]))
+
+
+def dominant_axis(d3):
+    """Index of the largest ``|d_c|`` of 3 per-axis arrays (the first of equals, as
+    ``argmax``)."""
+    ax, ay, az = (jnp.abs(x) for x in d3)
+    return jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))
 
 
 def permute_xyz(x, perm):

@@ -251,7 +251,7 @@ def radiance(scene, frame, grid, o, d, config):
     measured on Marbles' 8192 side rays)."""
     cfg = dataclasses.replace(config, devices=1, method="dda")
     n = o.shape[0]
-    hits = trace(grid, o, d, jnp.zeros(n), jnp.full(n, jnp.inf), cfg)[0]
+    hits = trace(grid, o, d, jnp.zeros(n), jnp.full(n, jnp.inf), cfg, record=False)[0]
     surf = surface(scene, frame.vertices, o, d, hits.prim)
     if config.mode == "raycast":
         return shade_eye_light_scene(scene, surf, d), surf.prim
