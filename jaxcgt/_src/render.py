@@ -162,6 +162,20 @@ def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, packet, chunk
     return surf, shadow_rays(surf, frame.lights, jnp.max(grid.hi - grid.lo), packet)
 
 
+@functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
+def _raycast_pixels(scene, frame, o, d, prim, chunk=None, devmesh=None):
+    """A raycast frame's ``(rgb, t)`` straight from its hits: the surface record and the
+    eye light in one pass over the pixels, keeping only what an image needs (the whole
+    record, stored and read back by a second pass, cost 77 ms on Marbles at 1024x1024;
+    shading normals, texture coordinates and vertex normals are not needed here)."""
+    def body(sc, fr, o, d, p):
+        surf = surface(sc, fr.vertices, o, d, p, geometric_only=True)
+        return shade_eye_light_scene(sc, surf, d), surf.t
+    if chunk is None:
+        return body(scene, frame, o, d, prim)
+    return by_pixel(body, chunk, devmesh, (scene, frame), (o, d, prim))
+
+
 @functools.partial(jax.jit, static_argnames=("lights", "packet"))
 def _light_major(occluded, lights, packet):
     """Tile-major shadow results (`shadow_rays` with ``packet``) as ``(L * N,)``."""
@@ -244,15 +258,18 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
                        record=False)
     prim = lap("primary", hits.prim)
-    surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
-                                           packet, chunk, devmesh)
     occ = None
-    if config.mode == "full" and config.shadows and frame.lights.count > 0:
-        lap("shade", srays)
-        so, sd, t0, t1, _ = (f32(x) for x in srays)
-        occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
-        occ = lap("shadows", _light_major(occ, frame.lights.count, packet))
-    rgb = _shade(scene, frame, surf, d, occ, config.mode, chunk, devmesh)
+    if config.mode == "raycast" and not records:      # the image and t, in one pass
+        rgb, surf = _raycast_pixels(scene, frame, o, d, prim, chunk, devmesh)
+    else:
+        surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
+                                               packet, chunk, devmesh)
+        if config.mode == "full" and config.shadows and frame.lights.count > 0:
+            lap("shade", srays)
+            so, sd, t0, t1, _ = (f32(x) for x in srays)
+            occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
+            occ = lap("shadows", _light_major(occ, frame.lights.count, packet))
+        rgb = _shade(scene, frame, surf, d, occ, config.mode, chunk, devmesh)
     code = None
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))
     if traced or errors == "return":
@@ -261,7 +278,8 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         if errors == "raise":
             rgb = raise_in_jit(code, rgb)
     if not records:
-        surf, o, d, occ = surf.t, None, None, None
+        surf = surf if isinstance(surf, jax.Array) else surf.t
+        o, d, occ = None, None, None
     if deal is not None:                                  # back in tile order
         rgb, surf, o, d = _undeal((rgb, surf, o, d), deal[1], packet)
         occ = None if occ is None else _undeal_lights(occ, deal[1], packet)

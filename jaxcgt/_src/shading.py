@@ -61,12 +61,15 @@ def _dot(a, b):
     return sum_last(a * b)
 
 
-def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface:
+def surface(scene, vertices, origins, directions, prim, normals=None,
+            geometric_only: bool = False) -> Surface:
     """Differentiable re-intersection of triangle ``prim (N,)`` (``-1``: miss) by the rays.
 
     At a miss (``hit = False``) ``t`` is inf and everything else is 0, with zero gradient:
     what is computed there is computed on a fixed stand-in triangle and ray, so nothing of
     the scene (face 0 included, however degenerate) reaches a miss's values or gradients.
+    ``geometric_only``: no vertex normals, texture coordinates or colours (the shading
+    normal is the geometric one, ``uv`` 0): what a raycast image needs.
     """
     hit = prim >= 0
     h3 = hit[:, None]
@@ -81,19 +84,24 @@ def surface(scene, vertices, origins, directions, prim, normals=None) -> Surface
     ng = safe_normalize(jnp.cross(e1, e2))
     side = jnp.where(_dot(ng, d) > 0, -1.0, 1.0)[:, None]     # face the viewer
     ng = ng * side
+    m = scene.face_material[p]
+    zero = jnp.zeros_like(t)
+    keep = lambda x: jnp.where(h3, x, 0.0)                          # noqa: E731
+    if geometric_only:
+        return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
+                       b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
+                       position=keep(pos), geometric=keep(ng), shading=keep(ng),
+                       uv=jnp.zeros_like(pos[:, :2]), material=m)
     vn = vertex_normals(vertices, scene.faces) if normals is None else normals
     n0, n1, n2 = (jnp.where(h3, vn[f[:, k]], ng) for k in range(3))
     ns_raw = b0[:, None] * n0 + b1[:, None] * n1 + b2[:, None] * n2
     ns = safe_normalize(ns_raw) * side
-    m = scene.face_material[p]
     # geometric normal where the material is flat, the interpolation degenerates or turns
     # the shading normal below the surface
     use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
     ns = jnp.where(use_ng[:, None], ng, ns)
     uv_f = jnp.where(hit[:, None, None], scene.uvs[f], 0.0)
     uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
-    zero = jnp.zeros_like(t)
-    keep = lambda x: jnp.where(h3, x, 0.0)                          # noqa: E731
     color = None
     if scene.colors is not None:
         c_f = jnp.where(hit[:, None, None], scene.colors[f], 0.0)
