@@ -284,10 +284,11 @@ def _differentiated(*trees) -> bool:
 
 
 def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
-           surface=False):
+           surface=False, record=True):
     """Shared by `intersect` and `occluded`: checks, the traversal on non-differentiated
     inputs, the winners re-intersected where derivatives (or the surface) are wanted, the
-    padding trimmed. Returns ``(hits, stats, code)``."""
+    padding trimmed. Returns ``(hits, stats, code)``; without ``record`` (and no
+    derivatives or surface wanted) the hits are `record.raw_hits`."""
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
     _check_devices(code, errors, config.devices)
@@ -295,13 +296,14 @@ def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats
         config = dataclasses.replace(config, devices=1)   # inside a caller's trace
     sg = lax.stop_gradient
     search_grid = dataclasses.replace(jax.tree.map(sg, grid), vertices=None, faces=None)
+    refine = not any_hit and (surface or _differentiated(grid, o, d))
     hits, st, bad_t = trace(search_grid, sg(o), sg(d), sg(t0), sg(t1), config,
-                            any_hit=any_hit, stats=stats)
+                            any_hit=any_hit, stats=stats, record=record or refine)
     code = _t_range(code, bad_t)
     if code is not None:                   # a failed batch is all misses
         hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
                     u=jnp.where(bad_t, 0.0, hits.u), v=jnp.where(bad_t, 0.0, hits.v))
-    if not any_hit and (surface or _differentiated(grid, o, d)):
+    if refine:
         hits = _refine(grid, o, d, hits, surface)
     if o.shape[0] != n:                                      # padded on the host
         hits = _trim(hits, n)
