@@ -244,3 +244,26 @@ def test_packet_frustum_boxes_contain_every_ray_of_the_packet():
             for c in cells[::5]:
                 u0, u1, v0, v1 = boxes[int(c[K])]
                 assert u0 <= c[U] <= u1 and v0 <= c[V] <= v1, (p, c, boxes[int(c[K])])
+
+
+@pytest.mark.parametrize("method", ["cgt", "dda", "brute"])
+def test_hits_without_the_record_name_the_same_triangles(teapot, method):
+    """A frame's and a shadow ray's traces skip the winner's record (`record.raw_hits`):
+    the same triangle and hit for every ray, ``t`` the traversal's own (within rounding of
+    the recomputed one), ``u = v = 0``."""
+    import jax.numpy as jnp
+    from jaxcgt import TraceConfig
+    from jaxcgt._src.query import trace
+    mesh, grid, o, d = teapot
+    o, d = jnp.asarray(o[:2048]), jnp.asarray(d[:2048])
+    t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+    cfg = TraceConfig(method=method)
+    full, _, _ = trace(grid, o, d, t0, t1, cfg)
+    raw, _, _ = trace(grid, o, d, t0, t1, cfg, record=False)
+    hit = np.asarray(full.prim) >= 0
+    assert 0 < hit.sum() < len(hit)
+    np.testing.assert_array_equal(np.asarray(raw.prim), np.asarray(full.prim))
+    np.testing.assert_allclose(np.asarray(raw.t)[hit], np.asarray(full.t)[hit], rtol=1e-4)
+    assert np.all(np.isinf(np.asarray(raw.t)[~hit]))
+    assert not np.asarray(raw.u).any() and not np.asarray(raw.v).any()
+    assert np.asarray(full.u)[hit].any()

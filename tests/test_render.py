@@ -75,3 +75,18 @@ def test_cli_rejects_unknown_scene(tmp_path):
     r = subprocess.run([sys.executable, "-m", "jaxcgt.cli", "render", "nope", "-o",
                         str(tmp_path / "x.png")], capture_output=True, text=True)
     assert r.returncode != 0 and "neither a built-in scene" in r.stderr
+
+
+def test_an_image_is_the_one_its_buffers_give():
+    """`render_frame` makes a raycast image straight from its hits (one pass, no stored
+    surface record) and a full frame without the buffers' extras; both are bit for bit
+    the ``rgb`` buffer of `render_buffers`, on one device and on two."""
+    anim = jaxcgt.builtin_animation("marbles")
+    frame = anim.frame(0.4)
+    for mode in ("raycast", "full"):
+        for devices in (1, 2):
+            img = jaxcgt.render_frame(anim.scene, frame, 64, 48, mode=mode, devices=devices)
+            buf = jaxcgt.render_buffers(anim.scene, frame, 64, 48, mode=mode, devices=devices)
+            assert np.asarray(buf["hit"]).any() and not np.asarray(buf["hit"]).all()
+            np.testing.assert_array_equal(np.asarray(img), np.asarray(buf["rgb"]),
+                                          f"{mode}, {devices} device(s)")
