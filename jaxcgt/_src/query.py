@@ -27,7 +27,8 @@ from .grid import Grid
 from .hits import Hits
 from .record import differentiable_hits
 
-__all__ = ["intersect", "occluded", "trace", "ray_bucket", "METHODS", "PACKET_SIZES"]
+__all__ = ["intersect", "occluded", "trace", "run_query", "ray_bucket", "METHODS",
+           "PACKET_SIZES"]
 
 
 def _concrete(x) -> bool:
@@ -283,9 +284,9 @@ def _differentiated(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-def _query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
-           surface=False, record=True):
-    """Shared by `intersect` and `occluded`: checks, the traversal on non-differentiated
+def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
+              surface=False, record=True):
+    """Shared by `intersect`, `occluded` and a bare mesh's `render`: checks, the traversal on non-differentiated
     inputs, the winners re-intersected where derivatives (or the surface) are wanted, the
     padding trimmed. Returns ``(hits, stats, code)``; without ``record`` (and no
     derivatives or surface wanted) the hits are `record.raw_hits`."""
@@ -372,7 +373,7 @@ def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     """
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
-    hits, st, code = _query(grid, origins, directions, tmin, tmax, errors, config, False,
+    hits, st, code = run_query(grid, origins, directions, tmin, tmax, errors, config, False,
                             stats, surface)
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
@@ -391,7 +392,7 @@ def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     """
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
-    hits, _, code = _query(grid, origins, directions, tmin, tmax, errors, config, True)
+    hits, _, code = run_query(grid, origins, directions, tmin, tmax, errors, config, True)
     if code is None and not _differentiated(hits.prim):     # on the host: no program per N
         return jax.device_put(np.asarray(hits.prim) >= 0)
     return _finish(code, errors, hits.prim >= 0)

@@ -31,7 +31,7 @@ from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise
 from .build import build_checked, build_grid
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
-from .query import _query, trace
+from .query import run_query, trace
 from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
 from .shading import (shade, shade_eye_light, shade_eye_light_scene, shadow_rays, surface,
                       vertex_normals)
@@ -422,6 +422,6 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     o, d = _primary(camera, width, height, config.packet_size)
     # the checks and traversal of `intersect`, without the winners' record (the eye light
     # needs only which triangle each ray hit)
-    hits = _query(grid, o, d, 0.0, jnp.inf, "raise", config, False, record=False)[0]
+    hits = run_query(grid, o, d, 0.0, jnp.inf, "raise", config, False, record=False)[0]
     rgb = shade_eye_light(grid, d, hits)
     return untile(rgb, width, height, config.packet_size)
