@@ -286,9 +286,9 @@ def _differentiated(*trees) -> bool:
 
 def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
               surface=False, record=True):
-    """Shared by `intersect`, `occluded` and a bare mesh's `render`: checks, the traversal on non-differentiated
-    inputs, the winners re-intersected where derivatives (or the surface) are wanted, the
-    padding trimmed. Returns ``(hits, stats, code)``; without ``record`` (and no
+    """Shared by `intersect`, `occluded` and a bare mesh's `render`: checks, the traversal
+    on non-differentiated inputs, the winners re-intersected where derivatives (or the
+    surface) are wanted, the padding trimmed. Returns ``(hits, stats, code)``; without ``record`` (and no
     derivatives or surface wanted) the hits are `record.raw_hits`."""
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
@@ -373,8 +373,8 @@ def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     """
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
-    hits, st, code = run_query(grid, origins, directions, tmin, tmax, errors, config, False,
-                            stats, surface)
+    hits, st, code = run_query(grid, origins, directions, tmin, tmax, errors, config,
+                               False, stats, surface)
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
 
 

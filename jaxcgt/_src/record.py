@@ -20,8 +20,8 @@ from .numerics import max_last, safe_normalize, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
                        permute_xyz, pick_xyz, ray_dir, split_tris, split_xyz)
 
-__all__ = ["finish_hits", "raw_hits", "frame_tris", "winner_triangles", "stand_in", "moller_trumbore",
-           "differentiable_hits"]
+__all__ = ["finish_hits", "raw_hits", "frame_tris", "winner_triangles", "stand_in",
+           "moller_trumbore", "differentiable_hits"]
 
 
 def frame_tris(tris, perm):
