@@ -44,7 +44,7 @@ from .grid import CELL_EPS
 from .hits import closest, merge
 from .record import finish_hits, raw_hits
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
-                       pick_xyz as _pick, ray_dir, split_tris)
+                       pick_xyz, ray_dir, split_tris)
 
 __all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
 
@@ -99,7 +99,7 @@ def _grid_rays(grid, o, d, tmin, tmax, active):
     dg = [d3[i] * grid.inv_cell[i] for i in range(3)]
     tin, tout, inside = clip_axes(og, dg, tmin, tmax, [res[i] for i in range(3)])
     kz = dominant_axis(d3)
-    bin_ = kz * 2 + (_pick(d3, kz) < 0).astype(jnp.int32)
+    bin_ = kz * 2 + (pick_xyz(d3, kz) < 0).astype(jnp.int32)
     return o3, d3, og, dg, tin, tout, inside & active, kz, bin_
 
 
@@ -141,9 +141,9 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
     sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
     U = jnp.where(K == 0, 1, 0)
     V = jnp.where(K == 2, 1, 2)
-    dk = _pick(dg, K) * sgn
-    su = _pick(dg, U) / jnp.where(dk > 0, dk, 1.0)
-    sv = _pick(dg, V) / jnp.where(dk > 0, dk, 1.0)
+    dk = pick_xyz(dg, K) * sgn
+    su = pick_xyz(dg, U) / jnp.where(dk > 0, dk, 1.0)
+    sv = pick_xyz(dg, V) / jnp.where(dk > 0, dk, 1.0)
     ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
     live = reach & ok
     again = two_pass & (rank == 0) & (second_votes > 0)     # a second walk will follow
@@ -172,8 +172,8 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
     j_last = jnp.where(coherent, j_last, -1.0)
     # every ray in the packet's shear frame (kz = K; the others are not traced here)
     perm = jnp.stack([(K + 1) % 3, (K + 2) % 3, K])
-    d_p = [_pick(d3, perm[i])[None] for i in range(3)]
-    o_p = [_pick(o3, perm[i])[None] for i in range(3)]
+    d_p = [pick_xyz(d3, perm[i])[None] for i in range(3)]
+    o_p = [pick_xyz(o3, perm[i])[None] for i in range(3)]
     sh = [d_p[0] / d_p[2], d_p[1] / d_p[2], 1.0 / d_p[2]]
     # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU
     setup = _Setup(o_p=o_p, sh=sh, d_p=ray_dir(d_p), perm=perm, tmin=tmin, tmax=tmax,
@@ -188,14 +188,14 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
     """The slices and the incremental overlap box of the ``live`` rays' segments
     ``[tin, tout]`` through the grid ``[0, res]`` (grid coordinates as 3 per-axis arrays,
     axes K, U, V)."""
-    dk = _pick(dg, K) * sgn
-    su = _pick(dg, U) / jnp.where(dk > 0, dk, 1.0)
-    sv = _pick(dg, V) / jnp.where(dk > 0, dk, 1.0)
+    dk = pick_xyz(dg, K) * sgn
+    su = pick_xyz(dg, U) / jnp.where(dk > 0, dk, 1.0)
+    sv = pick_xyz(dg, V) / jnp.where(dk > 0, dk, 1.0)
     nK = res[K]
     kc = lambda p: jnp.where(sgn > 0, p, nK - p)                     # noqa: E731
     tin_s = jnp.where(live, tin, 0.0)
     tout_s = jnp.where(live, tout, 0.0)
-    at = lambda t, k: _pick(og, k) + t * _pick(dg, k)                # noqa: E731
+    at = lambda t, k: pick_xyz(og, k) + t * pick_xyz(dg, k)                # noqa: E731
     kin, kout = kc(at(tin_s, K)), kc(at(tout_s, K))
     uin, uout, vin, vout = at(tin_s, U), at(tout_s, U), at(tin_s, V), at(tout_s, V)
     big = jnp.float32(3e38)

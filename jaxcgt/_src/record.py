@@ -18,7 +18,8 @@ from .hits import Hits
 from .mesh import vertex_normals
 from .numerics import max_last, safe_normalize, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
-                       permute_xyz, pick_xyz, ray_dir, split_tris, split_xyz)
+                       original_barycentrics, permute_xyz, pick_xyz, ray_dir, split_tris,
+                       split_xyz)
 
 __all__ = ["finish_hits", "raw_hits", "frame_tris", "winner_triangles", "stand_in",
            "moller_trumbore", "differentiable_hits"]
@@ -53,10 +54,7 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     dd[3] = jnp.zeros_like(dd[3])
     t_own, b1, b2 = intersect_canonical(o_p, shear, -jnp.inf, jnp.inf, tri_p, dd, n_p,
                                         precise=True)
-    order = split_xyz(grid.tri_order[p])
-    w = (1.0 - b1 - b2, b1, b2)
-    u = sum(jnp.where(order[i] == 1, w[i], 0.0) for i in range(3))
-    v = sum(jnp.where(order[i] == 2, w[i], 0.0) for i in range(3))
+    u, v = original_barycentrics(grid.tri_order[p], b1, b2)
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),
                 u=jnp.where(hit, u, 0.0), v=jnp.where(hit, v, 0.0))

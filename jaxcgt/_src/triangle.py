@@ -233,10 +233,12 @@ def canonical_triangles(tris):
 
 
 def original_barycentrics(order, b1, b2):
-    """Map weights of canonical vertices back to ``(u, v)`` of original vertices 1 and 2."""
-    w = jnp.stack([1.0 - b1 - b2, b1, b2], axis=-1)
-    u = jnp.sum(jnp.where(order == 1, w, 0.0), axis=-1)
-    v = jnp.sum(jnp.where(order == 2, w, 0.0), axis=-1)
+    """Map weights of canonical vertices back to ``(u, v)`` of original vertices 1 and 2
+    (``order (..., 3)``, see `canonical_triangles`). Per slot, not stacked and reduced over
+    an axis of 3 (see `record.finish_hits`)."""
+    w = (1.0 - b1 - b2, b1, b2)
+    u = sum(jnp.where(order[..., i] == 1, w[i], 0.0) for i in range(3))
+    v = sum(jnp.where(order[..., i] == 2, w[i], 0.0) for i in range(3))
     return u, v
 
 
