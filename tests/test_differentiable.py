@@ -232,3 +232,26 @@ def test_buffers_at_misses_are_zero_with_zero_gradient(view, degenerate_face_0):
         for key in ("rgb", "alpha"):
             g = jax.grad(lambda vv: loss(vv, key, False, True)[0])(verts)
             assert bool(jnp.all(g == 0)), key
+
+
+def test_a_fence_changes_no_value_and_no_derivative():
+    """`numerics.fence` (what keeps XLA from recomputing a chain in every consumer) is the
+    identity in value, in both derivative modes, under vmap, and for NaN, inf and -0; its
+    conditional survives compilation (else it fences nothing)."""
+    from jaxcgt._src.numerics import fence
+    x = jnp.asarray([np.nan, np.inf, -0.0, 1.5, -3.0], jnp.float32)
+    tree = (x, jnp.arange(5), x > 0)
+    for got, want in zip(jax.jit(fence)(tree), tree):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert np.signbit(np.asarray(jax.jit(fence)(x))[2])
+    f = lambda a: jnp.sum(jnp.sin(fence(a * a)))                 # noqa: E731
+    a = jnp.linspace(-1.0, 2.0, 7)
+    want = 2 * a * jnp.cos(a * a)
+    np.testing.assert_allclose(jax.grad(f)(a), want, rtol=1e-6)
+    np.testing.assert_allclose(jax.jvp(f, (a,), (jnp.ones_like(a),))[1], jnp.sum(want),
+                               rtol=1e-6)
+    key = jnp.zeros(3)
+    np.testing.assert_allclose(jax.vmap(lambda r: fence(r * 2.0, key))(a[:, None] + key),
+                               2.0 * (a[:, None] + key))
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda r: fence(r * r, key)))(a), 2 * a)
+    assert "conditional" in jax.jit(fence).lower(x).compile().as_text()

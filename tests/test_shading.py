@@ -237,3 +237,52 @@ def test_smooth_normals_interpolate_and_flat_materials_do_not():
     err_f = np.linalg.norm(ng - p / np.linalg.norm(p, axis=1, keepdims=True), axis=1)
     assert err_s.mean() < 0.5 * err_f.mean()
     assert np.all(np.sum(ns * ng, 1) > 0)                   # both face the viewer
+
+
+def test_shading_in_parts_is_the_radiance_formula_light_by_light():
+    """`shade_terms` splits the radiance into the ambient base and each light's term
+    (module docstring, here in float64 NumPy), and `combine` adds the terms weighed by
+    visibility; a miss is the background with no light term."""
+    from jaxcgt._src.shading import combine, shade_terms
+    mat = jaxcgt.Material(diffuse=(0.7, 0.5, 0.3), specular=(0.3, 0.3, 0.3), shininess=20.0)
+    mesh = jaxcgt.load_mesh(shared_scene("keenan_spot", "spot_triangulated.obj"))
+    scene, verts = jaxcgt.make_scene([(mesh, mat)], ambient=(0.1, 0.1, 0.1),
+                                     background=(0.2, 0.3, 0.4))
+    grid = jaxcgt.build_grid(verts, scene.faces)
+    lo, hi = np.asarray(grid.lo), np.asarray(grid.hi)
+    lpos = hi + (hi - lo) * np.array([[0.5, 1.0, 0.2], [-2.0, 0.3, 1.0]])
+    lights = jaxcgt.point_lights(lpos, [[2.0, 2.0, 2.0], [1.0, 0.5, 0.25]])
+    o, d = jaxcgt.view_camera(lo, hi).rays(32, 32, 8)
+    surf = jaxcgt.surface(scene, verts, o, d, jaxcgt.intersect(grid, o, d).prim)
+    hit = np.asarray(surf.hit)
+    assert hit.any() and not hit.all()
+    base, terms = (np.asarray(x, np.float64) for x in shade_terms(scene, surf, d, lights))
+    assert terms.shape == (o.shape[0], 2, 3)
+    np.testing.assert_array_equal(terms[~hit], 0.0)
+    np.testing.assert_array_equal(base[~hit], np.broadcast_to(np.float32([0.2, 0.3, 0.4]),
+                                                             base[~hit].shape))
+    kd, ks = np.array(mat.diffuse), np.array(mat.specular)
+    np.testing.assert_allclose(base[hit], np.broadcast_to(kd * 0.1, base[hit].shape), rtol=1e-6)
+    p, n, ng = (np.asarray(x, np.float64)[hit] for x in (surf.position, surf.shading,
+                                                          surf.geometric))
+    view = -np.asarray(d, np.float64)[hit]
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    lit_any = False
+    for k in range(2):
+        to_l = lpos[k] - p
+        r = np.linalg.norm(to_l, axis=1, keepdims=True)
+        ldir = to_l / r
+        ndl = np.sum(n * ldir, axis=1, keepdims=True)
+        lit = (ndl > 0) & (np.sum(ng * ldir, axis=1, keepdims=True) > 0)
+        h = ldir + view
+        h /= np.linalg.norm(h, axis=1, keepdims=True)
+        ndh = np.maximum(np.sum(n * h, axis=1, keepdims=True), 0.0)
+        want = np.where(lit, np.asarray(lights.intensity[k]) / r ** 2
+                        * (kd * ndl + ks * ndh ** 20.0), 0.0)
+        np.testing.assert_allclose(terms[hit, k], want, rtol=2e-4, atol=1e-6)
+        lit_any |= lit.any()
+    assert lit_any
+    vis = (np.random.default_rng(0).random((o.shape[0], 2)) < 0.5).astype(np.float32)
+    rgb = np.asarray(combine(*shade_terms(scene, surf, d, lights), vis), np.float64)
+    np.testing.assert_allclose(rgb, base + np.sum(vis[..., None] * terms, axis=1), rtol=1e-6,
+                               atol=1e-7)

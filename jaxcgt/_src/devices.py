@@ -171,8 +171,9 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
 PIXEL_CHUNK = 4096
 
 
-def pixel_plan(n: int, mesh):
-    """``(chunk, mesh)`` for the per-pixel stages of ``n`` rays over the device ``mesh``.
+def pixel_plan(n: int, mesh, multiple: int = 1):
+    """``(chunk, mesh)`` for the per-pixel stages of ``n`` rays over the device ``mesh``,
+    ``chunk`` a multiple of ``multiple`` (a power of two: a frame's rays per packet).
 
     Surface and shading run as a loop over chunks of ``chunk`` rows, the same compiled
     chunk on any number of devices: XLA compiles a whole-array stage differently for
@@ -180,10 +181,10 @@ def pixel_plan(n: int, mesh):
     chunk keeps the image bit-identical. The chunks are split over ``mesh`` when they
     divide evenly (else the stage runs on one device); ``(None, None)`` when no chunk
     divides ``n`` (whole-array stages)."""
-    chunk = PIXEL_CHUNK
-    while chunk > 8 and (n % chunk or n // chunk < 16):
+    chunk = max(PIXEL_CHUNK, multiple)
+    while chunk > max(8, multiple) and (n % chunk or n // chunk < 16):
         chunk //= 2
-    if n % chunk:
+    if n % chunk or chunk % multiple:
         return None, None
     ok = mesh is not None and (n // chunk) % mesh.size == 0
     return chunk, (mesh if ok else None)

@@ -2,6 +2,7 @@
 
 import functools
 
+import jax
 import jax.numpy as jnp
 
 EPS = 1e-12
@@ -59,3 +60,23 @@ def next_bucket(n: int) -> int:
     if k <= 0:
         return n
     return -(-n >> k) << k
+
+
+def fence(tree, key=None):
+    """``tree`` unchanged, its arrays computed once here (in value and derivatives).
+
+    XLA:CPU fuses a long elementwise chain into each of its consumers and recomputes it in
+    every one of them: a frame's shading in the same pass as its surface record ran 140
+    against 69 ms fenced (Marbles, 1024x1024). `jax.lax.optimization_barrier` does not stop
+    it on the CPU (XLA drops the barrier before fusing); the operands of a conditional are
+    always materialised. Its predicate, from ``key`` (any array; default the first of
+    ``tree``), is true for every value but not a constant XLA can fold (the two branches
+    must differ, or XLA merges them). Under `vmap` ``key`` must not be batched (say an
+    array closed over), or the conditional becomes a select and fences nothing."""
+    leaves = jax.tree.leaves(tree)
+    key = leaves[0] if key is None and leaves else key
+    if key is None or not jnp.size(key):
+        return tree
+    first = jnp.ravel(key)[0].astype(jnp.float32)
+    always = (jax.lax.bitcast_convert_type(first, jnp.int32) | 1) != 0
+    return jax.lax.cond(always, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), tree)

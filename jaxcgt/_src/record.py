@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
 from .hits import Hits
 from .mesh import vertex_normals
-from .numerics import max_last, safe_normalize, sum_last
+from .numerics import fence, max_last, safe_normalize, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
                        original_barycentrics, permute_xyz, pick_xyz, ray_dir, split_tris,
                        split_xyz)
@@ -30,14 +31,39 @@ def frame_tris(tris, perm):
     return split_tris(permute_xyz(tris, perm[..., None, :]))
 
 
+#: rays per chunk of `finish_hits`: fenced chunks of 8,192-16,384 rays, small enough for
+#: the cache, ran 530K rays in 17 ms against 29 for the whole batch at once (Marbles, one
+#: device); fenced whole-batch arrays went to memory and back (50 ms)
+RECORD_CHUNK = 8192
+
+
 def finish_hits(grid, origins, directions, t, prim) -> Hits:
     """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss).
 
     ``t`` is recomputed for the winner in the ray's own shear frame (the frame every method
     tests it in), precisely (`triangle.intersect_canonical`), and carries derivatives
-    without the traversal's loop. Written per coordinate, with selects for the frame's
-    permutation: the same arithmetic through ``(N, 3)`` gathers (`take_along_axis`) and
-    reductions over an axis of 3 took 31 against 21 ms for 512K rays (one device)."""
+    without the traversal's loop. Rays go through in chunks of `RECORD_CHUNK`."""
+    n, c = t.shape[0], RECORD_CHUNK
+    if n <= c:
+        return _finish(grid, origins, directions, t, prim)
+    rays = (origins, directions, t, prim)
+
+    def chunk(i, out):       # the last chunk overlaps the one before (no padded copies)
+        start = jnp.minimum(i * c, n - c)
+        h = _finish(grid, *(lax.dynamic_slice_in_dim(a, start, c) for a in rays))
+        return jax.tree.map(lambda a, b: lax.dynamic_update_slice_in_dim(a, b, start, 0),
+                            out, h)
+    shapes = jax.eval_shape(lambda: _finish(grid, *rays))
+    out = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return lax.fori_loop(0, -(-n // c), chunk, out)
+
+
+def _finish(grid, origins, directions, t, prim) -> Hits:
+    """`finish_hits` of one chunk. Written per coordinate, with selects for the frame's
+    permutation (the same arithmetic through ``(N, 3)`` gathers, `take_along_axis`, and
+    reductions over an axis of 3 took 31 against 21 ms for 512K rays, one device), and
+    fenced (`numerics.fence`) between the frame's values and the test, which XLA
+    otherwise recomputes in each of about 17 fusions (611 against 435 flops a ray)."""
     hit = prim >= 0
     p = jnp.maximum(prim, 0)
     o3, d3 = split_xyz(origins), split_xyz(directions)
@@ -52,6 +78,7 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
     dd = ray_dir(d_p)
     dd[3] = jnp.zeros_like(dd[3])
+    o_p, shear, tri_p, n_p, dd = fence((o_p, shear, tri_p, n_p, dd), grid.tris)
     t_own, b1, b2 = intersect_canonical(o_p, shear, -jnp.inf, jnp.inf, tri_p, dd, n_p,
                                         precise=True)
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)

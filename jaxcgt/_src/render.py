@@ -31,10 +31,11 @@ from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise
 from .build import build_checked, build_grid
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
+from .numerics import fence
 from .query import run_query, trace
 from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
-from .shading import (shade, shade_eye_light, shade_eye_light_scene, shadow_rays, surface,
-                      vertex_normals)
+from .shading import (combine, shade_eye_light, shade_eye_light_scene, shade_terms,
+                      shadow_rays, surface, vertex_normals)
 from .visibility import attach
 
 __all__ = ["render", "render_frame", "render_buffers", "render_tiled", "check_frame",
@@ -140,26 +141,49 @@ def _undeal_lights(occluded, inverse, packet):
     return occluded.reshape(lights, -1, packet)[:, inverse].reshape(-1)
 
 
-def _shade_body(scene, frame, surf, d, vis, mode):
-    if mode == "raycast":
-        return shade_eye_light_scene(scene, surf, d)
-    return shade(scene, surf, d, frame.lights, vis)
+@functools.partial(jax.jit, static_argnames=("packet", "shadows", "records", "chunk",
+                                             "devmesh"))
+def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk=None,
+                 devmesh=None):
+    """A full frame's pixels up to its shadow rays, in one pass over them: ``(base, terms,
+    record, shadow rays)``, the radiance in parts (`shade_terms`, ``(N, 3)`` and ``(N, L,
+    3)``), the surface record (``t (N,)`` only, unless ``records``) and, with
+    ``shadows``, the shadow rays ``(L * N, ...)`` in tile-major order (`shadow_rays` with
+    ``packet``, made chunk by chunk on the rows each device shades). The record and the
+    shading were two passes, the whole record stored by one and read by the other."""
+    extent = jnp.max(grid.hi - grid.lo)
+    nl = frame.lights.count
 
+    def body(sc, fr, nv, ext, o, d, p):
+        surf = fence(surface(sc, fr.vertices, o, d, p, nv), sc.faces)
+        base, terms = shade_terms(sc, surf, d, fr.lights)
+        rays = None
+        if shadows:
+            c = p.shape[0]
+            so, sd, t0, t1, _ = shadow_rays(surf, fr.lights, ext, packet)
+            rays = (so.reshape(c, nl, 3), sd.reshape(c, nl, 3), t0.reshape(c, nl),
+                    t1.reshape(c, nl))
+        return base, terms, (surf if records else surf.t), rays
 
-@functools.partial(jax.jit, static_argnames=("mode", "packet", "chunk", "devmesh"))
-def _surface_and_shadow_rays(scene, frame, grid, o, d, prim, mode, packet, chunk=None,
-                             devmesh=None):
-    """Surface record, and shadow rays ``(L * N, ...)`` in tile-major order
-    (`shadow_rays` with ``packet``: computed on the rows each device shaded)."""
+    normals = vertex_normals(frame.vertices, scene.faces)
+    args = ((scene, frame, normals, extent), (o, d, prim))
     if chunk is None:
-        surf = surface(scene, frame.vertices, o, d, prim)
+        base, terms, rec, rays = body(*args[0], *args[1])
     else:
-        normals = vertex_normals(frame.vertices, scene.faces)
-        surf = by_pixel(lambda sc, fr, nv, o, d, p: surface(sc, fr.vertices, o, d, p, nv),
-                        chunk, devmesh, (scene, frame, normals), (o, d, prim))
-    if mode != "full":
-        return surf, None
-    return surf, shadow_rays(surf, frame.lights, jnp.max(grid.hi - grid.lo), packet)
+        base, terms, rec, rays = by_pixel(body, chunk, devmesh, *args)
+    if rays is not None:             # (N, L, ...) rows, tile-major within: flat (L * N, ...)
+        rays = tuple(x.reshape((-1,) + x.shape[2:]) for x in rays)
+    return base, terms, rec, rays
+
+
+@functools.partial(jax.jit, static_argnames=("lights", "packet"))
+def _combine(base, terms, occluded, lights, packet):
+    """A full frame's radiance: `combine` with the tile-major shadow results (None: every
+    light visible)."""
+    if occluded is None:
+        return combine(base, terms)
+    occ = occluded.reshape(-1, lights, packet).swapaxes(1, 2).reshape(-1, lights)
+    return combine(base, terms, 1.0 - occ.astype(base.dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
@@ -182,17 +206,16 @@ def _light_major(occluded, lights, packet):
     return occluded.reshape(-1, lights, packet).swapaxes(0, 1).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "chunk", "devmesh"))
-def _shade(scene, frame, surf, d, occluded, mode, chunk=None, devmesh=None):
-    n = surf.t.shape[0]
-    vis = None if occluded is None else 1.0 - occluded.reshape(-1, n).astype(jnp.float32)
+@functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
+def _raycast_buffers(scene, frame, o, d, prim, chunk=None, devmesh=None):
+    """A raycast frame's ``(rgb, Surface)``: the whole record, and the eye light from it."""
+    def body(sc, fr, nv, o, d, p):
+        surf = surface(sc, fr.vertices, o, d, p, nv)
+        return shade_eye_light_scene(sc, surf, d), surf
+    normals = vertex_normals(frame.vertices, scene.faces)
     if chunk is None:
-        return _shade_body(scene, frame, surf, d, vis, mode)
-    if vis is None:
-        return by_pixel(lambda sc, fr, su, dd: _shade_body(sc, fr, su, dd, None, mode),
-                        chunk, devmesh, (scene, frame), (surf, d))
-    return by_pixel(lambda sc, fr, su, dd, v: _shade_body(sc, fr, su, dd, v.T, mode),
-                    chunk, devmesh, (scene, frame), (surf, d, vis.T))
+        return body(scene, frame, normals, o, d, prim)
+    return by_pixel(body, chunk, devmesh, (scene, frame, normals), (o, d, prim))
 
 
 def _frame_code(grid, frame):
@@ -205,7 +228,7 @@ def _frame_code(grid, frame):
     return code | jnp.where(bad_cam | bad_lights, ResultCode.BAD_FRAME, 0)
 
 
-def _frame_pixel_plan(n, grid, tree, devices):
+def _frame_pixel_plan(n, grid, tree, devices, packet):
     """`pixel_plan` for a frame of ``n`` rays, or ``(None, None)`` (whole-array stages on
     one device) under an outer trace (``tree``: any pytree whose tracers rule it out).
     With several processes each shades the whole frame."""
@@ -213,7 +236,7 @@ def _frame_pixel_plan(n, grid, tree, devices):
     if traced:
         return None, None
     devmesh = device_mesh(devices) if jax.process_count() == 1 else None
-    return pixel_plan(n, devmesh)
+    return pixel_plan(n, devmesh, packet)
 
 
 def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: RenderConfig,
@@ -246,7 +269,8 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     P = config.packet_size
     n = int(np.prod(padded_size(int(width), int(height), P)))
     packet = P * P
-    chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices)
+    chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices,
+                                       packet)
     deal = _dealing(n, packet, devmesh, config.tiles)
     o, d = _primary(frame.camera, int(width), int(height), P,
                     None if deal is None else deal[0])
@@ -259,17 +283,24 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
                        record=False)
     prim = lap("primary", hits.prim)
     occ = None
-    if config.mode == "raycast" and not records:      # the image and t, in one pass
-        rgb, surf = _raycast_pixels(scene, frame, o, d, prim, chunk, devmesh)
+    if config.mode == "raycast":
+        if records:
+            rgb, surf = _raycast_buffers(scene, frame, o, d, prim, chunk, devmesh)
+        else:                                             # the image and t, in one pass
+            rgb, surf = _raycast_pixels(scene, frame, o, d, prim, chunk, devmesh)
     else:
-        surf, srays = _surface_and_shadow_rays(scene, frame, grid, o, d, prim, config.mode,
-                                               packet, chunk, devmesh)
-        if config.mode == "full" and config.shadows and frame.lights.count > 0:
+        nl = frame.lights.count
+        shadows = config.shadows and nl > 0
+        base, terms, surf, srays = _full_pixels(scene, frame, grid, o, d, prim, packet,
+                                                shadows, records, chunk, devmesh)
+        if shadows:
             lap("shade", srays)
-            so, sd, t0, t1, _ = (f32(x) for x in srays)
+            so, sd, t0, t1 = (f32(x) for x in srays)
             occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
-            occ = lap("shadows", _light_major(occ, frame.lights.count, packet))
-        rgb = _shade(scene, frame, surf, d, occ, config.mode, chunk, devmesh)
+            occ = lap("shadows", occ)
+        rgb = _combine(base, terms, occ, nl, packet)
+        if occ is not None and records:
+            occ = _light_major(occ, nl, packet)
     code = None
     traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((frame, grid)))
     if traced or errors == "return":

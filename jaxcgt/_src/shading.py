@@ -24,11 +24,12 @@ import jax
 import jax.numpy as jnp
 
 from .mesh import vertex_normals
-from .numerics import max_last, safe_div, safe_norm, safe_normalize, sum_last
+from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_last
 from .record import moller_trumbore, stand_in
 
 __all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
-           "shade", "shade_eye_light_scene", "shade_eye_light", "SHADOW_TMAX"]
+           "shade", "shade_terms", "combine", "shade_eye_light_scene", "shade_eye_light",
+           "SHADOW_TMAX"]
 
 #: shadow rays run from the light (t = 0) to just above the shaded point (t = 1)
 SHADOW_TMAX = 1.0
@@ -78,7 +79,8 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
     tri, o, d = stand_in(hit, vertices[f], origins, directions)
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
-    t, b1, b2, e1, e2 = moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det))
+    t, b1, b2, e1, e2 = fence(moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det)),
+                              scene.faces)
     b0 = 1.0 - b1 - b2
     pos = b0[:, None] * v0 + b1[:, None] * v1 + b2[:, None] * v2
     ng = safe_normalize(jnp.cross(e1, e2))
@@ -196,9 +198,12 @@ def _safe_pow(x, s):
     return jnp.where(pos, jnp.where(pos, x, 1.0) ** s, 0.0)
 
 
-def shade(scene, surf: Surface, directions, lights, visibility=None):
-    """``(N, 3)`` radiance (see the module docstring); ``visibility (L, N)`` in [0, 1]
-    (None: every light visible, no shadows)."""
+def shade_terms(scene, surf: Surface, directions, lights):
+    """The radiance of the module docstring in parts: ``(base (N, 3), terms (N, L, 3))``,
+    ``base`` the ambient term (the background at a miss) and ``terms[:, l]`` light ``l``'s
+    contribution were it visible (0 at a miss). A frame computes them in the pass that
+    makes the surface record and its shadow rays, and `combine` adds the visible terms
+    once the shadow rays are traced: the record itself is never stored."""
     mats = scene.materials
     m = surf.material
     kd = mats.diffuse[m] * texture_lookup(mats, m, surf.uv)
@@ -208,7 +213,9 @@ def shade(scene, surf: Surface, directions, lights, visibility=None):
     shin = mats.shininess[m][:, None]
     n = surf.shading
     view = -safe_normalize(directions)
-    rgb = kd * scene.ambient
+    kd, ks, shin, view = fence((kd, ks, shin, view), scene.faces)
+    h3 = surf.hit[:, None]
+    terms = []
     for k in range(lights.count):
         to_l = lights.position[k][None] - surf.position
         r = safe_norm(to_l)
@@ -219,10 +226,29 @@ def shade(scene, surf: Surface, directions, lights, visibility=None):
         hv = safe_normalize(ldir + view)
         spec = jnp.where(lit[:, None], _safe_pow(_dot(n, hv)[:, None], shin), 0.0)
         e = lights.intensity[k][None] * safe_div(1.0, r * r)[:, None]
+        terms.append(jnp.where(h3, e * (kd * ndl + ks * spec), 0.0))
+    base = jnp.where(h3, kd * scene.ambient, scene.background)
+    shape = base.shape[:1] + (0, 3)
+    return base, (jnp.stack(terms, 1) if terms else jnp.zeros(shape, base.dtype))
+
+
+def combine(base, terms, visibility=None):
+    """``(N, 3)`` radiance from `shade_terms`' parts: ``base`` plus each light's term
+    times its ``visibility (N, L)`` in [0, 1] (None: every light visible)."""
+    rgb = base
+    for k in range(terms.shape[1]):
+        term = terms[:, k]
         if visibility is not None:
-            e = e * visibility[k][:, None]
-        rgb = rgb + e * (kd * ndl + ks * spec)
-    return jnp.where(surf.hit[:, None], rgb, scene.background)
+            term = visibility[:, k][:, None] * term
+        rgb = rgb + term
+    return rgb
+
+
+def shade(scene, surf: Surface, directions, lights, visibility=None):
+    """``(N, 3)`` radiance (see the module docstring); ``visibility (L, N)`` in [0, 1]
+    (None: every light visible, no shadows)."""
+    base, terms = shade_terms(scene, surf, directions, lights)
+    return combine(base, terms, None if visibility is None else visibility.T)
 
 
 def _eye_light(albedo, normal, directions, hit, background):
