@@ -34,8 +34,8 @@ from .mesh import Mesh, check_vertices, is_trimesh
 from .numerics import fence
 from .query import run_query, trace
 from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
-from .shading import (combine, shade_eye_light, shade_eye_light_scene, shade_terms,
-                      shadow_rays, surface, vertex_normals)
+from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
+                      shade_terms, shadow_rays, surface)
 from .visibility import attach
 
 __all__ = ["render", "render_frame", "render_buffers", "render_tiled", "check_frame",
@@ -154,8 +154,8 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
     extent = jnp.max(grid.hi - grid.lo)
     nl = frame.lights.count
 
-    def body(sc, fr, nv, ext, o, d, p):
-        surf = fence(surface(sc, fr.vertices, o, d, p, nv), sc.faces)
+    def body(sc, fr, tb, ext, o, d, p):
+        surf = fence(surface(sc, fr.vertices, o, d, p, table=tb), sc.faces)
         base, terms = shade_terms(sc, surf, d, fr.lights)
         rays = None
         if shadows:
@@ -165,8 +165,7 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
                     t1.reshape(c, nl))
         return base, terms, (surf if records else surf.t), rays
 
-    normals = vertex_normals(frame.vertices, scene.faces)
-    args = ((scene, frame, normals, extent), (o, d, prim))
+    args = ((scene, frame, face_table(scene, frame.vertices), extent), (o, d, prim))
     if chunk is None:
         base, terms, rec, rays = body(*args[0], *args[1])
     else:
@@ -192,12 +191,13 @@ def _raycast_pixels(scene, frame, o, d, prim, chunk=None, devmesh=None):
     eye light in one pass over the pixels, keeping only what an image needs (the whole
     record, stored and read back by a second pass, cost 77 ms on Marbles at 1024x1024;
     shading normals, texture coordinates and vertex normals are not needed here)."""
-    def body(sc, fr, o, d, p):
-        surf = surface(sc, fr.vertices, o, d, p, geometric_only=True)
+    def body(sc, fr, tb, o, d, p):
+        surf = surface(sc, fr.vertices, o, d, p, geometric_only=True, table=tb)
         return shade_eye_light_scene(sc, surf, d), surf.t
+    table = face_table(scene, frame.vertices, geometric_only=True)
     if chunk is None:
-        return body(scene, frame, o, d, prim)
-    return by_pixel(body, chunk, devmesh, (scene, frame), (o, d, prim))
+        return body(scene, frame, table, o, d, prim)
+    return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim))
 
 
 @functools.partial(jax.jit, static_argnames=("lights", "packet"))
@@ -209,13 +209,13 @@ def _light_major(occluded, lights, packet):
 @functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
 def _raycast_buffers(scene, frame, o, d, prim, chunk=None, devmesh=None):
     """A raycast frame's ``(rgb, Surface)``: the whole record, and the eye light from it."""
-    def body(sc, fr, nv, o, d, p):
-        surf = surface(sc, fr.vertices, o, d, p, nv)
+    def body(sc, fr, tb, o, d, p):
+        surf = surface(sc, fr.vertices, o, d, p, table=tb)
         return shade_eye_light_scene(sc, surf, d), surf
-    normals = vertex_normals(frame.vertices, scene.faces)
+    table = face_table(scene, frame.vertices)
     if chunk is None:
-        return body(scene, frame, normals, o, d, prim)
-    return by_pixel(body, chunk, devmesh, (scene, frame, normals), (o, d, prim))
+        return body(scene, frame, table, o, d, prim)
+    return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim))
 
 
 def _frame_code(grid, frame):

@@ -27,7 +27,7 @@ from .mesh import vertex_normals
 from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_last
 from .record import moller_trumbore, stand_in
 
-__all__ = ["Surface", "surface", "vertex_normals", "texture_lookup", "shadow_rays",
+__all__ = ["Surface", "surface", "face_table", "vertex_normals", "texture_lookup", "shadow_rays",
            "shade", "shade_terms", "combine", "shade_eye_light_scene", "shade_eye_light",
            "SHADOW_TMAX"]
 
@@ -62,21 +62,40 @@ def _dot(a, b):
     return sum_last(a * b)
 
 
+def face_table(scene, vertices, normals=None, geometric_only: bool = False):
+    """``(F, K)`` per-face rows of what a hit on the face needs: its three vertices, and
+    unless ``geometric_only`` its three vertex normals (``normals``, default
+    `vertex_normals`), texture coordinates and colours, so that one gather of a row per
+    hit fetches them (a dozen gathers of 2-3 values each did; built once per frame and
+    differentiable like the vertices)."""
+    f = scene.faces
+    cols = [vertices[f].reshape(-1, 9)]
+    if not geometric_only:
+        vn = vertex_normals(vertices, f) if normals is None else normals
+        cols += [vn[f].reshape(-1, 9), scene.uvs[f].reshape(-1, 6)]
+        if scene.colors is not None:
+            cols.append(scene.colors[f].reshape(-1, 9))
+    return jnp.concatenate(cols, axis=1)
+
+
 def surface(scene, vertices, origins, directions, prim, normals=None,
-            geometric_only: bool = False) -> Surface:
+            geometric_only: bool = False, table=None) -> Surface:
     """Differentiable re-intersection of triangle ``prim (N,)`` (``-1``: miss) by the rays.
 
     At a miss (``hit = False``) ``t`` is inf and everything else is 0, with zero gradient:
     what is computed there is computed on a fixed stand-in triangle and ray, so nothing of
     the scene (face 0 included, however degenerate) reaches a miss's values or gradients.
     ``geometric_only``: no vertex normals, texture coordinates or colours (the shading
-    normal is the geometric one, ``uv`` 0): what a raycast image needs.
+    normal is the geometric one, ``uv`` 0): what a raycast image needs. ``table``: the
+    frame's `face_table` (made here when None; pass it when the rays come in chunks).
     """
     hit = prim >= 0
     h3 = hit[:, None]
     p = jnp.maximum(prim, 0)
-    f = scene.faces[p]
-    tri, o, d = stand_in(hit, vertices[f], origins, directions)
+    if table is None:
+        table = face_table(scene, vertices, normals, geometric_only)
+    row = table[p]
+    tri, o, d = stand_in(hit, row[:, :9].reshape(-1, 3, 3), origins, directions)
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
     t, b1, b2, e1, e2 = fence(moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det)),
@@ -94,19 +113,18 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
                        b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
                        position=keep(pos), geometric=keep(ng), shading=keep(ng),
                        uv=jnp.zeros_like(pos[:, :2]), material=m)
-    vn = vertex_normals(vertices, scene.faces) if normals is None else normals
-    n0, n1, n2 = (jnp.where(h3, vn[f[:, k]], ng) for k in range(3))
+    n0, n1, n2 = (jnp.where(h3, row[:, 9 + 3 * k:12 + 3 * k], ng) for k in range(3))
     ns_raw = b0[:, None] * n0 + b1[:, None] * n1 + b2[:, None] * n2
     ns = safe_normalize(ns_raw) * side
     # geometric normal where the material is flat, the interpolation degenerates or turns
     # the shading normal below the surface
     use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
     ns = jnp.where(use_ng[:, None], ng, ns)
-    uv_f = jnp.where(hit[:, None, None], scene.uvs[f], 0.0)
+    uv_f = jnp.where(hit[:, None, None], row[:, 18:24].reshape(-1, 3, 2), 0.0)
     uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
     color = None
     if scene.colors is not None:
-        c_f = jnp.where(hit[:, None, None], scene.colors[f], 0.0)
+        c_f = jnp.where(hit[:, None, None], row[:, 24:33].reshape(-1, 3, 3), 0.0)
         color = keep(b0[:, None] * c_f[:, 0] + b1[:, None] * c_f[:, 1]
                      + b2[:, None] * c_f[:, 2])
     return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
