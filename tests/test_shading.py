@@ -286,3 +286,17 @@ def test_shading_in_parts_is_the_radiance_formula_light_by_light():
     rgb = np.asarray(combine(*shade_terms(scene, surf, d, lights), vis), np.float64)
     np.testing.assert_allclose(rgb, base + np.sum(vis[..., None] * terms, axis=1), rtol=1e-6,
                                atol=1e-7)
+
+
+def test_a_surface_refuses_a_face_table_of_the_wrong_kind():
+    scene, verts = _quad_scene(jaxcgt.Material())
+    o, d = jaxcgt.view_camera(np.array([-2.0, -2.0, -1.0]), np.array([2.0, 2.0, 1.0])).rays(
+        8, 8, 8)
+    prim = np.zeros(o.shape[0], np.int32)
+    geo = jaxcgt._src.shading.face_table(scene, verts, geometric_only=True)
+    with pytest.raises(ValueError, match="columns"):
+        jaxcgt.surface(scene, verts, o, d, prim, table=geo)
+    full = jaxcgt._src.shading.face_table(scene, verts)
+    a = jaxcgt.surface(scene, verts, o, d, prim, table=full)
+    b = jaxcgt.surface(scene, verts, o, d, prim)
+    np.testing.assert_array_equal(np.asarray(a.uv), np.asarray(b.uv))

@@ -27,9 +27,9 @@ from .mesh import vertex_normals
 from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_last
 from .record import moller_trumbore, stand_in
 
-__all__ = ["Surface", "surface", "face_table", "vertex_normals", "texture_lookup", "shadow_rays",
-           "shade", "shade_terms", "combine", "shade_eye_light_scene", "shade_eye_light",
-           "SHADOW_TMAX"]
+__all__ = ["Surface", "surface", "face_table", "vertex_normals", "texture_lookup",
+           "shadow_rays", "shade", "shade_terms", "combine", "shade_eye_light_scene",
+           "shade_eye_light", "SHADOW_TMAX"]
 
 #: shadow rays run from the light (t = 0) to just above the shaded point (t = 1)
 SHADOW_TMAX = 1.0
@@ -94,6 +94,10 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
     p = jnp.maximum(prim, 0)
     if table is None:
         table = face_table(scene, vertices, normals, geometric_only)
+    want = 9 if geometric_only else 24 + (9 if scene.colors is not None else 0)
+    if table.shape[-1] != want:
+        raise ValueError(f"table has {table.shape[-1]} columns, a face_table with "
+                         f"geometric_only={geometric_only} has {want}")
     row = table[p]
     tri, o, d = stand_in(hit, row[:, :9].reshape(-1, 3, 3), origins, directions)
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
