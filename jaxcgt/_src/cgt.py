@@ -195,7 +195,7 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
     kc = lambda p: jnp.where(sgn > 0, p, nK - p)                     # noqa: E731
     tin_s = jnp.where(live, tin, 0.0)
     tout_s = jnp.where(live, tout, 0.0)
-    at = lambda t, k: pick_xyz(og, k) + t * pick_xyz(dg, k)                # noqa: E731
+    at = lambda t, k: pick_xyz(og, k) + t * pick_xyz(dg, k)          # noqa: E731
     kin, kout = kc(at(tin_s, K)), kc(at(tout_s, K))
     uin, uout, vin, vout = at(tin_s, U), at(tout_s, U), at(tin_s, V), at(tout_s, V)
     big = jnp.float32(3e38)

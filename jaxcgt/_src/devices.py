@@ -200,7 +200,11 @@ def _rows(fn, chunk, *arrays):
 
 def by_pixel(fn, chunk, mesh, replicated, pixels):
     """``fn(*replicated, *pixels)`` chunk by chunk, on each device's rows of ``pixels``
-    (inside a jitted stage; ``chunk`` and ``mesh`` from `pixel_plan`)."""
+    (inside a jitted stage; ``chunk`` and ``mesh`` from `pixel_plan`; ``chunk`` None: on
+    the whole arrays at once)."""
+    if chunk is None:
+        return fn(*replicated, *pixels)
+
     def run(*args):
         rep, pix = args[:len(replicated)], args[len(replicated):]
         return _rows(lambda *xs: fn(*rep, *xs), chunk, *pix)

@@ -288,8 +288,8 @@ def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, st
               surface=False, record=True):
     """Shared by `intersect`, `occluded` and a bare mesh's `render`: checks, the traversal
     on non-differentiated inputs, the winners re-intersected where derivatives (or the
-    surface) are wanted, the padding trimmed. Returns ``(hits, stats, code)``; without ``record`` (and no
-    derivatives or surface wanted) the hits are `record.raw_hits`."""
+    surface) are wanted, the padding trimmed. Returns ``(hits, stats, code)``; without
+    ``record`` (and no derivatives or surface wanted) the hits are `record.raw_hits`."""
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
     _check_devices(code, errors, config.devices)

@@ -165,11 +165,9 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
                     t1.reshape(c, nl))
         return base, terms, (surf if records else surf.t), rays
 
-    args = ((scene, frame, face_table(scene, frame.vertices), extent), (o, d, prim))
-    if chunk is None:
-        base, terms, rec, rays = body(*args[0], *args[1])
-    else:
-        base, terms, rec, rays = by_pixel(body, chunk, devmesh, *args)
+    table = face_table(scene, frame.vertices)
+    base, terms, rec, rays = by_pixel(body, chunk, devmesh, (scene, frame, table, extent),
+                                      (o, d, prim))
     if rays is not None:             # (N, L, ...) rows, tile-major within: flat (L * N, ...)
         rays = tuple(x.reshape((-1,) + x.shape[2:]) for x in rays)
     return base, terms, rec, rays
@@ -185,18 +183,17 @@ def _combine(base, terms, occluded, lights, packet):
     return combine(base, terms, 1.0 - occ.astype(base.dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
-def _raycast_pixels(scene, frame, o, d, prim, chunk=None, devmesh=None):
+@functools.partial(jax.jit, static_argnames=("records", "chunk", "devmesh"))
+def _raycast_pixels(scene, frame, o, d, prim, records, chunk=None, devmesh=None):
     """A raycast frame's ``(rgb, t)`` straight from its hits: the surface record and the
     eye light in one pass over the pixels, keeping only what an image needs (the whole
     record, stored and read back by a second pass, cost 77 ms on Marbles at 1024x1024;
-    shading normals, texture coordinates and vertex normals are not needed here)."""
+    shading normals, texture coordinates and vertex normals are not needed here). With
+    ``records``: ``(rgb, Surface)``, the whole record."""
     def body(sc, fr, tb, o, d, p):
-        surf = surface(sc, fr.vertices, o, d, p, geometric_only=True, table=tb)
-        return shade_eye_light_scene(sc, surf, d), surf.t
-    table = face_table(scene, frame.vertices, geometric_only=True)
-    if chunk is None:
-        return body(scene, frame, table, o, d, prim)
+        surf = surface(sc, fr.vertices, o, d, p, geometric_only=not records, table=tb)
+        return shade_eye_light_scene(sc, surf, d), (surf if records else surf.t)
+    table = face_table(scene, frame.vertices, geometric_only=not records)
     return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim))
 
 
@@ -204,18 +201,6 @@ def _raycast_pixels(scene, frame, o, d, prim, chunk=None, devmesh=None):
 def _light_major(occluded, lights, packet):
     """Tile-major shadow results (`shadow_rays` with ``packet``) as ``(L * N,)``."""
     return occluded.reshape(-1, lights, packet).swapaxes(0, 1).reshape(-1)
-
-
-@functools.partial(jax.jit, static_argnames=("chunk", "devmesh"))
-def _raycast_buffers(scene, frame, o, d, prim, chunk=None, devmesh=None):
-    """A raycast frame's ``(rgb, Surface)``: the whole record, and the eye light from it."""
-    def body(sc, fr, tb, o, d, p):
-        surf = surface(sc, fr.vertices, o, d, p, table=tb)
-        return shade_eye_light_scene(sc, surf, d), surf
-    table = face_table(scene, frame.vertices)
-    if chunk is None:
-        return body(scene, frame, table, o, d, prim)
-    return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim))
 
 
 def _frame_code(grid, frame):
@@ -284,10 +269,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     prim = lap("primary", hits.prim)
     occ = None
     if config.mode == "raycast":
-        if records:
-            rgb, surf = _raycast_buffers(scene, frame, o, d, prim, chunk, devmesh)
-        else:                                             # the image and t, in one pass
-            rgb, surf = _raycast_pixels(scene, frame, o, d, prim, chunk, devmesh)
+        rgb, surf = _raycast_pixels(scene, frame, o, d, prim, records, chunk, devmesh)
     else:
         nl = frame.lights.count
         shadows = config.shadows and nl > 0
