@@ -64,15 +64,18 @@ def test_the_scene_table_keeps_every_figure_whatever_the_methods(methods):
     assert cells[9] == "57.1"
 
 
-def test_the_build_table_has_both_device_settings_the_sort_and_the_peers_or_a_dash():
+def test_the_build_table_has_both_device_settings_the_sort_faults_and_the_peers():
     res = bench.bench_build_scaling(["ico5"], runs=1, peers=True)
     (row,) = res["rows"]
     assert row["sort"] in ("packed", "wide") and row["refs"] > row["triangles"] == 20480
     assert row["build_ms"] > 0 and row["build_ms_sharded"] > 0 and row["mtris_s"] > 0
     line = next(x for x in bench.markdown_builds(res).splitlines() if x.startswith("| ico5 |"))
     cells = [c.strip() for c in line.strip("|").split("|")]
-    assert len(cells) == 12 and cells[4] == row["sort"]
-    assert all(c == "-" or float(c) > 0 for c in cells[10:])
+    assert len(cells) == 13 and cells[4] == row["sort"]
+    assert all(c == "-" or float(c) > 0 for c in cells[11:])
+    # page faults a build and their kernel time, where the platform counts them
+    assert cells[10] == "-" or cells[10] == f"{row['page_faults']} ({row['kernel_ms']:.0f})"
+    assert row["page_faults"] is None or row["page_faults"] >= 0
 
 
 def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():

@@ -87,6 +87,27 @@ def time_runs(fn, runs):
     return first, statistics.median(ts)
 
 
+def page_faults(fn, runs):
+    """``(minor page faults, kernel ms)`` per call of ``fn``, medians of ``runs`` calls
+    after a first one; ``(None, None)`` where the platform has no `resource`. XLA:CPU
+    allocates a program's buffers on every run, and glibc maps large ones afresh, so a big
+    program pays a page fault per page every time (BENCHMARKS.md, "Grid build: a third of
+    a large build is page faults")."""
+    try:
+        import resource
+    except ImportError:                                     # Windows
+        return None, None
+    jax.block_until_ready(fn())
+    faults, kernel = [], []
+    for _ in range(max(1, runs)):
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        jax.block_until_ready(fn())
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        faults.append(r1.ru_minflt - r0.ru_minflt)
+        kernel.append(1e3 * (r1.ru_stime - r0.ru_stime))
+    return int(statistics.median(faults)), statistics.median(kernel)
+
+
 def shared_dir():
     """The shared scenes' folder (`jaxcgt.scenes.shared_root`), or None when absent."""
     try:

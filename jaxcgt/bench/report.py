@@ -191,17 +191,20 @@ def markdown_gradients(rows):
 def markdown_builds(bs):
     """The grid build scaling table (`suites.bench_build_scaling`)."""
     peer = lambda x: "-" if x is None else f"{x:.1f}"              # noqa: E731
+    faults = lambda r: ("-" if r.get("page_faults") is None              # noqa: E731
+                        else f"{r['page_faults']} ({r['kernel_ms']:.0f})")
     lines = ["Grid build scaling (per-frame rebuild at a fixed structure):", "",
              "| mesh | triangles | grid | refs | sort | build ms (default) | "
-             "build ms (sharded) | M tris/s | M refs/s | peak MiB | Embree ms | Mitsuba ms |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "build ms (sharded) | M tris/s | M refs/s | peak MiB | page faults a build "
+             "(kernel ms) | Embree ms | Mitsuba ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in bs["rows"]:
         lines.append(f"| {r['scene']} | {r['triangles']} | {'x'.join(map(str, r['resolution']))} "
                      f"| {r['refs']} | {r.get('sort', '-')} | {r['build_ms']:.1f} | "
                      f"{r.get('build_ms_sharded', float('nan')):.1f} "
                      f"({r.get('sharded_devices', '-')}) | {r.get('mtris_s', float('nan')):.2f} | "
                      f"{r.get('mrefs_s', float('nan')):.2f} | {r.get('peak_mb', 0):.0f} | "
-                     f"{peer(r.get('embree_ms'))} | {peer(r.get('mitsuba_ms'))} |")
+                     f"{faults(r)} | {peer(r.get('embree_ms'))} | {peer(r.get('mitsuba_ms'))} |")
     if bs["ms_per_million_triangles"] is not None:
         lines.append(f"\nslope: {bs['ms_per_million_triangles']:.0f} ms per million triangles")
     return "\n".join(lines)

@@ -20,7 +20,7 @@ from .._src.query import intersect
 from .._src.build import build_checked, build_grid, build_mesh, grid_buckets
 from .._src.scenes import default_camera, icosphere, scene_camera
 from .common import (ANIMATED, EXTRA_MESHES, ICOSPHERES, SCENES, load_animation_named,
-                     load_mesh_named, time_runs, validate)
+                     load_mesh_named, page_faults, time_runs, validate)
 
 def bench_scene(name, width, height, packets, methods, runs, tighten=False, levels="auto"):
     mesh = load_mesh_named(name)
@@ -142,6 +142,8 @@ def bench_build_scaling(names, runs, peers=False):
         for label, dmesh in (("", default), ("_sharded", mesh_all)):
             _, med = time_runs(lambda: build_grid_static(tris, res, cap, mesh=dmesh), runs)
             row["build_ms" + label] = 1e3 * med
+        row["page_faults"], row["kernel_ms"] = page_faults(
+            lambda: build_grid_static(tris, res, cap, mesh=default), runs)
         # peak device memory of the build: XLA's buffer assignment (inputs, outputs, temps)
         ma = build_static.lower(tris, res, cap, False, "auto", default).compile().memory_analysis()
         peak = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
