@@ -27,7 +27,7 @@ from .mesh import vertex_normals
 from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_last
 from .record import moller_trumbore, stand_in
 
-__all__ = ["Surface", "surface", "face_table", "vertex_normals", "texture_lookup",
+__all__ = ["Surface", "surface", "face_table", "FACE_COLUMNS", "vertex_normals", "texture_lookup",
            "shadow_rays", "shade", "shade_terms", "combine", "shade_eye_light_scene",
            "shade_eye_light", "SHADOW_TMAX"]
 
@@ -62,6 +62,22 @@ def _dot(a, b):
     return sum_last(a * b)
 
 
+#: a `face_table` row, in order: (name, columns); a geometric-only table holds the vertices
+#: alone, and colours are there only for a scene that has them
+FACE_COLUMNS = (("vertices", 9), ("normals", 9), ("uvs", 6), ("colors", 9))
+
+
+def _face_layout(geometric_only: bool, colored: bool):
+    """``({name: column slice}, row width)`` of a `face_table` row."""
+    names = {"vertices"} if geometric_only else {"vertices", "normals", "uvs"} | (
+        {"colors"} if colored else set())
+    layout, at = {}, 0
+    for name, width in FACE_COLUMNS:
+        if name in names:
+            layout[name], at = slice(at, at + width), at + width
+    return layout, at
+
+
 def face_table(scene, vertices, normals=None, geometric_only: bool = False):
     """``(F, K)`` per-face rows of what a hit on the face needs: its three vertices, and
     unless ``geometric_only`` its three vertex normals (``normals``, default
@@ -94,12 +110,12 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
     p = jnp.maximum(prim, 0)
     if table is None:
         table = face_table(scene, vertices, normals, geometric_only)
-    want = 9 if geometric_only else 24 + (9 if scene.colors is not None else 0)
+    cols, want = _face_layout(geometric_only, scene.colors is not None)
     if table.shape[-1] != want:
         raise ValueError(f"table has {table.shape[-1]} columns, a face_table with "
                          f"geometric_only={geometric_only} has {want}")
     row = table[p]
-    tri, o, d = stand_in(hit, row[:, :9].reshape(-1, 3, 3), origins, directions)
+    tri, o, d = stand_in(hit, row[:, cols["vertices"]].reshape(-1, 3, 3), origins, directions)
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
     t, b1, b2, e1, e2 = fence(moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det)),
@@ -117,18 +133,19 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
                        b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
                        position=keep(pos), geometric=keep(ng), shading=keep(ng),
                        uv=jnp.zeros_like(pos[:, :2]), material=m)
-    n0, n1, n2 = (jnp.where(h3, row[:, 9 + 3 * k:12 + 3 * k], ng) for k in range(3))
+    vn = row[:, cols["normals"]]
+    n0, n1, n2 = (jnp.where(h3, vn[:, 3 * k:3 * k + 3], ng) for k in range(3))
     ns_raw = b0[:, None] * n0 + b1[:, None] * n1 + b2[:, None] * n2
     ns = safe_normalize(ns_raw) * side
     # geometric normal where the material is flat, the interpolation degenerates or turns
     # the shading normal below the surface
     use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
     ns = jnp.where(use_ng[:, None], ng, ns)
-    uv_f = jnp.where(hit[:, None, None], row[:, 18:24].reshape(-1, 3, 2), 0.0)
+    uv_f = jnp.where(hit[:, None, None], row[:, cols["uvs"]].reshape(-1, 3, 2), 0.0)
     uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
     color = None
     if scene.colors is not None:
-        c_f = jnp.where(hit[:, None, None], row[:, 24:33].reshape(-1, 3, 3), 0.0)
+        c_f = jnp.where(hit[:, None, None], row[:, cols["colors"]].reshape(-1, 3, 3), 0.0)
         color = keep(b0[:, None] * c_f[:, 0] + b1[:, None] * c_f[:, 1]
                      + b2[:, None] * c_f[:, 2])
     return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),

@@ -88,16 +88,15 @@ def time_runs(fn, runs):
 
 
 def page_faults(fn, runs):
-    """``(minor page faults, kernel ms)`` per call of ``fn``, medians of ``runs`` calls
-    after a first one; ``(None, None)`` where the platform has no `resource`. XLA:CPU
-    allocates a program's buffers on every run, and glibc maps large ones afresh, so a big
-    program pays a page fault per page every time (BENCHMARKS.md, "Grid build: a third of
-    a large build is page faults")."""
+    """``(minor page faults, kernel ms)`` per call of ``fn`` (already run once, so compiled:
+    `time_runs` did), medians of ``runs`` calls; ``(None, None)`` where the platform has
+    no `resource`. XLA:CPU allocates a program's buffers on every run, and glibc maps large
+    ones afresh, so a big program pays a page fault per page every time (BENCHMARKS.md,
+    "Grid build: a third of a large build is page faults")."""
     try:
         import resource
     except ImportError:                                     # Windows
         return None, None
-    jax.block_until_ready(fn())
     faults, kernel = [], []
     for _ in range(max(1, runs)):
         r0 = resource.getrusage(resource.RUSAGE_SELF)
