@@ -37,18 +37,52 @@ def test_plain_vmapped_driver_equals_persistent_slots(teapot):
     np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
 
 
-@pytest.mark.parametrize("batch, refill", [(8, 1), (8, 3), (5, 8)])
-def test_slots_refilled_a_few_at_a_time_give_the_same_hits(teapot, batch, refill):
+@pytest.mark.parametrize("batch, refill, drain", [(8, 1, None), (8, 3, None), (5, 8, None),
+                                                  (8, 4, 2), (16, 8, 1)])
+def test_slots_refilled_a_few_at_a_time_give_the_same_hits(teapot, batch, refill, drain):
+    """Whatever the slots, the refills a trip and the slots the last walks are gathered
+    into (``drain``), every packet runs the same walk."""
     import jax.numpy as jnp
     from jaxcgt import CGTConfig
     mesh, grid, o, d = teapot
     t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
-    a, sa = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True))
-    b, sb = trace_cgt(grid, o, d, t0, t1, CGTConfig(batch=batch, refill=refill, stats=True))
+    a, sa = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, batch=32, refill=16))
+    b, sb = trace_cgt(grid, o, d, t0, t1, CGTConfig(batch=batch, refill=refill, drain=drain,
+                                                   stats=True))
     np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
     np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
     # each packet ran the same walk, whichever slot it waited for
     np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
+
+
+def test_the_last_walks_of_a_two_level_grid_drain_into_fewer_slots_unchanged():
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    from scenes_gen import clustered_scene
+    v, f = clustered_scene(0, n_objects=12)
+    grid = jaxcgt.build_grid(v, f, levels=2)
+    o, d = camera_rays((-2, -2, -2), (2, 2, 2), 48, P=8)          # framing the cluster
+    t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
+    a, sa = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, batch=16, refill=8))
+    b, sb = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, batch=16, refill=8, drain=3))
+    np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
+    np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
+    assert np.asarray(a.prim).max() >= 0
+
+
+def test_slot_widths_follow_the_cores_each_device_has():
+    from jaxcgt import CGTConfig
+    from jaxcgt._src.cgt import SLOTS_ONE_CORE, SLOTS_SEVERAL_CORES, slot_widths
+    # one XLA device per core (configure_host_devices): narrow trips, no drain loop
+    assert slot_widths(CGTConfig(), cores_per_device=1) == SLOTS_ONE_CORE
+    assert SLOTS_ONE_CORE[2] >= SLOTS_ONE_CORE[0]
+    # one device for several cores: wide trips, the last walks drained into few slots
+    assert slot_widths(CGTConfig(), cores_per_device=2) == SLOTS_SEVERAL_CORES
+    assert SLOTS_SEVERAL_CORES[2] < SLOTS_SEVERAL_CORES[0]
+    # slots given: half of them refilled a trip, no drain unless asked
+    assert slot_widths(CGTConfig(batch=10), cores_per_device=2) == (10, 5, 10)
+    assert slot_widths(CGTConfig(batch=10, refill=3, drain=2), 1) == (10, 3, 2)
 
 
 def test_packets_that_miss_the_grid_never_take_a_slot(teapot):

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -46,7 +47,7 @@ from .record import finish_hits, raw_hits
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
                        pick_xyz, ray_dir, split_tris)
 
-__all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum"]
+__all__ = ["CGTConfig", "trace_cgt", "STAT_NAMES", "packet_frustum", "slot_widths"]
 
 #: rays whose |du/dk| or |dv/dk| exceeds this (in cells per slice) go to the DDA fallback
 SLOPE_MAX = 64.0
@@ -618,10 +619,20 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     queues the second walk, so second walks run after every first walk was loaded; the
     walks of one packet write disjoint rays (the others are ``(inf, -1)``), merged by a
     scatter-min of ``t`` and a scatter-max of ``prim``. At most ``cfg.refill`` slots are
-    loaded per iteration (a set-up costs about as much as a step; the others wait one)."""
+    loaded per iteration (a set-up costs about as much as a step; the others wait one).
+
+    On a device with several cores (JAX's default of one CPU device) a trip of the loop
+    runs about 450 small kernels that XLA splits over its threads, which pays when they are
+    wide: 128 slots ran 1M camera rays 1.24-1.45x faster than 32 (one device, 2 cores). It
+    pays only while the slots are full: once the queues are empty, the walks still in
+    flight (at most ``cfg.drain``) are gathered into that many slots and finished by a loop
+    of their own, so the longest walks (Ben: 354 iterations against 5 on average) do not
+    keep every slot stepping; without that drain 256 slots ran Hand no faster than 32. With
+    one core per device neither pays (`slot_widths`)."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
     F = min(cfg.refill, S)
+    D = min(cfg.drain, S)
     nstat = len(STAT_NAMES) if cfg.stats else 0
     two = cfg.two_pass
     setup = jax.vmap(lambda *a: _setup(grid, *a, two_pass=two))
@@ -664,11 +675,10 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     out_fb = jnp.zeros((Np, R), bool).at[packet(e0)].max(fb0, mode="drop")
     out_st = jnp.zeros((Np, nstat), jnp.int32)
 
-    def cond(c):
-        return jnp.any(c[0] >= 0) | (c[1] < nq + c[-1])
-
-    def body(c):
-        pid, nxt, s, st, out_t, out_p, out_fb, out_st, queue2, n2 = c   # pid: entry, -1 free
+    def retire(pid, s, st, outs):
+        """One step of every slot; the walks that finished written out and their slots
+        freed (``pid`` -1)."""
+        out_t, out_p, out_st = outs
         st = step(s, st)
         fin = st.done & (pid >= 0)
         tgt = jnp.where(fin, pid % Np, Np)
@@ -677,8 +687,11 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         out_t = out_t.at[tgt].min(st.best[0], mode="drop")
         out_p = out_p.at[tgt].max(st.best[1], mode="drop")
         out_st = out_st.at[tgt].add(st.stats, mode="drop")
-        # the next walks of the queues into the first F free slots, in slot order
-        free = fin | (pid < 0)
+        return jnp.where(fin, -1, pid), st, (out_t, out_p, out_st)
+
+    def refill(pid, nxt, s, st, out_fb, queue2, n2):
+        """The next walks of the queues into the first F free slots, in slot order."""
+        free = pid < 0
         rank = jnp.cumsum(free.astype(jnp.int32)) - 1
         ns, nfb, nst, npk, again = load(nxt, F, queue2, n2)
         take = free & (rank < F)
@@ -691,13 +704,64 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
         st = jax.tree.map(pick, nst, st)
-        pid = jnp.where(take, npk[r], jnp.where(fin, -1, pid))
-        return pid, nxt + ntake, s, st, out_t, out_p, out_fb, out_st, queue2, n2
+        pid = jnp.where(take, npk[r], pid)
+        return pid, nxt + ntake, s, st, out_fb, queue2, n2
 
-    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, out_t, out_p, out_fb, out_st, queue2,
-         n2)
-    _, _, _, _, out_t, out_p, out_fb, out_st, _, _ = lax.while_loop(cond, body, c)
+    def queued(c):
+        return c[1] < nq + c[-1]
+
+    def body(c):
+        pid, nxt, s, st, outs, out_fb, queue2, n2 = c
+        pid, st, outs = retire(pid, s, st, outs)
+        pid, nxt, s, st, out_fb, queue2, n2 = refill(pid, nxt, s, st, out_fb, queue2, n2)
+        return pid, nxt, s, st, outs, out_fb, queue2, n2
+
+    def cond(c):
+        # the walks still in flight once the queues are empty go on in D slots (below)
+        return queued(c) | (jnp.sum((c[0] >= 0).astype(jnp.int32)) > (D if D < S else 0))
+
+    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, (out_t, out_p, out_st), out_fb,
+         queue2, n2)
+    pid, _, s, st, outs, out_fb, _, _ = lax.while_loop(cond, body, c)
+    if D < S:
+        # the last walks (at most D) gathered into D slots: a trip costs about its slots,
+        # and the longest walks would otherwise keep all S stepping
+        keep = jnp.nonzero(pid >= 0, size=D, fill_value=0)[0]
+        pid = jnp.where(jnp.arange(D) < jnp.sum((pid >= 0).astype(jnp.int32)), pid[keep], -1)
+        s, st = jax.tree.map(lambda a: a[keep], (s, st))
+
+        def drain(c):
+            pid, s, st, outs = c
+            pid, st, outs = retire(pid, s, st, outs)
+            return pid, s, st, outs
+
+        _, _, _, outs = lax.while_loop(lambda c: jnp.any(c[0] >= 0), drain, (pid, s, st, outs))
+    out_t, out_p, out_st = outs
     return (out_t, out_p), out_fb, out_st
+
+
+#: ``(slots, refills, drain slots)`` of the persistent loop on a device with one core
+#: (`runtime.configure_host_devices`: one XLA device per core) and on a device with several
+#: (one XLA device for the whole host, JAX's default). A trip of the loop runs about 450
+#: small kernels; on a device with several cores XLA splits them over its threads, and that
+#: pays only for wide ones. Hand, Ben, Marbles, Toasters, Horse, Buddha and the cluster on
+#: a 2-core host, 1024x1024: one device 1.25-1.45x faster with 128 slots (and the drain)
+#: than with 32; two devices within noise of 32 with 64-256 slots, with or without it
+SLOTS_ONE_CORE = (32, 16, 32)
+SLOTS_SEVERAL_CORES = (128, 64, 16)
+
+
+def slot_widths(cfg: CGTConfig, cores_per_device: int | None = None):
+    """``(batch, refill, drain)`` of ``cfg``, its None fields chosen by the host cores each
+    XLA CPU device has to itself (`SLOTS_ONE_CORE`, `SLOTS_SEVERAL_CORES`)."""
+    if cores_per_device is None:
+        cores_per_device = (os.cpu_count() or 1) // max(1, len(jax.devices("cpu")))
+    wide = SLOTS_SEVERAL_CORES if cores_per_device >= 2 else SLOTS_ONE_CORE
+    batch = wide[0] if cfg.batch is None else cfg.batch
+    refill = (wide[1] if cfg.batch is None else max(1, batch // 2)) if cfg.refill is None \
+        else cfg.refill
+    drain = (wide[2] if cfg.batch is None else batch) if cfg.drain is None else cfg.drain
+    return batch, refill, drain
 
 
 #: rays whose packets the fallback compacts at a time (see `_trace_fallback`)
@@ -745,8 +809,9 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     """
     R = cfg.packet_size ** 2
     n = origins.shape[0]
-    batch = max(1, min(cfg.batch, -(-n // R)))
-    cfg = dataclasses.replace(cfg, batch=batch)
+    batch, refill, drain = slot_widths(cfg)
+    cfg = dataclasses.replace(cfg, batch=max(1, min(batch, -(-n // R))), refill=refill,
+                              drain=drain)
     per = R * cfg.batch
     nb = max(1, -(-n // per))
     npad = nb * per

@@ -73,17 +73,21 @@ class CGTConfig:
     cull: bool = True
     any_hit: bool = False
     stats: bool = False
-    batch: int = 32           # packet slots (persistent) or packets per vmapped while-loop
+    batch: int | None = None  # packet slots (persistent) or packets per vmapped while-loop
     dda_batch: int = 256      # lanes of the fallback DDA (rays in flight at once)
     persistent: bool = True   # refill a finished packet's slot with the next packet
-    refill: int = 16          # most slots refilled per iteration (persistent)
+    refill: int | None = None  # most slots refilled per iteration (persistent)
+    drain: int | None = None  # slots that finish the last walks once none is queued
+    # None: by the cores each XLA device has to itself (`cgt.slot_widths`)
     two_pass: bool = True     # walk a packet a second time for its second (axis, sign) bin
 
     def __post_init__(self):
         one_of("packet_size", self.packet_size, PACKET_SIZES)
-        for name in ("fetch", "test", "window", "lookahead", "mailbox_size", "batch",
-                     "dda_batch", "refill"):
+        for name in ("fetch", "test", "window", "lookahead", "mailbox_size", "dda_batch"):
             _positive_int(name, getattr(self, name))
+        for name in ("batch", "refill", "drain"):
+            if getattr(self, name) is not None:
+                _positive_int(name, getattr(self, name))
         for name in ("mailbox", "cull", "any_hit", "stats", "persistent", "two_pass"):
             _flag(name, getattr(self, name))
         if self.mailbox_size & (self.mailbox_size - 1):
