@@ -8,10 +8,11 @@ in closed form so it cannot drift), clamped to the grid and to the packet's foot
 One `lax.while_loop` iteration does a packet's worth of work (the point of CGT): it fetches
 ``fetch`` references from a window of up to ``window`` cell runs spanning up to ``lookahead``
 slices, rejects those outside the frustum (culling) or already tested (a small hashed
-mailbox of the packet's tested ids), compacts the survivors, and tests up to ``test`` triangles
-against all rays of the packet at once. The cursor only advances past references it has consumed, so nothing is dropped. The
-packet stops when every live ray's closest hit lies before the entry of the cursor's slice,
-or the cursor leaves the packet's slice range.
+mailbox of the packet's tested ids), compacts the survivors, and tests up to ``test``
+triangles against all rays of the packet at once. The cursor only advances past references
+it has consumed, so nothing is dropped. The packet stops when every live ray's closest hit
+lies before the entry of the cursor's slice, or the cursor leaves the packet's slice range.
+Packets run in the slots of one persistent loop (`_trace_persistent`, `slot_widths`).
 
 ``K`` and its sign are the commonest dominant axis and sign of the packet's rays that reach
 the grid. Every ray is tested in its own shear frame (its dominant axis, like the single-ray
