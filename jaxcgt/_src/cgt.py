@@ -624,7 +624,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
 
     On a device with several cores (JAX's default of one CPU device) a trip of the loop
     runs about 450 small kernels that XLA splits over its threads, which pays when they are
-    wide: 128 slots ran 1M camera rays 1.24-1.45x faster than 32 (one device, 2 cores). It
+    wide: 128 slots ran 1M camera rays 1.24-1.38x faster than 32 (one device, 2 cores). It
     pays only while the slots are full: once the queues are empty, the walks still in
     flight (at most ``cfg.drain``) are gathered into that many slots and finished by a loop
     of their own, so the longest walks (Ben: 354 iterations against 5 on average) do not
@@ -746,7 +746,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
 #: (one XLA device for the whole host, JAX's default). A trip of the loop runs about 450
 #: small kernels; on a device with several cores XLA splits them over its threads, and that
 #: pays only for wide ones. Hand, Ben, Marbles, Toasters, Horse, Buddha and the cluster on
-#: a 2-core host, 1024x1024: one device 1.25-1.45x faster with 128 slots (and the drain)
+#: a 2-core host, 1024x1024: one device 1.24-1.38x faster with 128 slots (and the drain)
 #: than with 32; two devices within noise of 32 with 64-256 slots, with or without it
 SLOTS_ONE_CORE = (32, 16, 32)
 SLOTS_SEVERAL_CORES = (128, 64, 16)
