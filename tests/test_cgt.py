@@ -235,15 +235,21 @@ def test_camera_inside_the_grid():
 
 def test_second_frame_compiles_nothing(teapot):
     mesh, grid, o, d = teapot
-    jax.block_until_ready(jaxcgt.intersect(grid, o, d, method="cgt"))
     rng = np.random.default_rng(1)
+
+    def frame(k):
+        v = (np.asarray(mesh.vertices) * (1 + 0.01 * k)
+             + rng.normal(size=(3,)).astype(np.float32))
+        g2 = jaxcgt.build_grid(v, mesh.faces, resolution=grid.resolution,
+                               capacity=grid.capacity)
+        jax.block_until_ready(jaxcgt.intersect(g2, o, d, method="cgt"))
+
+    # the first frame may compile (conftest's memory-map guard can clear the caches
+    # between tests); the frames after it must not
+    frame(0)
     with count_compiles() as compiles:
-        for k in range(2):
-            v = (np.asarray(mesh.vertices) * (1 + 0.01 * k)
-                 + rng.normal(size=(3,)).astype(np.float32))
-            g2 = jaxcgt.build_grid(v, mesh.faces, resolution=grid.resolution,
-                                   capacity=grid.capacity)
-            jax.block_until_ready(jaxcgt.intersect(g2, o, d, method="cgt"))
+        for k in (1, 2):
+            frame(k)
     assert compiles[0] == 0
 
 
