@@ -730,13 +730,8 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         keep = jnp.nonzero(pid >= 0, size=D, fill_value=0)[0]
         pid = jnp.where(jnp.arange(D) < jnp.sum((pid >= 0).astype(jnp.int32)), pid[keep], -1)
         s, st = jax.tree.map(lambda a: a[keep], (s, st))
-
-        def drain(c):
-            pid, s, st, outs = c
-            pid, st, outs = retire(pid, s, st, outs)
-            return pid, s, st, outs
-
-        _, _, _, outs = lax.while_loop(lambda c: jnp.any(c[0] >= 0), drain, (pid, s, st, outs))
+        _, _, outs = lax.while_loop(lambda c: jnp.any(c[0] >= 0),
+                                    lambda c: retire(c[0], s, c[1], c[2]), (pid, st, outs))
     out_t, out_p, out_st = outs
     return (out_t, out_p), out_fb, out_st
 
@@ -757,12 +752,12 @@ def slot_widths(cfg: CGTConfig, cores_per_device: int | None = None):
     XLA CPU device has to itself (`SLOTS_ONE_CORE`, `SLOTS_SEVERAL_CORES`)."""
     if cores_per_device is None:
         cores_per_device = (os.cpu_count() or 1) // max(1, len(jax.devices("cpu")))
-    wide = SLOTS_SEVERAL_CORES if cores_per_device >= 2 else SLOTS_ONE_CORE
-    batch = wide[0] if cfg.batch is None else cfg.batch
-    refill = (wide[1] if cfg.batch is None else max(1, batch // 2)) if cfg.refill is None \
-        else cfg.refill
-    drain = (wide[2] if cfg.batch is None else batch) if cfg.drain is None else cfg.drain
-    return batch, refill, drain
+    if cfg.batch is None:
+        batch, refill, drain = SLOTS_SEVERAL_CORES if cores_per_device >= 2 else SLOTS_ONE_CORE
+    else:
+        batch, refill, drain = cfg.batch, max(1, cfg.batch // 2), cfg.batch
+    return (batch, refill if cfg.refill is None else cfg.refill,
+            drain if cfg.drain is None else cfg.drain)
 
 
 #: rays whose packets the fallback compacts at a time (see `_trace_fallback`)
