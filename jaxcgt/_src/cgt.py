@@ -44,6 +44,7 @@ from .config import CGTConfig
 from .dda import clip_axes, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
+from .numerics import scale_rays
 from .record import finish_hits, raw_hits
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
                        pick_xyz, ray_dir, split_tris)
@@ -607,7 +608,7 @@ def _touches_grid(grid, o, d, tmin, tmax, active):
     return jnp.any(reach, axis=-1)
 
 
-def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
+def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None):
     """All packets ``(Np, R, ...)`` through ``cfg.batch`` slots of one while-loop: when a
     slot's walk finishes, its results are written out and the next walk is loaded, so the
     vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet).
@@ -629,7 +630,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     flight (at most ``cfg.drain``) are gathered into that many slots and finished by a loop
     of their own, so the longest walks (Ben: 354 iterations against 5 on average) do not
     keep every slot stepping; without that drain 256 slots ran Hand no faster than 32. With
-    one core per device neither pays (`slot_widths`)."""
+    one core per device neither pays (`slot_widths`). ``scale (Np, R)``: see `trace_cgt`."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
     F = min(cfg.refill, S)
@@ -640,7 +641,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     init1, step1 = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
-    touch = _touches_grid(grid, o, d, tmin, tmax, active)
+    touch = _touches_grid(grid, *scale_rays(o, d, tmin, tmax, scale), active)
     queue = jnp.nonzero(touch, size=Np, fill_value=0)[0].astype(jnp.int32)
     nq = jnp.sum(touch.astype(jnp.int32))
 
@@ -655,7 +656,8 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
         q = jnp.where(first_walk, queue[jnp.minimum(pos, Np - 1)],
                       queue2[jnp.clip(pos - nq, 0, Np - 1)])
         rank = jnp.where(first_walk, 0, 1)
-        s, fb, again = setup(o[q], d[q], tmin[q], tmax[q], active[q] & ok[:, None], rank)
+        rays = scale_rays(o[q], d[q], tmin[q], tmax[q], None if scale is None else scale[q])
+        s, fb, again = setup(*rays, active[q] & ok[:, None], rank)
         return s, fb, init(s), jnp.where(ok, q + Np * rank, 2 * Np), again & ok
 
     def queue_again(queue2, n2, e, again):
@@ -764,13 +766,13 @@ def slot_widths(cfg: CGTConfig, cores_per_device: int | None = None):
 FALLBACK_CHUNK = 16384
 
 
-def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best):
+def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best, scale=None):
     """``best`` with the rays flagged in ``fallback (Np, R)`` traced by the DDA's
     persistent lanes. The packets that have any are listed, and their rays compacted and
     traced ``FALLBACK_CHUNK // R`` packets at a time, so a frame with a few such rays pays
     for those rays and a scan of the packets' flags, not for a compaction of every ray:
     compacting all of a 1M-ray batch to trace its 30 fallback rays took 31-35 ms (Marbles'
-    shadow rays). Nothing is traced when there are none."""
+    shadow rays). Nothing is traced when there are none. ``scale``: see `trace_cgt`."""
     Np, R = fallback.shape
     C = max(1, min(Np, FALLBACK_CHUNK // R))
     flagged = jnp.any(fallback, axis=1)
@@ -787,7 +789,8 @@ def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best):
         ids = (pc[:, None] * R + lane).reshape(-1)[jnp.nonzero(flag, size=C * R,
                                                                fill_value=0)[0]]
         h, _ = dda_search(grid, *(r[ids] for r in rays), any_hit=cfg.any_hit,
-                          batch=cfg.dda_batch, count=count)
+                          batch=cfg.dda_batch, count=count,
+                          scale=None if scale is None else scale[ids])
         tgt = jnp.where(jnp.arange(C * R) < count, ids, Np * R)
         return first + C, jax.tree.map(lambda b, x: b.at[tgt].set(x, mode="drop"), best, h)
 
@@ -796,12 +799,14 @@ def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "record"))
 def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(),
-              record: bool = True):
+              record: bool = True, scale=None):
     """CGT over ``origins/directions (N, 3)`` taken as consecutive packets of ``P*P`` rays.
 
     Returns ``(Hits, stats)``; ``stats`` is ``(num_packets, len(STAT_NAMES)) int32`` when
     ``cfg.stats`` (the fallback count is per packet), else ``None``. Without ``record``
-    the hits carry no winner's record (`record.raw_hits`).
+    the hits carry no winner's record (`record.raw_hits`). With ``scale`` (int32 ``(N,)``)
+    the rays are traced scaled by ``2 ** scale`` (`numerics.scale_rays`), applied where a
+    packet's rays are loaded, and ``t`` (and the record) come back in those units.
     """
     R = cfg.packet_size ** 2
     n = origins.shape[0]
@@ -814,11 +819,14 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     pad = lambda a, v: jnp.concatenate([a, jnp.full((npad - n,) + a.shape[1:], v, a.dtype)])
     active = jnp.arange(npad) < n
     args = (pad(origins, 0.0), pad(directions, 1.0), pad(tmin, 0.0), pad(tmax, 0.0), active)
+    k = None if scale is None else pad(scale, 0)
     if cfg.persistent:
         pk = tuple(a.reshape((nb * cfg.batch, R) + a.shape[1:]) for a in args)
-        best, fallback, stats = _trace_persistent(grid, cfg, *pk)
+        best, fallback, stats = _trace_persistent(
+            grid, cfg, *pk, scale=None if k is None else k.reshape(nb * cfg.batch, R))
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
     else:
+        args = (*scale_rays(*args[:4], k), args[4])
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
         packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
         best, fallback, stats = lax.map(lambda a: packet(*a), args)
@@ -827,9 +835,15 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
 
     # rays the frustum cannot carry: traced by the DDA, a chunk of packets at a time
     rays = tuple(a.reshape((npad,) + a.shape[3:]) for a in args[:4])
-    best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best)
+    if not cfg.persistent:
+        k = None                                  # the rays above are scaled already
+    best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best, k)
     t, prim = best[0][:n], best[1][:n]
-    best = finish_hits(grid, origins, directions, t, prim) if record else raw_hits(t, prim)
+    if record:
+        o, d, _, _ = scale_rays(origins, directions, tmin, tmax, scale)
+        best = finish_hits(grid, o, d, t, prim)
+    else:
+        best = raw_hits(t, prim)
     if not cfg.stats:
         return best, None
     stats = stats.reshape(nb * cfg.batch, -1)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .hits import closest, merge
+from .numerics import scale_rays
 from .record import finish_hits, frame_tris, raw_hits
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
@@ -207,10 +208,12 @@ REFILL_SHARE = 8
 
 
 def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512,
-               count=None):
+               count=None, scale=None):
     """3D-DDA over ``origins/directions (N, 3)``: ``((t, prim), iterations)`` per ray
     (over either structure of `jaxcgt.Grid`); only the first ``count`` rays (default all,
-    may be traced) are traced, the rest come back as misses.
+    may be traced) are traced, the rest come back as misses. ``scale (N,)``: the rays are
+    traced scaled by ``2 ** scale`` (`numerics.scale_rays`, applied as a lane reads its
+    ray), and ``t`` comes back in those units.
 
     Persistent lanes: ``batch`` rays are in flight, one per lane of one vmapped
     `lax.while_loop`; when an eighth of them has finished, their lanes take the next rays.
@@ -224,9 +227,12 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
     ray = _dda_ray if grid.levels == 1 else _dda_ray2
     rays = (origins, directions, tmin, tmax)
 
+    def read(idx):
+        return scale_rays(*(r[idx] for r in rays), None if scale is None else scale[idx])
+
     def start(idx):
         ok = idx < count
-        o, d, t0, t1 = (r[jnp.where(ok, idx, 0)] for r in rays)
+        o, d, t0, t1 = read(jnp.where(ok, idx, 0))
         s = jax.vmap(lambda o, d, t0, t1: ray(grid, o, d, t0, t1, any_hit, chunk)[0])(
             o, d, t0, t1)
         return _with_done(s, s[_DONE] | ~ok)
@@ -242,7 +248,7 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
     def body(c):
         s, idx, nxt, out = c
         safe = jnp.where(idx < count, idx, 0)
-        s = jax.vmap(step)(s, *(r[safe] for r in rays))
+        s = jax.vmap(step)(s, *read(safe))
         fin = s[_DONE] & (idx < count)
         tgt = jnp.where(fin, idx, n)
         t_out, p_out, it_out = out
@@ -285,10 +291,13 @@ def _lanes(mask, a):
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch", "record"))
 def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512,
-              record=True):
+              record=True, scale=None):
     """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``
-    (without the winner's record unless ``record``: `record.raw_hits`)."""
-    (t, prim), iters = dda_search(grid, origins, directions, tmin, tmax, any_hit, chunk, batch)
+    (without the winner's record unless ``record``: `record.raw_hits`). ``scale``: as in
+    `dda_search` (``t`` and the record in the scaled rays' units)."""
+    (t, prim), iters = dda_search(grid, origins, directions, tmin, tmax, any_hit, chunk, batch,
+                                  scale=scale)
     if not record:
         return raw_hits(t, prim), iters
-    return finish_hits(grid, origins, directions, t, prim), iters
+    o, d, _, _ = scale_rays(origins, directions, tmin, tmax, scale)
+    return finish_hits(grid, o, d, t, prim), iters

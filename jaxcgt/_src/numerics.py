@@ -80,3 +80,26 @@ def fence(tree, key=None):
     first = jnp.ravel(key)[0].astype(jnp.float32)
     always = (jax.lax.bitcast_convert_type(first, jnp.int32) | 1) != 0
     return jax.lax.cond(always, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), tree)
+
+
+def pow2(k):
+    """``(a, b)``, normal floats with ``a * b == 2.0 ** k`` exactly, for int32 ``k`` in
+    [-252, 254] (one float covers only [-126, 127]). ``k >> 1`` is ``floor(k / 2)`` in
+    two's complement; jnp's ``k // 2`` costs about 20 operations for the signs."""
+    k1 = k >> 1
+    f = lambda e: jax.lax.bitcast_convert_type((e + 127) << 23, jnp.float32)   # noqa: E731
+    return f(k1), f(k - k1)
+
+
+def scale_rays(o, d, tmin, tmax, k=None):
+    """The rays with directions times ``2 ** k`` and intervals divided by it, per ray
+    (``k`` int32, the rays' shape less the last axis of ``d``; None: unchanged). Exact, and
+    every traversal is equivariant under it (``t`` divides by ``2 ** k``): the search runs
+    on directions of about unit length (`query.direction_exponent`). Applied where a
+    traversal reads a packet's or a lane's rays, so no scaled copy of a whole batch is
+    kept (on one device, 1M rays: 40 MB of temporaries, which glibc maps afresh on every
+    run)."""
+    if k is None:
+        return o, d, tmin, tmax
+    (a, b), (ia, ib) = pow2(k), pow2(-k)
+    return o, d * a[..., None] * b[..., None], tmin * ia * ib, tmax * ia * ib

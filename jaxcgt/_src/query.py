@@ -25,6 +25,7 @@ from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, memory_bu
                      raise_in_jit, result_code)
 from .grid import Grid
 from .hits import Hits
+from .numerics import fence, pow2, scale_rays
 from .record import differentiable_hits
 
 __all__ = ["intersect", "occluded", "trace", "run_query", "ray_bucket", "METHODS",
@@ -191,27 +192,20 @@ def _finish(code, errors, *out):
     return out[0] if len(out) == 1 else out
 
 
-def _pow2(k):
-    """``2.0 ** k`` for int32 ``k`` in [-252, 254], exactly, as a product of two normal
-    floats (one float covers only [-126, 127])."""
-    k1 = k // 2
-    f = lambda e: lax.bitcast_convert_type((e + 127) << 23, jnp.float32)   # noqa: E731
-    return f(k1), f(k - k1)
-
-
-def direction_scale(d):
-    """Powers of two ``(a, b)`` per ray with ``max|d * a * b|`` in ``[1, 2)``.
+def direction_exponent(d):
+    """int32 ``k`` per ray with ``max|d * 2**k|`` in ``[1, 2)`` (`numerics.scale_rays`).
 
     Multiplying a direction by a power of two is exact, and every traversal is equivariant
     under it (``t`` scales by the inverse), so the search runs on directions of about unit
     length whatever the caller's magnitude (1e-30 or 1e30 would otherwise overflow or
     flush inside the test) and ``t`` is scaled back. Found with integer arithmetic on the
     bits, which no denormal flushing touches; directions whose largest component is
-    denormal get scale 1 (they are refused, see `errors.tiny_directions`)."""
+    denormal get ``k = 0`` (they are refused, see `errors.tiny_directions`). Computed once
+    (`numerics.fence`): XLA:CPU would otherwise recompute it in every pass over the rays
+    that reads it."""
     bits = lax.bitcast_convert_type(d, jnp.int32) & 0x7FFFFFFF
     e = jnp.max(bits, axis=-1) >> 23                      # biased exponent of max |d_c|
-    k = jnp.where(e > 0, 127 - e, 0)
-    return _pow2(k), _pow2(-k)
+    return fence(jnp.where(e > 0, 127 - e, 0))
 
 
 def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
@@ -225,9 +219,9 @@ def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
     with 32-bit defaults, so their loop carries keep one dtype; hits come back as
     float32 / int32.
 
-    Directions are scaled to about unit length first (`direction_scale`) and ``t`` is
-    scaled back, inside each device's program (one pass over the rays where they are,
-    not two more programs over the whole batch); a hit whose ``t`` then leaves float32's
+    Directions are scaled to about unit length (`direction_exponent`) and ``t`` is
+    scaled back, inside each device's program, where the traversal reads a packet's or a
+    lane's rays (no scaled copy of the batch); a hit whose ``t`` then leaves float32's
     normal range is flagged in the returned ``bad_t`` (``ResultCode.T_RANGE``) instead of
     coming back as inf or 0."""
     f32 = lambda x: jnp.asarray(x).astype(jnp.float32)          # noqa: E731
@@ -250,10 +244,12 @@ def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
 
 
 def _scaled(search, o, d, t0, t1):
-    """``search(o, d, t0, t1)`` on directions scaled to about unit length (and the
-    interval to match), its ``t`` back in the caller's units: ``(hits, bad_t, rest)``."""
-    (a, b), (ia, ib) = jax.tree.map(lax.stop_gradient, direction_scale(d))
-    hits, rest = search(o, d * a[:, None] * b[:, None], t0 * ia * ib, t1 * ia * ib)
+    """``search(o, d, t0, t1, k)`` on directions scaled by ``2 ** k`` to about unit length
+    (`direction_exponent`; the search scales the rays where it reads them,
+    `numerics.scale_rays`), its ``t`` back in the caller's units: ``(hits, bad_t, rest)``."""
+    k = lax.stop_gradient(direction_exponent(d))
+    hits, rest = search(o, d, t0, t1, k)
+    a, b = pow2(k)
     t = hits.t * a * b
     under = (t < jnp.finfo(jnp.float32).tiny) & (hits.t > 0)
     bad_t = hits.hit & ((t == jnp.inf) | under)
@@ -262,19 +258,21 @@ def _scaled(search, o, d, t0, t1):
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "record"))
 def _brute_fn(grid, o, d, t0, t1, any_hit, record):
-    search = lambda *r: (trace_brute(grid, *r, any_hit=any_hit, record=record), None)  # noqa: E731
+    search = lambda *r: (trace_brute(grid, *scale_rays(*r), any_hit=any_hit,  # noqa: E731
+                                     record=record), None)
     return _scaled(search, o, d, t0, t1)[:2]
 
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "record"))
 def _dda_fn(grid, o, d, t0, t1, any_hit, record):
-    return _scaled(lambda *r: trace_dda(grid, *r, any_hit=any_hit, record=record),
-                   o, d, t0, t1)
+    return _scaled(lambda *r: trace_dda(grid, *r[:4], any_hit=any_hit, record=record,
+                                        scale=r[4]), o, d, t0, t1)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "record"))
 def _cgt_fn(grid, o, d, t0, t1, cfg, record):
-    hits, bad_t, st = _scaled(lambda *r: trace_cgt(grid, *r, cfg, record), o, d, t0, t1)
+    hits, bad_t, st = _scaled(lambda *r: trace_cgt(grid, *r[:4], cfg, record, scale=r[4]),
+                              o, d, t0, t1)
     R = cfg.packet_size ** 2
     per_packet = jnp.pad(bad_t, (0, -bad_t.shape[0] % R)).reshape(-1, R).any(axis=1)
     return hits, per_packet, st
