@@ -42,7 +42,11 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
 
     ``t`` is recomputed for the winner in the ray's own shear frame (the frame every method
     tests it in), precisely (`triangle.intersect_canonical`), and carries derivatives
-    without the traversal's loop. Rays go through in chunks of `RECORD_CHUNK`."""
+    without the traversal's loop. Rays go through in chunks of `RECORD_CHUNK`, each
+    behind a conditional: a chunk without a hit (a frame's background) is passed as its
+    misses, and a chunk with one is computed from operands the conditional materialises
+    once (1M camera rays, one device: Hand, 16% hits, 56 -> 22 ms; 1M rays from inside a
+    sphere, all hits, 50 -> 31; compacting the hits instead cost more than it saved)."""
     n, c = t.shape[0], RECORD_CHUNK
     if n <= c:
         return _finish(grid, origins, directions, t, prim)
@@ -50,7 +54,9 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
 
     def chunk(i, out):       # the last chunk overlaps the one before (no padded copies)
         start = jnp.minimum(i * c, n - c)
-        h = _finish(grid, *(lax.dynamic_slice_in_dim(a, start, c) for a in rays))
+        part = tuple(lax.dynamic_slice_in_dim(a, start, c) for a in rays)
+        h = lax.cond(jnp.any(part[3] >= 0), lambda r: _finish(grid, *r),
+                     lambda r: raw_hits(r[2], r[3]), part)
         return jax.tree.map(lambda a, b: lax.dynamic_update_slice_in_dim(a, b, start, 0),
                             out, h)
     shapes = jax.eval_shape(lambda: _finish(grid, *rays))
