@@ -839,11 +839,7 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
         k = None                                  # the rays above are scaled already
     best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best, k)
     t, prim = best[0][:n], best[1][:n]
-    if record:
-        o, d, _, _ = scale_rays(origins, directions, tmin, tmax, scale)
-        best = finish_hits(grid, o, d, t, prim)
-    else:
-        best = raw_hits(t, prim)
+    best = finish_hits(grid, origins, directions, t, prim, scale) if record else raw_hits(t, prim)
     if not cfg.stats:
         return best, None
     stats = stats.reshape(nb * cfg.batch, -1)

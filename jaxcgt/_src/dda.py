@@ -299,5 +299,4 @@ def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, bat
                                   scale=scale)
     if not record:
         return raw_hits(t, prim), iters
-    o, d, _, _ = scale_rays(origins, directions, tmin, tmax, scale)
-    return finish_hits(grid, o, d, t, prim), iters
+    return finish_hits(grid, origins, directions, t, prim, scale), iters

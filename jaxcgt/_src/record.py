@@ -17,7 +17,7 @@ from jax import lax
 
 from .hits import Hits
 from .mesh import vertex_normals
-from .numerics import fence, max_last, safe_normalize, sum_last
+from .numerics import fence, max_last, safe_normalize, scale_rays, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
                        original_barycentrics, permute_xyz, pick_xyz, ray_dir, split_tris,
                        split_xyz)
@@ -37,7 +37,7 @@ def frame_tris(tris, perm):
 RECORD_CHUNK = 8192
 
 
-def finish_hits(grid, origins, directions, t, prim) -> Hits:
+def finish_hits(grid, origins, directions, t, prim, scale=None) -> Hits:
     """Hits with ``u, v`` of the original vertices 1 and 2 of ``prim`` (0 on a miss).
 
     ``t`` is recomputed for the winner in the ray's own shear frame (the frame every method
@@ -46,20 +46,26 @@ def finish_hits(grid, origins, directions, t, prim) -> Hits:
     behind a conditional: a chunk without a hit (a frame's background) is passed as its
     misses, and a chunk with one is computed from operands the conditional materialises
     once (1M camera rays, one device: Hand, 16% hits, 56 -> 22 ms; 1M rays from inside a
-    sphere, all hits, 50 -> 31; compacting the hits instead cost more than it saved)."""
+    sphere, all hits, 50 -> 31; compacting the hits instead cost more than it saved).
+    ``scale``: the rays' exponents when ``t`` is that of rays scaled by ``2 ** scale``
+    (`numerics.scale_rays`, applied a chunk at a time); ``t`` stays in those units."""
     n, c = t.shape[0], RECORD_CHUNK
+    rays = (origins, directions, t, prim) + (() if scale is None else (scale,))
+
+    def finish(o, d, t, p, *k):
+        o, d, _, _ = scale_rays(o, d, t, t, k[0] if k else None)
+        return _finish(grid, o, d, t, p)
     if n <= c:
-        return _finish(grid, origins, directions, t, prim)
-    rays = (origins, directions, t, prim)
+        return finish(*rays)
 
     def chunk(i, out):       # the last chunk overlaps the one before (no padded copies)
         start = jnp.minimum(i * c, n - c)
         part = tuple(lax.dynamic_slice_in_dim(a, start, c) for a in rays)
-        h = lax.cond(jnp.any(part[3] >= 0), lambda r: _finish(grid, *r),
+        h = lax.cond(jnp.any(part[3] >= 0), lambda r: finish(*r),
                      lambda r: raw_hits(r[2], r[3]), part)
         return jax.tree.map(lambda a, b: lax.dynamic_update_slice_in_dim(a, b, start, 0),
                             out, h)
-    shapes = jax.eval_shape(lambda: _finish(grid, *rays))
+    shapes = jax.eval_shape(lambda: finish(*rays))
     out = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     return lax.fori_loop(0, -(-n // c), chunk, out)
 
