@@ -216,19 +216,21 @@ def test_direction_length_never_changes_the_hits(method, length):
     assert np.all(np.asarray(jaxcgt.occluded(g, o, d * np.float32(length), method=method)))
 
 
+@pytest.mark.parametrize("persistent", [True, False])
 @pytest.mark.parametrize("length", [1e-30, 1e30])
-def test_direction_length_never_changes_incoherent_hits(length):
+def test_direction_length_never_changes_incoherent_hits(length, persistent):
     """Rays in every direction: packets, their second walks and the DDA fallback all see the
-    rays scaled where they read them."""
+    rays scaled where they read them (and in one pass first without persistent slots)."""
+    config = jaxcgt.TraceConfig(cgt=jaxcgt.CGTConfig(persistent=persistent))
     v, f = jaxcgt.icosphere(2)
     g = jaxcgt.build_grid(v, f)
     rng = np.random.default_rng(1)
     o = rng.uniform(-0.5, 0.5, (4096, 3)).astype(np.float32)
     d = rng.normal(size=(4096, 3)).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    unit, st = jaxcgt.intersect(g, o, d, stats=True)
+    unit, st = jaxcgt.intersect(g, o, d, stats=True, config=config)
     assert int(np.sum(np.asarray(st["fallback_rays"]))) > 0
-    h = jaxcgt.intersect(g, o, (d * np.float32(length)).astype(np.float32))
+    h = jaxcgt.intersect(g, o, (d * np.float32(length)).astype(np.float32), config=config)
     np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(unit.prim))
     np.testing.assert_allclose(np.asarray(h.t, np.float64) * length,
                                np.asarray(unit.t, np.float64), rtol=1e-6)

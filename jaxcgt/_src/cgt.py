@@ -826,7 +826,7 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
             grid, cfg, *pk, scale=None if k is None else k.reshape(nb * cfg.batch, R))
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
     else:
-        args = (*scale_rays(*args[:4], k), args[4])
+        args, k = (*scale_rays(*args[:4], k), args[4]), None    # scaled once, here
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
         packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
         best, fallback, stats = lax.map(lambda a: packet(*a), args)
@@ -835,8 +835,6 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
 
     # rays the frustum cannot carry: traced by the DDA, a chunk of packets at a time
     rays = tuple(a.reshape((npad,) + a.shape[3:]) for a in args[:4])
-    if not cfg.persistent:
-        k = None                                  # the rays above are scaled already
     best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best, k)
     t, prim = best[0][:n], best[1][:n]
     best = finish_hits(grid, origins, directions, t, prim, scale) if record else raw_hits(t, prim)

@@ -101,5 +101,13 @@ def scale_rays(o, d, tmin, tmax, k=None):
     run)."""
     if k is None:
         return o, d, tmin, tmax
-    (a, b), (ia, ib) = pow2(k), pow2(-k)
-    return o, d * a[..., None] * b[..., None], tmin * ia * ib, tmax * ia * ib
+    ia, ib = pow2(-k)
+    return o, scale_directions(d, k), tmin * ia * ib, tmax * ia * ib
+
+
+def scale_directions(d, k=None):
+    """``d (..., 3)`` times ``2 ** k (...)``, exactly (`scale_rays`' directions)."""
+    if k is None:
+        return d
+    a, b = pow2(k)
+    return d * a[..., None] * b[..., None]

@@ -17,7 +17,7 @@ from jax import lax
 
 from .hits import Hits
 from .mesh import vertex_normals
-from .numerics import fence, max_last, safe_normalize, scale_rays, sum_last
+from .numerics import fence, max_last, safe_normalize, scale_directions, sum_last
 from .triangle import (STAND_IN_RAY, STAND_IN_TRIANGLE, dominant_axis, intersect_canonical,
                        original_barycentrics, permute_xyz, pick_xyz, ray_dir, split_tris,
                        split_xyz)
@@ -44,17 +44,17 @@ def finish_hits(grid, origins, directions, t, prim, scale=None) -> Hits:
     tests it in), precisely (`triangle.intersect_canonical`), and carries derivatives
     without the traversal's loop. Rays go through in chunks of `RECORD_CHUNK`, each
     behind a conditional: a chunk without a hit (a frame's background) is passed as its
-    misses, and a chunk with one is computed from operands the conditional materialises
-    once (1M camera rays, one device: Hand, 16% hits, 56 -> 22 ms; 1M rays from inside a
-    sphere, all hits, 50 -> 31; compacting the hits instead cost more than it saved).
+    misses, and a chunk with one is computed as before, most likely from operands the
+    conditional materialises once, since it runs faster too (1M camera rays, one device:
+    Hand, 16% hits, 56 -> 22 ms; 1M rays from inside a sphere, all hits, 50 -> 31;
+    compacting the hits instead cost more than it saved).
     ``scale``: the rays' exponents when ``t`` is that of rays scaled by ``2 ** scale``
     (`numerics.scale_rays`, applied a chunk at a time); ``t`` stays in those units."""
     n, c = t.shape[0], RECORD_CHUNK
     rays = (origins, directions, t, prim) + (() if scale is None else (scale,))
 
     def finish(o, d, t, p, *k):
-        o, d, _, _ = scale_rays(o, d, t, t, k[0] if k else None)
-        return _finish(grid, o, d, t, p)
+        return _finish(grid, o, scale_directions(d, *k), t, p)
     if n <= c:
         return finish(*rays)
 
