@@ -4,10 +4,12 @@ import subprocess
 import sys
 
 import numpy as np
+import jax
 import jax.numpy as jnp
 from PIL import Image
 
 import jaxcgt
+from jaxcgt._src import devices
 
 
 def test_tile_order_roundtrip():
@@ -90,3 +92,33 @@ def test_an_image_is_the_one_its_buffers_give():
             assert np.asarray(buf["hit"]).any() and not np.asarray(buf["hit"]).all()
             np.testing.assert_array_equal(np.asarray(img), np.asarray(buf["rgb"]),
                                           f"{mode}, {devices} device(s)")
+
+
+def test_chunks_without_a_hit_give_the_buffers_the_whole_stage_gives(monkeypatch):
+    """A frame's pixel chunks without a hit (its background) are computed on a few rows and
+    tiled (`by_pixel`'s ``miss``, since a miss's values do not depend on its pixel): every
+    buffer, raycast and full, is bit for bit what the stage run on every row gives."""
+    anim = jaxcgt.builtin_animation("hand")
+    frame = anim.frame(0.3)
+    w, h, P = 256, 128, 8
+    chunk, _ = devices.pixel_plan(w * h, None, P * P)
+    assert chunk > devices.MISS_ROWS
+    o, d = frame.camera.rays(w, h, P)
+    grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+    hits = np.asarray(jaxcgt.intersect(grid, o, d, packet_size=P).prim >= 0)
+    per_chunk = hits.reshape(-1, chunk).any(axis=1)
+    assert per_chunk.any() and not per_chunk.all()       # both branches of the conditional
+    assert not hits.reshape(-1, chunk)[per_chunk].all()  # misses in chunks with a hit too
+
+    def buffers():
+        return [jaxcgt.render_buffers(anim.scene, frame, w, h, mode=mode, packet_size=P,
+                                      devices=1, grid=grid) for mode in ("raycast", "full")]
+    skipped = buffers()
+    jax.clear_caches()
+    monkeypatch.setattr(devices, "MISS_ROWS", w * h)      # every chunk through the stage
+    whole = buffers()
+    jax.clear_caches()
+    assert np.asarray(whole[1]["occluded"]).any()
+    for a, b in zip(skipped, whole):
+        for key in b:
+            np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), key)

@@ -190,24 +190,44 @@ def pixel_plan(n: int, mesh, multiple: int = 1):
     return chunk, (mesh if ok else None)
 
 
-def _rows(fn, chunk, *arrays):
-    """``fn`` over consecutive ``chunk``-row slices of per-pixel arrays (a `lax.map`)."""
+#: rows a chunk without a hit is computed on (`by_pixel`'s ``miss``): a multiple of every
+#: packet's ray count, since a frame's shadow rays are made a packet at a time
+MISS_ROWS = 256
+
+
+def _rows(fn, chunk, *arrays, miss=None):
+    """``fn`` over consecutive ``chunk``-row slices of per-pixel arrays (a `lax.map`).
+
+    ``miss``: the index in ``arrays`` of a hit's triangle id (-1: no hit); a chunk whose
+    rows all missed is then computed on its first `MISS_ROWS` rows and tiled, behind a
+    conditional. Only for an ``fn`` whose rows at a miss do not depend on the row."""
     n = jax.tree.leaves(arrays)[0].shape[0]
     split = jax.tree.map(lambda a: a.reshape((n // chunk, chunk) + a.shape[1:]), arrays)
-    out = jax.lax.map(lambda xs: fn(*xs), split)
+    step = lambda xs: fn(*xs)                                        # noqa: E731
+    m = MISS_ROWS
+    if miss is not None and chunk > m and chunk % m == 0:
+        def misses(xs):
+            out = fn(*(x[:m] for x in xs))
+            return jax.tree.map(lambda a: jnp.broadcast_to(
+                a[None], (chunk // m,) + a.shape).reshape((chunk,) + a.shape[1:]), out)
+        step = lambda xs: jax.lax.cond(jnp.any(xs[miss] >= 0), lambda r: fn(*r),  # noqa
+                                       misses, xs)
+    out = jax.lax.map(step, split)
     return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
 
 
-def by_pixel(fn, chunk, mesh, replicated, pixels):
+def by_pixel(fn, chunk, mesh, replicated, pixels, miss=None):
     """``fn(*replicated, *pixels)`` chunk by chunk, on each device's rows of ``pixels``
     (inside a jitted stage; ``chunk`` and ``mesh`` from `pixel_plan`; ``chunk`` None: on
-    the whole arrays at once)."""
+    the whole arrays at once). ``miss``: the index in ``pixels`` of the hits' triangle
+    ids, when ``fn``'s rows at a miss are constants: chunks of a frame's background then
+    cost a fraction of a chunk (see `_rows`)."""
     if chunk is None:
         return fn(*replicated, *pixels)
 
     def run(*args):
         rep, pix = args[:len(replicated)], args[len(replicated):]
-        return _rows(lambda *xs: fn(*rep, *xs), chunk, *pix)
+        return _rows(lambda *xs: fn(*rep, *xs), chunk, *pix, miss=miss)
     if mesh is None:
         return run(*replicated, *pixels)
     P = PartitionSpec

@@ -167,7 +167,7 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
 
     table = face_table(scene, frame.vertices)
     base, terms, rec, rays = by_pixel(body, chunk, devmesh, (scene, frame, table, extent),
-                                      (o, d, prim))
+                                      (o, d, prim), miss=2)
     if rays is not None:             # (N, L, ...) rows, tile-major within: flat (L * N, ...)
         rays = tuple(x.reshape((-1,) + x.shape[2:]) for x in rays)
     return base, terms, rec, rays
@@ -194,7 +194,7 @@ def _raycast_pixels(scene, frame, o, d, prim, records, chunk=None, devmesh=None)
         surf = surface(sc, fr.vertices, o, d, p, geometric_only=not records, table=tb)
         return shade_eye_light_scene(sc, surf, d), (surf if records else surf.t)
     table = face_table(scene, frame.vertices, geometric_only=not records)
-    return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim))
+    return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim), miss=2)
 
 
 @functools.partial(jax.jit, static_argnames=("lights", "packet"))
