@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from PIL import Image
 
 import jaxcgt
-from jaxcgt._src import devices
+from jaxcgt._src import devices as devs
 
 
 def test_tile_order_roundtrip():
@@ -101,8 +101,8 @@ def test_chunks_without_a_hit_give_the_buffers_the_whole_stage_gives(monkeypatch
     anim = jaxcgt.builtin_animation("hand")
     frame = anim.frame(0.3)
     w, h, P = 256, 128, 8
-    chunk, _ = devices.pixel_plan(w * h, None, P * P)
-    assert chunk > devices.MISS_ROWS
+    chunk, _ = devs.pixel_plan(w * h, None, P * P)
+    assert chunk > devs.MISS_ROWS
     o, d = frame.camera.rays(w, h, P)
     grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
     hits = np.asarray(jaxcgt.intersect(grid, o, d, packet_size=P).prim >= 0)
@@ -115,7 +115,7 @@ def test_chunks_without_a_hit_give_the_buffers_the_whole_stage_gives(monkeypatch
                                       devices=1, grid=grid) for mode in ("raycast", "full")]
     skipped = buffers()
     jax.clear_caches()
-    monkeypatch.setattr(devices, "MISS_ROWS", w * h)      # every chunk through the stage
+    monkeypatch.setattr(devs, "MISS_ROWS", w * h)      # every chunk through the stage
     whole = buffers()
     jax.clear_caches()
     assert np.asarray(whole[1]["occluded"]).any()
