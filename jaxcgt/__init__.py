@@ -52,7 +52,8 @@ __all__ = [
     "grid_buckets", "LEVELS",
     "Hits", "intersect", "occluded", "ray_bucket", "intersect_triangles", "METHODS",
     "PACKET_SIZES",
-    "TraceConfig", "RenderConfig", "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode", "check", "describe",
+    "TraceConfig", "RenderConfig", "CGTConfig", "STAT_NAMES", "packet_frustum", "ResultCode",
+    "check", "describe",
     "MemoryBudgetError",
     # scenes, frames, shading, rendering
     "Camera", "untile", "Scene", "Frame", "Material", "Materials", "Lights", "point_lights",
@@ -65,7 +66,8 @@ __all__ = [
     "AnimationRenderer", "FrameTiming", "PendingFrame", "animate",
     "read_gltf", "GltfFile", "GltfMotion", "Pose", "axis_angle_quaternion", "quaternion_multiply",
     # scale-out
-    "configure_host_devices", "configure_compilation_cache", "TILES", "tile_order", "device_loads", "distributed", "farm", "FarmReport",
+    "configure_host_devices", "configure_compilation_cache", "TILES", "tile_order",
+    "device_loads", "distributed", "farm", "FarmReport",
     "local_cluster", "animation_by_name",
     # built-in scenes
     "BUILTIN_SCENES", "BUILTIN_ANIMATIONS", "SHARED_ANIMATIONS", "builtin_scene",

@@ -1,8 +1,12 @@
 """The benchmark's own checks: peers agree with us on the same rays, or are skipped."""
 
+import sys
+
+import numpy as np
 import pytest
 
 import jaxcgt.bench as bench
+from jaxcgt.bench.common import page_faults
 
 
 def test_peers_agree_on_the_same_rays_or_are_skipped():
@@ -75,7 +79,12 @@ def test_the_build_table_has_both_device_settings_the_sort_faults_and_the_peers(
     assert all(c == "-" or float(c) > 0 for c in cells[11:])
     # page faults a build and their kernel time, where the platform counts them
     assert cells[10] == "-" or cells[10] == f"{row['page_faults']} ({row['kernel_ms']:.0f})"
-    assert row["page_faults"] is None or row["page_faults"] >= 0
+    if sys.platform.startswith("linux"):                  # counted there: the column is filled
+        assert row["page_faults"] >= 0 and row["kernel_ms"] >= 0 and cells[10] != "-"
+        # and the counter counts: 64 MB, over glibc's largest mmap threshold, are mapped
+        # afresh and touched by every call (in 2 MB pages where the kernel makes them huge)
+        faults, _ = page_faults(lambda: np.ones(1 << 24, np.float32), 3)
+        assert faults >= 32
 
 
 def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():

@@ -144,7 +144,7 @@ class AnimationRenderer:
         rgb, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
                                         grid, timings,
                                         errors="return" if deferred else "raise",
-                                        records=False)
+                                        records=False, distance=False)
         img = untile(rgb, self.width, self.height, self.config.packet_size)
         return img, code, grid, timings, start
 

@@ -164,7 +164,8 @@ def local_cluster(workers: int = 2, devices_per_worker: int = 1):
 
 def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
          height: int = 256, config: RenderConfig | None = None, mode: str | None = None,
-         method: str | None = None, packet_size: int | None = None, workers: int = 2, devices_per_worker: int = 1, scheduler=None,
+         method: str | None = None, packet_size: int | None = None, workers: int = 2,
+         devices_per_worker: int = 1, scheduler=None,
          pin: bool | None = None, output=None,
          fps: float | None = None, progress: bool = True, clip=None,
          **renderer_kw) -> FarmReport:

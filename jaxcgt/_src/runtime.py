@@ -86,10 +86,10 @@ def configure_compilation_cache(path: str | None = None) -> str | None:
     """Keep compiled XLA executables on disk in ``path`` (default: `cache_dir`), so that
     repeated runs and fresh processes skip compilation. Returns the folder, or None when
     opted out (``JAXCGT_CACHE_DIR=0``), when the folder cannot be made, or when one was
-    already set (by JAX's own ``JAX_COMPILATION_CACHE_DIR`` or an earlier call). Entries are keyed by the program,
-    the devices and the XLA flags, so a stale entry is never used; delete the folder to
-    reclaim space (it is kept under 4 GiB, least recently used first). Call it before the
-    first compilation."""
+    already set (by JAX's own ``JAX_COMPILATION_CACHE_DIR`` or an earlier call). Entries
+    are keyed by the program, the devices and the XLA flags, so a stale entry is never
+    used; delete the folder to reclaim space (it is kept under 4 GiB, least recently used
+    first). Call it before the first compilation."""
     if jax.config.jax_compilation_cache_dir:
         return None
     path = os.path.abspath(os.path.expanduser(path)) if path else cache_dir()
