@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 __all__ = ["CGTConfig", "TraceConfig", "RenderConfig", "resolve", "METHODS", "PACKET_SIZES",
@@ -30,6 +31,12 @@ PACKET_SIZES = (4, 8, 16)
 TILES = ("interleaved", "strided", "contiguous")
 #: frame modes: primary rays with eye-light shading, or shading + textures + shadows
 MODES = ("raycast", "full")
+
+
+def traced(*trees) -> bool:
+    """Whether any leaf of ``trees`` is a tracer (under an outer jit, grad or vmap), so
+    its values are unknown here: checks and static choices then move to the device."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
 def one_of(name, value, allowed):

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .config import TILES, check_devices, one_of
+from .config import TILES, check_devices, one_of, traced
 
 __all__ = ["shard_rays", "device_mesh", "device_loads", "tile_order", "reorder_packets",
            "pixel_plan", "by_pixel", "TILES"]
@@ -106,13 +106,13 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     Pass ``devices`` explicitly to shard there anyway.
     """
     one_of("tiles", tiles, TILES)
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((grid, rays)))
-    mesh = device_mesh(devices, traced)
+    inner = traced(grid, rays)
+    mesh = device_mesh(devices, inner)
     n = rays[0].shape[0]
     if mesh is None or n < mesh.size * multiple:
         return fn(grid, *rays, **static)
     static = tuple(sorted(static.items()))
-    if jax.process_count() == 1 or traced:
+    if jax.process_count() == 1 or inner:
         return _sharded(fn, static, mesh, multiple, tiles, False, grid, *rays)
     # multi-process: every process holds the same grid and rays; make them global
     # (replicated) arrays, and bring the replicated result back as local arrays
@@ -203,15 +203,17 @@ def _rows(fn, chunk, *arrays, miss=None):
     conditional. Only for an ``fn`` whose rows at a miss do not depend on the row."""
     n = jax.tree.leaves(arrays)[0].shape[0]
     split = jax.tree.map(lambda a: a.reshape((n // chunk, chunk) + a.shape[1:]), arrays)
-    step = lambda xs: fn(*xs)                                        # noqa: E731
     m = MISS_ROWS
-    if miss is not None and chunk > m and chunk % m == 0:
-        def misses(xs):
-            out = fn(*(x[:m] for x in xs))
-            return jax.tree.map(lambda a: jnp.broadcast_to(
-                a[None], (chunk // m,) + a.shape).reshape((chunk,) + a.shape[1:]), out)
-        step = lambda xs: jax.lax.cond(jnp.any(xs[miss] >= 0), lambda r: fn(*r),  # noqa
-                                       misses, xs)
+
+    def misses(xs):
+        out = fn(*(x[:m] for x in xs))
+        return jax.tree.map(lambda a: jnp.broadcast_to(
+            a[None], (chunk // m,) + a.shape).reshape((chunk,) + a.shape[1:]), out)
+
+    def step(xs):
+        if miss is None or chunk <= m or chunk % m:
+            return fn(*xs)
+        return jax.lax.cond(jnp.any(xs[miss] >= 0), lambda r: fn(*r), misses, xs)
     out = jax.lax.map(step, split)
     return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
 

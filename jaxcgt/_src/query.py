@@ -18,7 +18,7 @@ from jax import lax
 
 from .brute import trace_brute
 from .cgt import STAT_NAMES, trace_cgt
-from .config import METHODS, PACKET_SIZES, TraceConfig, resolve
+from .config import METHODS, PACKET_SIZES, TraceConfig, resolve, traced
 from .dda import trace_dda
 from .devices import shard_rays
 from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, memory_budget,
@@ -278,10 +278,6 @@ def _cgt_fn(grid, o, d, t0, t1, cfg, record):
     return hits, per_packet, st
 
 
-def _differentiated(*trees) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
-
-
 def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, stats=False,
               surface=False, record=True):
     """Shared by `intersect`, `occluded` and a bare mesh's `render`: checks, the traversal
@@ -291,11 +287,11 @@ def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, st
     origins, directions, single = _rays_in(origins, directions)
     o, d, t0, t1, code, n = _prepare(grid, origins, directions, tmin, tmax, errors)
     _check_devices(code, errors, config.devices)
-    if config.devices is None and _differentiated(grid, o, d, t0, t1):
+    if config.devices is None and traced(grid, o, d, t0, t1):
         config = dataclasses.replace(config, devices=1)   # inside a caller's trace
     sg = lax.stop_gradient
     search_grid = dataclasses.replace(jax.tree.map(sg, grid), vertices=None, faces=None)
-    refine = not any_hit and (surface or _differentiated(grid, o, d))
+    refine = not any_hit and (surface or traced(grid, o, d))
     hits, st, bad_t = trace(search_grid, sg(o), sg(d), sg(t0), sg(t1), config,
                             any_hit=any_hit, stats=stats, record=record or refine)
     code = _t_range(code, bad_t)
@@ -391,6 +387,6 @@ def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
     hits, _, code = run_query(grid, origins, directions, tmin, tmax, errors, config, True)
-    if code is None and not _differentiated(hits.prim):     # on the host: no program per N
+    if code is None and not traced(hits.prim):     # on the host: no program per N
         return jax.device_put(np.asarray(hits.prim) >= 0)
     return _finish(code, errors, hits.prim >= 0)

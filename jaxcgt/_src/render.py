@@ -24,7 +24,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, bad_camera, check_camera, padded_size, untile
-from .config import MODES, RenderConfig, one_of, resolve
+from .config import MODES, RenderConfig, one_of, resolve, traced
 from .devices import by_pixel, device_mesh, pixel_plan, reorder_packets, tile_order
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
                      result_code)
@@ -213,17 +213,11 @@ def _frame_code(grid, frame):
     return code | jnp.where(bad_cam | bad_lights, ResultCode.BAD_FRAME, 0)
 
 
-def _traced(*trees) -> bool:
-    """Whether any leaf of ``trees`` is a tracer (an outer jit, grad or vmap)."""
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
-
-
 def _frame_pixel_plan(n, grid, tree, devices, packet):
     """`pixel_plan` for a frame of ``n`` rays, or ``(None, None)`` (whole-array stages on
     one device) under an outer trace (``tree``: any pytree whose tracers rule it out).
     With several processes each shades the whole frame."""
-    traced = _traced(grid, tree)
-    if traced:
+    if traced(grid, tree):
         return None, None
     devmesh = device_mesh(devices) if jax.process_count() == 1 else None
     return pixel_plan(n, devmesh, packet)
@@ -291,8 +285,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         if occ is not None and records:
             occ = _light_major(occ, nl, packet)
     code = None
-    traced = _traced(frame, grid)
-    if traced or errors == "return":
+    if traced(frame, grid) or errors == "return":
         code = _frame_code(grid, frame)
         rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
         if errors == "raise":
@@ -345,7 +338,7 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     width, height = check_frame(scene, frame, width, height, config.mode, errors)
     # the hit distance is needed only by the edges' derivatives (`attach`), of a call whose
     # inputs are traced
-    edges = config.silhouettes and _traced(scene, frame, grid)
+    edges = config.silhouettes and traced(scene, frame, grid)
     rgb, t, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
                                                timings, grid_kwargs, errors, records=False,
                                                distance=edges)
