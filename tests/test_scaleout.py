@@ -119,8 +119,13 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
             busy = [w for w, keys in client.processing().items() if keys and w in pids]
             time.sleep(0.01)
         assert busy, "no worker was busy after the first frame"
-        os.kill(pids[busy[0]], signal.SIGKILL)              # mid-frame
-        killed.append(busy[0])
+        # mid-frame, the busy worker and every other that holds the scene (Dask's memory
+        # manager may leave one copy, on either): the farm must get it back, not lose it
+        holders = {w for key, ws in client.who_has().items()
+                   if not key.startswith("jaxcgt-frame") for w in ws}
+        for w in [busy[0]] + sorted(holders - {busy[0]}):
+            os.kill(pids[w], signal.SIGKILL)
+            killed.append(w)
         run.join(timeout=300)
         assert not run.is_alive() and out, "the farm did not finish"
         report = out[0]

@@ -137,6 +137,13 @@ def _render_task(job: _Job, scene, k: int, t: float):
     return k, wrote, secs
 
 
+def _scene_task(anim):
+    """The animation as a task's result: Dask recomputes a lost result from its task (the
+    animation is in it), where scattered data that a killed worker held is lost for good
+    (the active memory manager keeps one replica of it)."""
+    return anim
+
+
 def _pin_worker(dask_worker):
     """Pin a local worker's threads to one core (by its name: 0, 1, ...)."""
     cores = sorted(os.sched_getaffinity(0))
@@ -229,7 +236,8 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
                 if cluster is not None and (pin if pin is not None else fits):
                     client.run(_pin_worker)
             nworkers = len(client.scheduler_info().get("workers", {})) or nworkers
-            payload = scene if isinstance(scene, str) else client.scatter(anim, broadcast=True)
+            payload = scene if isinstance(scene, str) else client.submit(
+                _scene_task, anim, pure=False, key=f"jaxcgt-scene-{job.token}")
             futures = [client.submit(_render_task, job, payload, k, times[k], pure=False,
                                      key=f"jaxcgt-frame-{job.token}-{k}") for k in todo]
             with tqdm(total=len(todo), desc=f"farm {anim.name}", unit="frame",
