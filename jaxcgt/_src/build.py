@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import check_devices
+from .config import check_devices, traced
 from .devices import device_mesh
 from .errors import MemoryBudgetError, memory_budget
 from .grid import Grid, build_grid_static, count_references, grid_resolution
@@ -165,9 +165,9 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
         cells_per_triangle = density
     if not cells_per_triangle > 0:
         raise ValueError(f"cells_per_triangle must be positive, got {cells_per_triangle}")
-    traced = isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer)
-    mesh = build_mesh(devices, traced)
-    if traced and (resolution is None or capacity is None):
+    in_trace = traced(vertices, faces)
+    mesh = build_mesh(devices, in_trace)
+    if in_trace and (resolution is None or capacity is None):
         primal = _primal(vertices), _primal(faces)
         if all(x is not None for x in primal):
             # under an eager grad / jacfwd the values are known: size the buckets from
@@ -185,11 +185,11 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
         tris = vertices[faces]                                         # gradient check)
         free = (resolution is None and capacity is None and leaf_capacity is None
                 and top_capacity is None)
-        if reuse and free and not traced:
+        if reuse and free and not in_trace:
             grid = _build_reusing(tris, levels, cells_per_triangle, tighten, memory_budget,
                                   mesh)
         else:
-            grid = _build(tris, traced or deferred, levels, resolution, cells_per_triangle,
+            grid = _build(tris, in_trace or deferred, levels, resolution, cells_per_triangle,
                           capacity, leaf_capacity, top_capacity, tighten, memory_budget,
                           mesh)
     return dataclasses.replace(grid, vertices=vertices, faces=faces)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import traced
 from .numerics import safe_normalize
 
 __all__ = ["Camera", "check_camera", "bad_camera", "pixel_order", "padded_size", "untile"]
@@ -100,7 +101,7 @@ def check_camera(camera) -> None:
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be a jaxcgt.Camera, got {type(camera)}")
     leaves = [camera.eye, camera.target, camera.up, camera.fov]
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if traced(leaves):
         return
     eye, tgt, up, fov = (np.asarray(x, np.float64) for x in leaves)
     for name, a in (("eye", eye), ("target", tgt), ("up", up), ("fov", fov)):

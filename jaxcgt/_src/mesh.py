@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import traced
 from .errors import COORD_MAX
 from .numerics import safe_normalize
 
@@ -43,7 +44,7 @@ def check_vertices(vertices, name: str = "vertices") -> None:
     """Raise ValueError unless ``vertices`` are ``(V, 3)`` finite floats the float32 test
     can use (per-frame data: checked once per frame; skipped under a trace, where the
     result code checks them on the device)."""
-    if isinstance(vertices, jax.core.Tracer):
+    if traced(vertices):
         return
     v = _rows_of_three(vertices, name, "V", np.floating, "floating point")
     if v.shape[0] == 0:
@@ -64,7 +65,7 @@ def check_vertices(vertices, name: str = "vertices") -> None:
 def check_faces(faces, num_vertices: int) -> None:
     """Raise ValueError unless ``faces`` are ``(F, 3)`` integer indices into
     ``num_vertices`` vertices (static data: checked once, when a mesh or scene is made)."""
-    if isinstance(faces, jax.core.Tracer):
+    if traced(faces):
         return
     f = _rows_of_three(faces, "faces", "F", np.integer, "integer indices")
     if f.shape[0] == 0:
@@ -76,7 +77,7 @@ def check_faces(faces, num_vertices: int) -> None:
 
 def validate_mesh_arrays(vertices, faces) -> None:
     """Raise ValueError when (vertices, faces) cannot describe a triangle mesh."""
-    if isinstance(vertices, jax.core.Tracer) or isinstance(faces, jax.core.Tracer):
+    if traced(vertices, faces):
         return  # inside a trace: checked when the caller built the mesh
     f = np.asarray(faces)
     if f.ndim == 2 and f.shape[-1] == 3 and f.shape[0] == 0:
@@ -118,7 +119,7 @@ def vertex_normals(vertices, faces):
 
 
 def _is_concrete(x) -> bool:
-    if isinstance(x, jax.core.Tracer):
+    if traced(x):
         return False
     return isinstance(x, (np.ndarray, jax.Array, list, tuple))
 

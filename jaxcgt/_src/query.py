@@ -32,10 +32,6 @@ __all__ = ["intersect", "occluded", "trace", "run_query", "ray_bucket", "METHODS
            "PACKET_SIZES"]
 
 
-def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 #: peak bytes per ray of a query (rays, packet-ordered copies, hits, fallback buffers): a
 #: CGT query's peak RSS grew by 310 bytes per ray from 1M to 4M camera rays; 2x margin
 BYTES_PER_RAY = 600
@@ -92,7 +88,7 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
                          "differ in shape")
     n = np.shape(origins)[0]
     _check_ray_budget(n)
-    concrete = all(_concrete(x) for x in (origins, directions, tmin, tmax, grid.num_refs))
+    concrete = not traced(origins, directions, tmin, tmax, grid.num_refs)
     if errors == "return" or not concrete:
         o = jnp.asarray(origins).astype(jnp.float32)
         d = jnp.asarray(directions).astype(jnp.float32)
@@ -163,7 +159,7 @@ def _trim(tree, n: int, per: int = 1):
     """The first ``n`` rays' rows of padded per-ray arrays (``per = 1``) or per-packet ones
     (``per`` rays each); on the host, so no program depends on ``n``."""
     k = -(-n // per)
-    return jax.tree.map(lambda a: a[:k] if isinstance(a, jax.core.Tracer)
+    return jax.tree.map(lambda a: a[:k] if traced(a)
                         else jax.device_put(np.asarray(a)[:k].copy()), tree)
 
 

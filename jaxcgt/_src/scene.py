@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
+from .config import traced
 from .mesh import Mesh, is_trimesh, load_mesh, read_trimesh, validate_mesh_arrays
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
@@ -86,7 +87,7 @@ def point_lights(positions, intensities=1.0) -> Lights:
     except ValueError:
         raise ValueError(f"light intensities of shape {i.shape} do not fit {p.shape[0]} "
                          "lights (scalar, (3,), (L, 1) or (L, 3))") from None
-    if not isinstance(i, jax.core.Tracer) and bool(jnp.any(i < 0)):
+    if not traced(i) and bool(jnp.any(i < 0)):
         raise ValueError("light intensities must be non-negative")
     return Lights(position=p, intensity=i)
 
@@ -96,7 +97,7 @@ def check_lights(lights) -> None:
     trace are checked on the device, see `errors.result_code`)."""
     if not isinstance(lights, Lights):
         raise TypeError(f"lights must be jaxcgt.Lights (see point_lights), got {type(lights)}")
-    if any(isinstance(x, jax.core.Tracer) for x in (lights.position, lights.intensity)):
+    if traced(lights.position, lights.intensity):
         return
     if not (np.all(np.isfinite(np.asarray(lights.position)))
             and np.all(np.isfinite(np.asarray(lights.intensity)))):
