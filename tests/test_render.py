@@ -94,6 +94,36 @@ def test_an_image_is_the_one_its_buffers_give():
                                           f"{mode}, {devices} device(s)")
 
 
+def test_a_full_frame_traces_the_shadow_rays_of_its_surface_record():
+    """The shadow rays a full frame makes in its pixel pass (chunk by chunk, tile-major,
+    their origins and intervals after it) are `shadow_rays` of its surface record: traced
+    light by light with `occluded`, they give the frame's ``occluded`` buffer (two
+    lights, one device and two)."""
+    anim = jaxcgt.builtin_animation("hand")
+    frame = anim.frame(0.3)
+    w, h = 96, 64
+    assert frame.lights.count == 2
+    grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+    for devices in (1, 2):
+        buf = jaxcgt.render_buffers(anim.scene, frame, w, h, mode="full", devices=devices,
+                                    grid=grid)
+        flat = {k: jnp.asarray(buf[k]).reshape((w * h,) + buf[k].shape[2:])
+                for k in ("position", "geometric", "hit")}
+        zeros = jnp.zeros(w * h)
+        surf = jaxcgt.Surface(hit=flat["hit"], prim=zeros, t=zeros, b1=zeros, b2=zeros,
+                              position=flat["position"], geometric=flat["geometric"],
+                              shading=flat["geometric"], uv=flat["position"][:, :2],
+                              material=zeros)
+        so, sd, t0, t1, active = jaxcgt.shadow_rays(surf, frame.lights,
+                                                     jnp.max(grid.hi - grid.lo))
+        on = np.asarray(active).reshape(-1)               # the others: an empty interval
+        occ = np.zeros(on.shape, bool)
+        occ[on] = np.asarray(jaxcgt.occluded(grid, so[on], sd[on], tmin=t0[on], tmax=t1[on]))
+        got = np.asarray(buf["occluded"]).reshape(w * h, 2).T.reshape(-1)
+        assert occ.any() and not occ[on].all()
+        np.testing.assert_array_equal(got, occ, f"{devices} device(s)")
+
+
 def test_chunks_without_a_hit_give_the_buffers_the_whole_stage_gives(monkeypatch):
     """A frame's pixel chunks without a hit (its background) are computed on a few rows and
     tiled (`by_pixel`'s ``miss``, since a miss's values do not depend on its pixel): every

@@ -35,7 +35,7 @@ from .numerics import fence
 from .query import run_query, trace
 from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
 from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
-                      shade_terms, shadow_rays, surface)
+                      shade_terms, shadow_directions, shadow_ends, surface)
 from .visibility import attach
 
 __all__ = ["render", "render_frame", "render_buffers", "render_tiled", "check_frame",
@@ -141,13 +141,21 @@ def _undeal_lights(occluded, inverse, packet):
     return occluded.reshape(lights, -1, packet)[:, inverse].reshape(-1)
 
 
+def _record(surf, records, distance):
+    """What a frame's pixel pass keeps of the surface record: all of it, its hit distance
+    (`t`, which only the edges' derivatives read), or nothing (one output fewer out of
+    its chunks)."""
+    return surf if records else (surf.t if distance else None)
+
+
 @functools.partial(jax.jit, static_argnames=("packet", "shadows", "records", "chunk",
-                                             "devmesh"))
+                                             "devmesh", "distance"))
 def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk=None,
-                 devmesh=None):
+                 devmesh=None, distance=True):
     """A full frame's pixels up to its shadow rays, in one pass over them: ``(base, terms,
     record, shadow rays)``, the radiance in parts (`shade_terms`, ``(N, 3)`` and ``(N, L,
-    3)``), the surface record (``t (N,)`` only, unless ``records``) and, with
+    3)``), the surface record (``t (N,)`` only, unless ``records``; None without
+    ``distance`` either) and, with
     ``shadows``, the shadow rays ``(L * N, ...)`` in tile-major order (`shadow_rays` with
     ``packet``, made chunk by chunk on the rows each device shades). The record and the
     shading were two passes, the whole record stored by one and read by the other."""
@@ -158,18 +166,20 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
         surf = fence(surface(sc, fr.vertices, o, d, p, table=tb), sc.faces)
         base, terms = shade_terms(sc, surf, d, fr.lights)
         rays = None
-        if shadows:
+        if shadows:             # tile-major (T, L, P, ...) as (N, L, ...) rows of the chunk
             c = p.shape[0]
-            so, sd, t0, t1, _ = shadow_rays(surf, fr.lights, ext, packet)
-            rays = (so.reshape(c, nl, 3), sd.reshape(c, nl, 3), t0.reshape(c, nl),
-                    t1.reshape(c, nl))
-        return base, terms, (surf if records else surf.t), rays
+            sd, active = shadow_directions(surf, fr.lights, ext, packet)
+            rays = (sd.reshape(c, nl, 3), active.reshape(c, nl))
+        return base, terms, _record(surf, records, distance), rays
 
     table = face_table(scene, frame.vertices)
     base, terms, rec, rays = by_pixel(body, chunk, devmesh, (scene, frame, table, extent),
                                       (o, d, prim), miss=2)
-    if rays is not None:             # (N, L, ...) rows, tile-major within: flat (L * N, ...)
-        rays = tuple(x.reshape((-1,) + x.shape[2:]) for x in rays)
+    if rays is not None:             # the whole frame's tiles, each tile-major: (L * N, ...)
+        sd, active = rays
+        so, t0, t1 = shadow_ends(active.reshape(-1, nl, packet), frame.lights)
+        rays = tuple(x.reshape((nl * prim.shape[0],) + x.shape[3:]) for x in
+                     (so, sd.reshape(so.shape), t0, t1))
     return base, terms, rec, rays
 
 
@@ -183,16 +193,18 @@ def _combine(base, terms, occluded, lights, packet):
     return combine(base, terms, 1.0 - occ.astype(base.dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("records", "chunk", "devmesh"))
-def _raycast_pixels(scene, frame, o, d, prim, records, chunk=None, devmesh=None):
+@functools.partial(jax.jit, static_argnames=("records", "chunk", "devmesh", "distance"))
+def _raycast_pixels(scene, frame, o, d, prim, records, chunk=None, devmesh=None,
+                    distance=True):
     """A raycast frame's ``(rgb, t)`` straight from its hits: the surface record and the
     eye light in one pass over the pixels, keeping only what an image needs (the whole
     record, stored and read back by a second pass, cost 77 ms on Marbles at 1024x1024;
     shading normals, texture coordinates and vertex normals are not needed here). With
-    ``records``: ``(rgb, Surface)``, the whole record."""
+    ``records``: ``(rgb, Surface)``, the whole record; without ``distance`` either,
+    ``(rgb, None)``."""
     def body(sc, fr, tb, o, d, p):
         surf = surface(sc, fr.vertices, o, d, p, geometric_only=not records, table=tb)
-        return shade_eye_light_scene(sc, surf, d), (surf if records else surf.t)
+        return shade_eye_light_scene(sc, surf, d), _record(surf, records, distance)
     table = face_table(scene, frame.vertices, geometric_only=not records)
     return by_pixel(body, chunk, devmesh, (scene, frame, table), (o, d, prim), miss=2)
 
@@ -270,12 +282,13 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     prim = lap("primary", hits.prim)
     occ = None
     if config.mode == "raycast":
-        rgb, surf = _raycast_pixels(scene, frame, o, d, prim, records, chunk, devmesh)
+        rgb, surf = _raycast_pixels(scene, frame, o, d, prim, records, chunk, devmesh,
+                                    distance)
     else:
         nl = frame.lights.count
         shadows = config.shadows and nl > 0
         base, terms, surf, srays = _full_pixels(scene, frame, grid, o, d, prim, packet,
-                                                shadows, records, chunk, devmesh)
+                                                shadows, records, chunk, devmesh, distance)
         if shadows:
             lap("shade", srays)
             so, sd, t0, t1 = (f32(x) for x in srays)

@@ -210,10 +210,24 @@ def shadow_rays(surf: Surface, lights, extent, packet: int | None = None):
     ray between devices: a frame's surface records and shadow rays took 130 against 80 ms
     on Hand's two lights; the trace then deals packets to devices as for primary rays).
     """
+    d, active = shadow_directions(surf, lights, extent, packet)
+    o, t0, t1 = shadow_ends(active, lights)
+    n, nl = surf.hit.shape[0], lights.count
+    flat = lambda x: x.reshape((nl * n,) + x.shape[3:])            # noqa: E731
+    return (flat(o), flat(d), flat(t0), flat(t1),
+            active.transpose(1, 0, 2).reshape(nl, n))
+
+
+def shadow_directions(surf: Surface, lights, extent, packet: int | None = None):
+    """What of `shadow_rays` depends on the hits: ``directions (T, L, P, 3)`` and
+    ``active (T, L, P)``, for ``T`` tiles of ``P = packet`` hits (one tile of all of
+    them without ``packet``) and ``L`` lights; `shadow_ends` makes the rest. A frame's
+    pixel pass returns these alone (Hand's two lights: 4 values a ray out of its chunks,
+    not 8)."""
     pos = jax.lax.stop_gradient(surf.position)
     ng = jax.lax.stop_gradient(surf.geometric)
     lp = jax.lax.stop_gradient(lights.position)
-    n, nl = surf.hit.shape[0], lights.count
+    n = surf.hit.shape[0]
     P = max(n, 1) if packet is None else int(packet)
     if P < 1 or n % P:
         raise ValueError(f"packet={packet} does not divide the {n} hits")
@@ -223,13 +237,17 @@ def shadow_rays(surf: Surface, lights, extent, packet: int | None = None):
     ng = tiles(ng)
     from_light = tiles(pos) + eps * ng - lp[None, :, None, :]
     active = tiles(surf.hit) & (_dot(from_light, ng) < 0)
-    d = jnp.where(active[..., None], from_light, 1.0)
-    o = jnp.where(active[..., None], jnp.broadcast_to(lp[None, :, None, :], d.shape), 0.0)
-    t0 = jnp.where(active, 0.0, 1.0)
-    t1 = jnp.where(active, SHADOW_TMAX, 0.0)
-    flat = lambda x: x.reshape((nl * n,) + x.shape[3:])            # noqa: E731
-    return (flat(o), flat(d), flat(t0), flat(t1),
-            active.transpose(1, 0, 2).reshape(nl, n))
+    return jnp.where(active[..., None], from_light, 1.0), active
+
+
+def shadow_ends(active, lights):
+    """``origins (T, L, P, 3), tmin, tmax (T, L, P)`` of the shadow rays of `shadow_directions`
+    that are ``active``: from the light (``t = 0``) to `SHADOW_TMAX`, the others at the
+    origin with an empty interval."""
+    lp = jax.lax.stop_gradient(lights.position)
+    shape = active.shape + (3,)
+    o = jnp.where(active[..., None], jnp.broadcast_to(lp[None, :, None, :], shape), 0.0)
+    return o, jnp.where(active, 0.0, 1.0), jnp.where(active, SHADOW_TMAX, 0.0)
 
 
 def _safe_pow(x, s):
