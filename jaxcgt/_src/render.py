@@ -154,11 +154,11 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
                  devmesh=None, distance=True):
     """A full frame's pixels up to its shadow rays, in one pass over them: ``(base, terms,
     record, shadow rays)``, the radiance in parts (`shade_terms`, ``(N, 3)`` and ``(N, L,
-    3)``), the surface record (``t (N,)`` only, unless ``records``; None without
-    ``distance`` either) and, with
+    3)``), the surface record (`_record`: all of it, ``t (N,)`` or None) and, with
     ``shadows``, the shadow rays ``(L * N, ...)`` in tile-major order (`shadow_rays` with
-    ``packet``, made chunk by chunk on the rows each device shades). The record and the
-    shading were two passes, the whole record stored by one and read by the other."""
+    ``packet``: their directions made chunk by chunk on the rows each device shades, their
+    origins and intervals after the chunks). The record and the shading were two passes,
+    the whole record stored by one and read by the other."""
     extent = jnp.max(grid.hi - grid.lo)
     nl = frame.lights.count
 

@@ -28,8 +28,8 @@ from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_
 from .record import moller_trumbore, stand_in
 
 __all__ = ["Surface", "surface", "face_table", "FACE_COLUMNS", "vertex_normals", "texture_lookup",
-           "shadow_rays", "shade", "shade_terms", "combine", "shade_eye_light_scene",
-           "shade_eye_light", "SHADOW_TMAX"]
+           "shadow_rays", "shadow_directions", "shadow_ends", "shade", "shade_terms", "combine",
+           "shade_eye_light_scene", "shade_eye_light", "SHADOW_TMAX"]
 
 #: shadow rays run from the light (t = 0) to just above the shaded point (t = 1)
 SHADOW_TMAX = 1.0
@@ -222,8 +222,8 @@ def shadow_directions(surf: Surface, lights, extent, packet: int | None = None):
     """What of `shadow_rays` depends on the hits: ``directions (T, L, P, 3)`` and
     ``active (T, L, P)``, for ``T`` tiles of ``P = packet`` hits (one tile of all of
     them without ``packet``) and ``L`` lights; `shadow_ends` makes the rest. A frame's
-    pixel pass returns these alone (Hand's two lights: 4 values a ray out of its chunks,
-    not 8)."""
+    pixel pass returns these alone, 4 values a ray out of its chunks instead of 8 (Hand's
+    two lights, 1024x1024 on two devices: the pass 69-74 -> 54-57 ms)."""
     pos = jax.lax.stop_gradient(surf.position)
     ng = jax.lax.stop_gradient(surf.geometric)
     lp = jax.lax.stop_gradient(lights.position)
