@@ -94,12 +94,7 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
         d = jnp.asarray(directions).astype(jnp.float32)
         t0 = jnp.broadcast_to(jnp.asarray(tmin, jnp.float32), (n,))
         t1 = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), (n,))
-        code = result_code(grid, o, d, t0, t1)
-        ok = code == 0
-        o = jnp.where(ok, o, 0.0)
-        d = jnp.where(ok, d, 1.0)
-        t0, t1 = jnp.where(ok, t0, 1.0), jnp.where(ok, t1, 0.0)
-        return o, d, t0, t1, code, n
+        return (*_guarded(grid, o, d, t0, t1), n)
     # on the host, in NumPy: no compiled program depends on the batch's length
     on = np.asarray(origins, np.float32)
     dn = np.asarray(directions, np.float32)
@@ -122,6 +117,17 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
         raise ValueError(f"grid overflowed its reference capacity ({int(grid.num_refs)} > "
                          f"{grid.capacity}); rebuild it with jaxcgt.build_grid")
     return (*rays, None, n)
+
+
+@jax.jit
+def _guarded(grid, o, d, t0, t1):
+    """The rays, every one an empty-interval dummy when their `result_code` fails (so a bad
+    batch costs nothing and returns misses), and the code: one compiled pass (its dozen
+    operations run one by one on concrete rays took 8-14 ms a million)."""
+    code = result_code(grid, o, d, t0, t1)
+    ok = code == 0
+    return (jnp.where(ok, o, 0.0), jnp.where(ok, d, 1.0), jnp.where(ok, t0, 1.0),
+            jnp.where(ok, t1, 0.0), code)
 
 
 @jax.jit
@@ -177,6 +183,13 @@ def _t_range(code, bad_t):
             raise ValueError(f"jaxcgt: {ResultCode.T_RANGE.message}")
         return None
     return code | jnp.where(bad_t, ResultCode.T_RANGE, 0).astype(code.dtype)
+
+
+@jax.jit
+def _missed(hits, bad):
+    """``hits``, all misses where ``bad`` (one compiled pass)."""
+    return Hits(t=jnp.where(bad, jnp.inf, hits.t), prim=jnp.where(bad, -1, hits.prim),
+                u=jnp.where(bad, 0.0, hits.u), v=jnp.where(bad, 0.0, hits.v))
 
 
 def _finish(code, errors, *out):
@@ -292,8 +305,7 @@ def run_query(grid, origins, directions, tmin, tmax, errors, config, any_hit, st
                             any_hit=any_hit, stats=stats, record=record or refine)
     code = _t_range(code, bad_t)
     if code is not None:                   # a failed batch is all misses
-        hits = Hits(t=jnp.where(bad_t, jnp.inf, hits.t), prim=jnp.where(bad_t, -1, hits.prim),
-                    u=jnp.where(bad_t, 0.0, hits.u), v=jnp.where(bad_t, 0.0, hits.v))
+        hits = _missed(hits, bad_t)
     if refine:
         hits = _refine(grid, o, d, hits, surface)
     if o.shape[0] != n:                                      # padded on the host
