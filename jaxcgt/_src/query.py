@@ -123,7 +123,8 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
 def _guarded(grid, o, d, t0, t1):
     """The rays, every one an empty-interval dummy when their `result_code` fails (so a bad
     batch costs nothing and returns misses), and the code: one compiled pass (its dozen
-    operations run one by one on concrete rays took 8-14 ms a million)."""
+    operations run one by one on concrete rays: `_prepare` took 19-23 ms a million rays
+    against 13-20)."""
     code = result_code(grid, o, d, t0, t1)
     ok = code == 0
     return (jnp.where(ok, o, 0.0), jnp.where(ok, d, 1.0), jnp.where(ok, t0, 1.0),
