@@ -303,8 +303,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
         rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
         if errors == "raise":
             rgb = raise_in_jit(code, rgb)
-    if not records:
-        surf = (surf if isinstance(surf, jax.Array) else surf.t) if distance else None
+    if not records:                      # the passes kept only what `_record` said
         o, d, occ = None, None, None
     if deal is not None:                                  # back in tile order
         rgb, surf, o, d = _undeal((rgb, surf, o, d), deal[1], packet)
