@@ -210,6 +210,46 @@ def test_a_packet_across_a_change_of_axis_is_walked_once_per_axis():
     assert_hits_match(two, np.asarray(mesh.vertices)[np.asarray(mesh.faces)], o, d)
 
 
+def test_a_packet_split_by_a_wide_gap_is_walked_as_two_halves():
+    """Shadow-like packets from one point to two patches of a tessellated floor far apart
+    (a tile across a silhouette): one frustum spans the floor between them, two halves do
+    not. Same hits (closest and any) as one walk, and far fewer iterations."""
+    import jax.numpy as jnp
+    from jaxcgt import CGTConfig
+    n = 24
+    xs = np.linspace(-4.0, 4.0, n + 1)
+    gx, gz = np.meshgrid(xs, xs, indexing="ij")
+    v = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], -1)
+    q = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]).ravel()
+    f = np.concatenate([np.stack([q, q + 1, q + n + 2], -1), np.stack([q, q + n + 2, q + n + 1],
+                                                                      -1)])
+    sv, sf = jaxcgt.icosphere(2)                       # a blocker above one patch
+    v = np.concatenate([v, 0.4 * np.asarray(sv) + [-3.0, 0.8, 0.0]])
+    f = np.concatenate([f, np.asarray(sf) + (n + 1) ** 2]).astype(np.int32)
+    grid = jaxcgt.build_grid(v, f)
+    rng = np.random.default_rng(3)
+    side = np.where(np.arange(8 * 64) % 2 == 0, -3.0, 3.0)          # interleaved patches
+    z0 = np.repeat(rng.uniform(-2.5, 2.5, 8), 64)
+    target = np.stack([side + rng.uniform(-0.4, 0.4, side.size), np.zeros(side.size),
+                       z0 + rng.uniform(-0.4, 0.4, side.size)], -1)
+    o = np.broadcast_to([0.0, 4.0, 0.0], target.shape).astype(np.float32)
+    d = (target - o).astype(np.float32)
+    for any_hit, t1 in ((False, np.inf), (True, 0.999)):
+        t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), t1, jnp.float32)
+        runs = [trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, any_hit=any_hit,
+                                                        split=split)) for split in (False, True)]
+        (one, st1), (two, st2) = runs
+        np.testing.assert_array_equal(np.asarray(two.prim >= 0), np.asarray(one.prim >= 0))
+        if not any_hit:
+            np.testing.assert_array_equal(np.asarray(two.prim), np.asarray(one.prim))
+            np.testing.assert_array_equal(np.asarray(two.t), np.asarray(one.t))
+            assert_hits_match(two, v[f], o, d)
+        else:
+            assert 0 < int(np.sum(np.asarray(two.prim >= 0))) < len(o)     # some blocked
+        it1, it2 = np.asarray(st1)[:, 0], np.asarray(st2)[:, 0]
+        assert np.sum(it2) < 0.6 * np.sum(it1), (np.sum(it1), np.sum(it2))
+
+
 def test_incoherent_packets_fall_back_and_stay_exact():
     v, f = jaxcgt.icosphere(2)
     grid = jaxcgt.build_grid(v, f)

@@ -116,17 +116,31 @@ def _ranked_bin(bin_, reach):
     return first, second, jnp.max(votes2, axis=-1)
 
 
-def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
-    """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, and whether
-    a second walk must follow.
+def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False,
+           halves=True):
+    """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, whether a
+    second walk must follow, and whether the packet is wide (below).
 
     ``rank`` 0 walks along the packet's commonest (dominant axis, sign) bin, ``rank`` 1
     along its second commonest. With ``two_pass`` a packet whose rays fill two bins is
-    walked once per bin (the second bin's rays are not fallback rays of the first walk)."""
-    n = jnp.asarray(grid.resolution, jnp.int32)
-    res = n.astype(jnp.float32)
-    stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
-                         jnp.int32)
+    walked once per bin (the second bin's rays are not fallback rays of the first walk).
+    With ``split`` too, a packet of one bin whose frustum would cover far more cells than
+    its two halves' (`_halves`) is walked once per half, ``rank`` 1 the second half: the
+    shadow rays of a tile across a silhouette go to two surfaces far apart, and one
+    frustum spans the gap (Toys: 2% of its shadow packets took 53% of the iterations).
+    Only a ``wide`` packet can be halved (its middle slice's box at least 4x the least
+    one); without ``halves`` the halves are not made, for a caller that makes them only
+    where a packet is wide (`_walk_frame`, `_halves` and `_finish_setup` in turn)."""
+    w = _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split)
+    if two_pass and split and halves:
+        w = _halves(grid, w, rank)
+    return _finish_setup(grid, w, tmin, tmax, rank, two_pass)
+
+
+def _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split):
+    """`_setup`'s first part: the walk's bin and frame, its live rays and their frustum,
+    as a dict."""
+    res = jnp.asarray(grid.resolution, jnp.float32)
     o3, d3, og, dg, tin, tout, reach, kz, bin_ = _grid_rays(grid, o, d, tmin, tmax, active)
     # major axis and sign: the commonest (dominant world axis, sign) of the rays that
     # reach the grid (misses and the empty intervals of shadow rays that need no test
@@ -138,8 +152,9 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
     # the tests' tolerances are not made for. The rays of the second commonest bin are
     # walked by a second pass of the packet (``two_pass``), in their own frame too.
     first, second, second_votes = _ranked_bin(bin_, reach)
-    best_bin = jnp.where(rank == 0, first, second)
-    other = jnp.where(rank == 0, second, first)
+    one_bin = second_votes == 0
+    split = two_pass and split
+    best_bin = jnp.where((rank == 0) | (split & one_bin), first, second)
     K = best_bin // 2
     sgn = jnp.where(best_bin % 2 == 1, -1.0, 1.0)
     U = jnp.where(K == 0, 1, 0)
@@ -149,42 +164,51 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False):
     sv = pick_xyz(dg, V) / jnp.where(dk > 0, dk, 1.0)
     ok = ((kz == K) & (dk > 0) & (jnp.abs(su) <= SLOPE_MAX) & (jnp.abs(sv) <= SLOPE_MAX))
     live = reach & ok
-    again = two_pass & (rank == 0) & (second_votes > 0)     # a second walk will follow
+    f = _frustum(og, dg, tin, tout, live, K, U, V, sgn, res)
+    cells, area = _frustum_cells(f, res, U, V)
+    wide = split & one_bin & (area >= 4.0 * jnp.minimum(res[U], 2.0) * jnp.minimum(res[V], 2.0))
+    return dict(o3=o3, d3=d3, og=og, dg=dg, tin=tin, tout=tout, reach=reach, bin_=bin_,
+                one_bin=one_bin, best_bin=best_bin, other=jnp.where(rank == 0, second, first),
+                K=K, U=U, V=V, sgn=sgn, su=su, sv=sv, ok=ok, live=live, f=f, cells=cells,
+                wide=wide, halve=jnp.bool_(False))
+
+
+def _finish_setup(grid, w, tmin, tmax, rank, two_pass):
+    """`_setup`'s last part, on the dict of `_walk_frame` (or `_halves`)."""
+    n = jnp.asarray(grid.resolution, jnp.int32)
+    stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
+                         jnp.int32)
+    f, live, halve, bin_, K = w["f"], w["live"], w["halve"], w["bin_"], w["K"]
+    two_bins = two_pass & (rank == 0) & ~w["one_bin"]
+    again = two_bins | ((rank == 0) & halve)                # a second walk will follow
     if two_pass:      # the other walk's rays: the second bin's in the first, the rest
-        mine = jnp.where(rank == 0, ~again | (bin_ != other), bin_ == best_bin)
+        mine = jnp.where(rank == 0, ~two_bins | (bin_ != w["other"]),
+                         (bin_ == w["best_bin"]) & ~halve)
     else:
         mine = True
-    fallback = reach & ~ok & mine
-    f = _frustum(og, dg, tin, tout, live, K, U, V, sgn, res)
+    fallback = w["reach"] & ~w["ok"] & mine
     kin, kout = f["kin"], f["kout"]
     j_first, j_last, box, foot = f["j_first"], f["j_last"], f["box"], f["foot"]
-    tin_s, tout_s = f["tin"], f["tout"]
     # an incoherent packet (rays spread over many directions) has a frustum that covers far
     # more cells than its rays pass through: trace its rays one by one instead
-    span = jnp.maximum(j_last - j_first + 1.0, 0.0)
-    mid = 0.5 * jnp.maximum(span - 1.0, 0.0)
-    width = lambda lo_, hi_, slo, shi, flo, fhi, m: jnp.clip(          # noqa: E731
-        jnp.minimum(fhi, hi_ + mid * shi) - jnp.maximum(flo, lo_ + mid * slo) + 2.0, 1.0, m)
-    frustum_cells = span * width(box[0], box[1], box[2], box[3], foot[0], foot[1], res[U]) \
-        * width(box[4], box[5], box[6], box[7], foot[2], foot[3], res[V])
     ray_cells = jnp.sum(jnp.where(live, (jnp.abs(kout - kin) + 1.0)
-                                  * (1.0 + jnp.abs(su) + jnp.abs(sv)), 0.0))
-    coherent = frustum_cells <= INCOHERENT * ray_cells
+                                  * (1.0 + jnp.abs(w["su"]) + jnp.abs(w["sv"])), 0.0))
+    coherent = w["cells"] <= INCOHERENT * ray_cells
     fallback = fallback | (live & ~coherent)
     live = live & coherent
     j_last = jnp.where(coherent, j_last, -1.0)
     # every ray in the packet's shear frame (kz = K; the others are not traced here)
     perm = jnp.stack([(K + 1) % 3, (K + 2) % 3, K])
-    d_p = [pick_xyz(d3, perm[i])[None] for i in range(3)]
-    o_p = [pick_xyz(o3, perm[i])[None] for i in range(3)]
+    d_p = [pick_xyz(w["d3"], perm[i])[None] for i in range(3)]
+    o_p = [pick_xyz(w["o3"], perm[i])[None] for i in range(3)]
     sh = [d_p[0] / d_p[2], d_p[1] / d_p[2], 1.0 / d_p[2]]
     # rays on the minor axis: (T, R) pair arrays vectorise ~2x better than (R, T) on XLA:CPU
     setup = _Setup(o_p=o_p, sh=sh, d_p=ray_dir(d_p), perm=perm, tmin=tmin, tmax=tmax,
-                   live=live, tin=tin_s, tout=tout_s, kin=kin, inv_dk=f["inv_dk"], K=K, U=U,
-                   V=V, sgn=sgn, j_first=j_first.astype(jnp.int32),
+                   live=live, tin=f["tin"], tout=f["tout"], kin=kin, inv_dk=f["inv_dk"],
+                   K=K, U=w["U"], V=w["V"], sgn=w["sgn"], j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
-                   og=og, dg=dg)
-    return setup, fallback, again
+                   og=w["og"], dg=w["dg"])
+    return setup, fallback, again, w["wide"]
 
 
 def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
@@ -215,6 +239,46 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
                       lmin(jnp.minimum(vin, vout)), lmax(jnp.maximum(vin, vout))])
     return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "j_first": j_first,
             "j_last": j_last, "box": box, "foot": foot, "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
+
+
+def _frustum_cells(f, res, U, V):
+    """About how many cells a `_frustum` covers, and its middle slice's box: the slices
+    times the box (at least one cell a side, at most the grid)."""
+    box, foot = f["box"], f["foot"]
+    span = jnp.maximum(f["j_last"] - f["j_first"] + 1.0, 0.0)
+    mid = 0.5 * jnp.maximum(span - 1.0, 0.0)
+    width = lambda lo_, hi_, slo, shi, flo, fhi, m: jnp.clip(          # noqa: E731
+        jnp.minimum(fhi, hi_ + mid * shi) - jnp.maximum(flo, lo_ + mid * slo) + 2.0, 1.0, m)
+    area = (width(box[0], box[1], box[2], box[3], foot[0], foot[1], res[U])
+            * width(box[4], box[5], box[6], box[7], foot[2], foot[3], res[V]))
+    return span * area, area
+
+
+#: a wide packet (see `_setup`) is walked as two halves when their frusta cover fewer than
+#: this share of the cells of the whole packet's
+SPLIT = 0.5
+
+
+def _halves(grid, w, rank):
+    """`_setup`'s split of a wide packet: the dict of `_walk_frame` with the frustum, live
+    rays and cells of walk ``rank``'s half where halving pays (`SPLIT`). The halves part
+    the live rays at the middle of their wider slope range (the same in both walks)."""
+    res = jnp.asarray(grid.resolution, jnp.float32)
+    live, su, sv, U, V = w["live"], w["su"], w["sv"], w["U"], w["V"]
+    big = jnp.float32(3e38)
+    lo = lambda x: jnp.min(jnp.where(live, x, big))                  # noqa: E731
+    hi = lambda x: jnp.max(jnp.where(live, x, -big))                 # noqa: E731
+    s = jnp.where(hi(su) - lo(su) >= hi(sv) - lo(sv), su, sv)
+    low = s <= 0.5 * (lo(s) + hi(s))
+    # both halves in one batch: a set-up's cost follows its operations more than their width
+    f2 = jax.vmap(lambda m: _frustum(w["og"], w["dg"], w["tin"], w["tout"], m, w["K"], U, V,
+                                     w["sgn"], res))(jnp.stack([live & low, live & ~low]))
+    c2 = jax.vmap(lambda f: _frustum_cells(f, res, U, V)[0])(f2)
+    halve = w["wide"] & (c2[0] + c2[1] < SPLIT * w["cells"])
+    pick = lambda x, c: jnp.where(halve, jnp.where(rank == 0, x[0], x[1]), c)  # noqa: E731
+    mine = jnp.where(rank == 0, low, ~low)
+    return w | dict(f=jax.tree.map(pick, f2, w["f"]), live=jnp.where(halve, live & mine, live),
+                    halve=halve, cells=pick(c2, w["cells"]))
 
 
 def _slice_spans(s: _Setup, j):
@@ -595,7 +659,7 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
 
 
 def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
-    s, fallback, _ = _setup(grid, o, d, tmin, tmax, active)
+    s, fallback, *_ = _setup(grid, o, d, tmin, tmax, active)
     init, step = _loop(grid, cfg)
     st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
@@ -637,7 +701,17 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
     D = min(cfg.drain, S)
     nstat = len(STAT_NAMES) if cfg.stats else 0
     two = cfg.two_pass
-    setup = jax.vmap(lambda *a: _setup(grid, *a, two_pass=two))
+    frame = jax.vmap(functools.partial(_walk_frame, grid, two_pass=two, split=cfg.split))
+    finish = jax.vmap(functools.partial(_finish_setup, grid, two_pass=two))
+
+    def setup(o, d, tmin, tmax, active, rank):
+        """The set-ups of a load's walks (`_setup`), halves made only where one of them is
+        wide: made in every set-up they cost 23 of 74 ms on Toys' primary rays."""
+        w = frame(o, d, tmin, tmax, active, rank)
+        if two and cfg.split:
+            w = lax.cond(jnp.any(w["wide"]), jax.vmap(functools.partial(_halves, grid)),
+                         lambda w, rank: w, w, rank)
+        return finish(w, tmin, tmax, rank)[:3]
     init1, step1 = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
@@ -857,7 +931,7 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     o = jnp.asarray(origins, jnp.float32)
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]
-    s, _, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
+    s, *_ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
                      jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
     js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)

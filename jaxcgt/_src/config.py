@@ -87,6 +87,7 @@ class CGTConfig:
     drain: int | None = None  # slots that finish the last walks once none is queued
     # None: by the cores each XLA device has to itself (`cgt.slot_widths`)
     two_pass: bool = True     # walk a packet a second time for its second (axis, sign) bin
+    split: bool = True        # or for its second half, where one frustum spans a wide gap
 
     def __post_init__(self):
         one_of("packet_size", self.packet_size, PACKET_SIZES)
@@ -95,7 +96,8 @@ class CGTConfig:
         for name in ("batch", "refill", "drain"):
             if getattr(self, name) is not None:
                 _positive_int(name, getattr(self, name))
-        for name in ("mailbox", "cull", "any_hit", "stats", "persistent", "two_pass"):
+        for name in ("mailbox", "cull", "any_hit", "stats", "persistent", "two_pass",
+                     "split"):
             _flag(name, getattr(self, name))
         if self.mailbox_size & (self.mailbox_size - 1):
             raise ValueError(f"mailbox_size must be a power of 2, got {self.mailbox_size}")
