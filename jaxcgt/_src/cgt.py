@@ -255,8 +255,9 @@ def _frustum_cells(f, res, U, V):
 
 
 #: a wide packet (see `_setup`) is walked as two halves when their frusta cover fewer than
-#: this share of the cells of the whole packet's
-SPLIT = 0.5
+#: this share of the cells of the whole packet's (shadow rays, 1024x1024: Fairy 159.5K
+#: iterations and 561-617 ms at 0.75, 164.7K and 593-630 ms at 0.5, 158.9K at 0.9)
+SPLIT = 0.75
 
 
 def _halves(grid, w, rank):
