@@ -933,7 +933,7 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]
     s, *_ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
-                     jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
+                   jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
     js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
     nK = s.n[s.K]
