@@ -116,10 +116,9 @@ def _ranked_bin(bin_, reach):
     return first, second, jnp.max(votes2, axis=-1)
 
 
-def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False,
-           halves=True):
-    """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, whether a
-    second walk must follow, and whether the packet is wide (below).
+def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False):
+    """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, and whether
+    a second walk must follow.
 
     ``rank`` 0 walks along the packet's commonest (dominant axis, sign) bin, ``rank`` 1
     along its second commonest. With ``two_pass`` a packet whose rays fill two bins is
@@ -129,10 +128,10 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False,
     shadow rays of a tile across a silhouette go to two surfaces far apart, and one
     frustum spans the gap (Toys: 2% of its shadow packets took 53% of the iterations).
     Only a ``wide`` packet can be halved (its middle slice's box at least 4x the least
-    one); without ``halves`` the halves are not made, for a caller that makes them only
-    where a packet is wide (`_walk_frame`, `_halves` and `_finish_setup` in turn)."""
+    one): the persistent loop runs the parts (`_walk_frame`, `_halves`, `_finish_setup`)
+    itself and makes the halves only in a trip that loads a wide packet."""
     w = _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split)
-    if two_pass and split and halves:
+    if two_pass and split:
         w = _halves(grid, w, rank)
     return _finish_setup(grid, w, tmin, tmax, rank, two_pass)
 
@@ -208,7 +207,7 @@ def _finish_setup(grid, w, tmin, tmax, rank, two_pass):
                    K=K, U=w["U"], V=w["V"], sgn=w["sgn"], j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
                    og=w["og"], dg=w["dg"])
-    return setup, fallback, again, w["wide"]
+    return setup, fallback, again
 
 
 def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
@@ -660,7 +659,7 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
 
 
 def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
-    s, fallback, *_ = _setup(grid, o, d, tmin, tmax, active)
+    s, fallback, _ = _setup(grid, o, d, tmin, tmax, active)
     init, step = _loop(grid, cfg)
     st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
@@ -712,7 +711,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
         if two and cfg.split:
             w = lax.cond(jnp.any(w["wide"]), jax.vmap(functools.partial(_halves, grid)),
                          lambda w, rank: w, w, rank)
-        return finish(w, tmin, tmax, rank)[:3]
+        return finish(w, tmin, tmax, rank)
     init1, step1 = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
@@ -932,8 +931,8 @@ def packet_frustum(grid, origins, directions, tmin=0.0, tmax=float("inf")):
     o = jnp.asarray(origins, jnp.float32)
     d = jnp.asarray(directions, jnp.float32)
     r = o.shape[0]
-    s, *_ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
-                   jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
+    s, _, _ = _setup(grid, o, d, jnp.broadcast_to(jnp.float32(tmin), (r,)),
+                     jnp.broadcast_to(jnp.float32(tmax), (r,)), jnp.ones((r,), bool))
     js = jnp.arange(max(grid.resolution), dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
     nK = s.n[s.K]
