@@ -109,7 +109,9 @@ def _grid_rays(grid, o, d, tmin, tmax, active):
 def _ranked_bin(bin_, reach):
     """A packet's commonest and second commonest bins among the rays that reach the grid
     (over the last axis), and the second one's vote."""
-    votes = jnp.stack([jnp.sum((bin_ == b) & reach, axis=-1) for b in range(6)], axis=-1)
+    ops = [((bin_ == b) & reach).astype(jnp.int32) for b in range(6)]
+    add = lambda a, b: tuple(x + y for x, y in zip(a, b))            # noqa: E731
+    votes = jnp.stack(lax.reduce(ops, [jnp.int32(0)] * 6, add, (ops[0].ndim - 1,)), axis=-1)
     first = jnp.argmax(votes, axis=-1)
     votes2 = jnp.where(jnp.arange(6) == first[..., None], -1, votes)
     second = jnp.argmax(votes2, axis=-1)
@@ -224,20 +226,33 @@ def _frustum(og, dg, tin, tout, live, K, U, V, sgn, res):
     at = lambda t, k: pick_xyz(og, k) + t * pick_xyz(dg, k)          # noqa: E731
     kin, kout = kc(at(tin_s, K)), kc(at(tout_s, K))
     uin, uout, vin, vout = at(tin_s, U), at(tout_s, U), at(tin_s, V), at(tout_s, V)
-    big = jnp.float32(3e38)
-    lmin = lambda x: jnp.min(jnp.where(live, x, big))                # noqa: E731
-    lmax = lambda x: jnp.max(jnp.where(live, x, -big))               # noqa: E731
-    j_first = jnp.clip(jnp.floor(lmin(kin) - CELL_EPS), 0, nK - 1)
-    j_last = jnp.clip(jnp.floor(lmax(kout) + CELL_EPS), 0, nK - 1)
+    k_lo, k_hi = _extremes(live, [kin], [kout])
+    j_first = jnp.clip(jnp.floor(k_lo[0] - CELL_EPS), 0, nK - 1)
+    j_last = jnp.clip(jnp.floor(k_hi[0] + CELL_EPS), 0, nK - 1)
     j_last = jnp.where(jnp.any(live), j_last, -1.0)
     au = uin + (j_first - kin) * su               # u on the plane k = j_first
     av = vin + (j_first - kin) * sv
-    box = jnp.stack([lmin(au), lmax(au), lmin(su), lmax(su),
-                     lmin(av), lmax(av), lmin(sv), lmax(sv)])
-    foot = jnp.stack([lmin(jnp.minimum(uin, uout)), lmax(jnp.maximum(uin, uout)),
-                      lmin(jnp.minimum(vin, vout)), lmax(jnp.maximum(vin, vout))])
+    lo, hi = _extremes(live, [au, su, av, sv, jnp.minimum(uin, uout), jnp.minimum(vin, vout)],
+                       [au, su, av, sv, jnp.maximum(uin, uout), jnp.maximum(vin, vout)])
+    box = jnp.stack([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], lo[3], hi[3]])
+    foot = jnp.stack([lo[4], hi[4], lo[5], hi[5]])
     return {"tin": tin_s, "tout": tout_s, "kin": kin, "kout": kout, "j_first": j_first,
             "j_last": j_last, "box": box, "foot": foot, "inv_dk": 1.0 / jnp.where(live, dk, 1.0)}
+
+
+def _extremes(live, lows, highs):
+    """The minima of ``lows`` and maxima of ``highs`` over the ``live`` entries (last
+    axis), in one variadic reduction: XLA:CPU fuses no select into a reduction, so each
+    masked ``jnp.min`` writes its masked copy and runs a kernel of its own."""
+    big = jnp.float32(3e38)
+    ops = [jnp.where(live, x, big) for x in lows] + [jnp.where(live, x, -big) for x in highs]
+    m = len(lows)
+
+    def pick(a, b):
+        return tuple([jnp.minimum(x, y) for x, y in zip(a[:m], b[:m])]
+                     + [jnp.maximum(x, y) for x, y in zip(a[m:], b[m:])])
+    out = lax.reduce(ops, [big] * m + [-big] * len(highs), pick, (ops[0].ndim - 1,))
+    return list(out[:m]), list(out[m:])
 
 
 def _frustum_cells(f, res, U, V):
@@ -265,11 +280,10 @@ def _halves(grid, w, rank):
     the live rays at the middle of their wider slope range (the same in both walks)."""
     res = jnp.asarray(grid.resolution, jnp.float32)
     live, su, sv, U, V = w["live"], w["su"], w["sv"], w["U"], w["V"]
-    big = jnp.float32(3e38)
-    lo = lambda x: jnp.min(jnp.where(live, x, big))                  # noqa: E731
-    hi = lambda x: jnp.max(jnp.where(live, x, -big))                 # noqa: E731
-    s = jnp.where(hi(su) - lo(su) >= hi(sv) - lo(sv), su, sv)
-    low = s <= 0.5 * (lo(s) + hi(s))
+    (u_lo, v_lo), (u_hi, v_hi) = _extremes(live, [su, sv], [su, sv])
+    wider_u = u_hi - u_lo >= v_hi - v_lo
+    s = jnp.where(wider_u, su, sv)
+    low = s <= 0.5 * (jnp.where(wider_u, u_lo, v_lo) + jnp.where(wider_u, u_hi, v_hi))
     # both halves in one batch: a set-up's cost follows its operations more than their width
     f2 = jax.vmap(lambda m: _frustum(w["og"], w["dg"], w["tin"], w["tout"], m, w["K"], U, V,
                                      w["sgn"], res))(jnp.stack([live & low, live & ~low]))
@@ -402,13 +416,14 @@ def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched, off=0.0, scale=1.
     dk = kv - s.j_first.astype(jnp.float32)
     b, f, e = s.box, s.foot, CELL_EPS
     t_far = jnp.minimum(best[0], s.tout) if not cfg.any_hit else s.tout
-    k_far = jnp.max(jnp.where(s.live, s.kin + (t_far - s.tin) / s.inv_dk, -3e38))
-    k_near = jnp.min(jnp.where(s.live, s.kin, 3e38))
+    (k_near,), (k_far,) = _extremes(s.live, [s.kin], [s.kin + (t_far - s.tin) / s.inv_dk])
     outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
                vv < b[4] + dk * b[6] - e, vv > b[5] + dk * b[7] + e,
                uv < f[0] - e, uv > f[1] + e, vv < f[2] - e, vv > f[3] + e,
                kv < k_near - e, kv > k_far + e]
-    return fetched & jnp.any(jnp.stack([jnp.all(x, axis=-1) for x in outside]), axis=0)
+    # all three vertices outside one plane, as ands (not reductions over a minor axis of 3)
+    out = functools.reduce(jnp.logical_or, [x[:, 0] & x[:, 1] & x[:, 2] for x in outside])
+    return fetched & out
 
 
 def _mailbox(cfg: CGTConfig, mail, tri, cand):
