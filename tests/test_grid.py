@@ -95,12 +95,35 @@ def test_every_sort_gives_the_same_lists():
     rng = np.random.default_rng(3)
     tris = jnp.asarray(random_soup(rng, 200))
     a = build_grid_static(tris, (9, 9, 9), 8192, sort="packed")
-    for sort in ("wide", "keyed", "auto"):
+    for sort in ("wide", "keyed", "auto", "host"):
         _same_grid(a, build_grid_static(tris, (9, 9, 9), 8192, sort=sort))
     with pytest.raises(ValueError, match="packed"):
         build_grid_static(tris, (1024, 1024, 512), 8192, sort="packed")
     with pytest.raises(ValueError, match="sort must be"):
         build_grid_static(tris, (9, 9, 9), 8192, sort="radix")
+
+
+def test_large_builds_sort_on_the_host_and_give_xla_s_lists():
+    """From `HOST_SORT_MIN` slots on, ``"auto"`` sorts with NumPy (on a CPU); the lists are
+    XLA's, bit for bit, for packed and 64-bit keys, under vmap, and shared over devices."""
+    from jaxcgt._src.devices import device_mesh
+    from jaxcgt._src.grid import HOST_SORT_MIN, build_static, sort_mode
+    assert sort_mode(729, 200, "auto", HOST_SORT_MIN) == "host"
+    assert sort_mode(729, 200, "auto", HOST_SORT_MIN - 1) == "packed"
+    assert sort_mode(729, 200, "keyed", HOST_SORT_MIN) == "keyed"
+    rng = np.random.default_rng(6)
+    tris = jnp.asarray(_odd_soup(rng, 3000))
+    for res, xla in (((40, 40, 40), "packed"), ((300, 200, 200), "wide")):
+        cap = max(HOST_SORT_MIN, int(count_references(tris, res)))
+        assert sort_mode(int(np.prod(res)), 3000, "auto", cap) == "host"
+        host = build_grid_static(tris, res, cap)
+        _same_grid(host, build_grid_static(tris, res, cap, sort=xla))
+        if len(jax.local_devices()) >= 2:
+            _same_grid(host, build_grid_static(tris, res, cap, mesh=device_mesh(2)))
+    batch = jnp.stack([tris, tris * 0.5 + 0.25])
+    lists = {sort: jax.vmap(lambda t, s=sort: build_static(t, (9, 9, 9), 8192, False, s).tri_ids)(
+        batch) for sort in ("host", "packed")}
+    np.testing.assert_array_equal(lists["host"], lists["packed"])
 
 
 def test_past_31_bits_the_build_sorts_one_int64_key():

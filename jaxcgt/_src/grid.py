@@ -233,20 +233,29 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
 
 #: how `build_grid_static` sorts references: ``"packed"`` (cell and triangle in one int32
 #: key, when they fit 31 bits), ``"wide"`` (one int64 key, any size), ``"keyed"`` (a keyed
-#: two-operand int32 sort, kept to measure against), ``"auto"`` (packed, else wide)
-SORTS = ("auto", "packed", "wide", "keyed")
+#: two-operand int32 sort, kept to measure against), all three by XLA's sort; ``"host"``
+#: (the same key sorted by NumPy through a callback on a CPU, by XLA elsewhere); ``"auto"``
+#: (``"host"`` from `HOST_SORT_MIN` reference slots on, else packed or wide)
+SORTS = ("auto", "packed", "wide", "keyed", "host")
+
+#: reference slots from which ``sort="auto"`` sorts on the host (on a CPU). NumPy's
+#: vectorised sort runs 6-8x faster than XLA:CPU's comparison sort (3.15M int64 keys: 31
+#: against 251 ms), but JAX keeps no program with a host callback in its persistent cache,
+#: so such a build compiles once in every process (about 1 s): small builds, whose XLA sort
+#: takes a few ms, stay with XLA (BENCHMARKS.md, "Grid build ... NumPy's sort")
+HOST_SORT_MIN = 1 << 16
 
 
-def sort_mode(ncells: int, num_tris: int, sort: str = "auto") -> str:
+def sort_mode(ncells: int, num_tris: int, sort: str = "auto", capacity: int = 0) -> str:
     """The sort `sort_into_csr` runs for ``ncells`` cells (plus the sentinel) of
-    ``num_tris`` triangles."""
+    ``num_tris`` triangles in ``capacity`` reference slots."""
     if sort not in SORTS:
         raise ValueError(f"sort must be one of {SORTS}, got {sort!r}")
-    fits = int(ncells).bit_length() + tri_bits(num_tris) <= 31
+    fits = not _wide(ncells, tri_bits(num_tris))
     if sort == "packed" and not fits:
         raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
     if sort == "auto":
-        return "packed" if fits else "wide"
+        return "host" if capacity >= HOST_SORT_MIN else "packed" if fits else "wide"
     return sort
 
 
@@ -261,14 +270,20 @@ def _x64():
     return ctx(True)
 
 
-def sort_references(cell, tri, bits: int, mode: str):
+def sort_references(cell, tri, bits: int, mode: str, ncells: int):
     """``(cell, tri)`` pairs sorted by cell, then triangle.
 
     A triangle appears at most once per cell, so (cell, tri) is unique, and packed into one
     integer key it carries its own payload: a one-operand sort is ~4-7x faster on XLA:CPU
     than a keyed two-operand sort (BENCHMARKS.md, "Grid build"), and an int64 one as fast as
     an int32 one. The int64 key is built and sorted with 64-bit types enabled for those few
-    operations only (outside them JAX's default stays 32-bit)."""
+    operations only (outside them JAX's default stays 32-bit). Unique keys make any sort
+    stable, so NumPy's (``"host"``) gives the same lists, bit for bit."""
+    if mode == "host":
+        return lax.platform_dependent(
+            cell, tri, cpu=functools.partial(_host_sort, bits=bits, wide=_wide(ncells, bits)),
+            default=functools.partial(sort_references, bits=bits, ncells=ncells,
+                                      mode=xla_sort(mode, ncells, bits)))
     if mode == "packed":
         key = lax.sort((cell << bits) | tri)
         return key >> bits, key & ((1 << bits) - 1)
@@ -278,6 +293,30 @@ def sort_references(cell, tri, bits: int, mode: str):
             return ((key >> bits).astype(jnp.int32),
                     (key & ((1 << bits) - 1)).astype(jnp.int32))
     return lax.sort((cell, tri), num_keys=2)
+
+
+def _wide(ncells: int, bits: int) -> bool:
+    return int(ncells).bit_length() + bits > 31
+
+
+def xla_sort(mode: str, ncells: int, bits: int) -> str:
+    """``mode`` with ``"host"`` replaced by the XLA sort of the same key."""
+    return ("wide" if _wide(ncells, bits) else "packed") if mode == "host" else mode
+
+
+def _host_sort(cell, tri, bits: int, wide: bool):
+    """`sort_references` by NumPy, through a callback: the key packed there (int64 only
+    where cells and triangles need more than 31 bits), so no 64-bit array enters JAX."""
+    out = jax.ShapeDtypeStruct(jnp.broadcast_shapes(cell.shape, tri.shape), jnp.int32)
+    return jax.pure_callback(functools.partial(_numpy_sort, bits=bits, wide=wide), (out, out),
+                             cell, tri, vmap_method="expand_dims")
+
+
+def _numpy_sort(cell, tri, bits: int, wide: bool):
+    cell, tri = np.asarray(cell), np.asarray(tri)
+    dtype = np.int64 if wide else np.int32
+    key = np.sort((cell.astype(dtype) << bits) | tri.astype(dtype), axis=-1)
+    return (key >> bits).astype(np.int32), (key & ((1 << bits) - 1)).astype(np.int32)
 
 
 def cell_counts(cell, ncells: int):
@@ -293,7 +332,7 @@ def cell_starts(counts):
 def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
     """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
     (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there)."""
-    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode)
+    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode, ncells)
     cell_start = cell_starts(cell_counts(cell_sorted, ncells))
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
     return cell_start.astype(jnp.int32), tri_ids
@@ -322,10 +361,12 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto",
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
     ``sort``: one of `SORTS` (``"auto"``: one int32 key when cell and triangle fit 31
-    bits, else one int64 key). ``mesh``: a 1-D device mesh (`devices.device_mesh`) to
-    share the build over (`_build_sharded`); the grid is the same, bit for bit, and (outside
-    a trace) on the mesh's first device, as a one-device build's is: a grid that spans
-    devices would make every later computation with it a multi-device one.
+    bits, else one int64 key, sorted by NumPy on a CPU from `HOST_SORT_MIN` slots on, by
+    XLA otherwise; the lists are the same). ``mesh``: a 1-D device mesh
+    (`devices.device_mesh`) to share the build over (`_build_sharded`, with XLA's sort); the
+    grid is the same, bit for bit, and (outside a trace) on the mesh's first device, as a
+    one-device build's is: a grid that spans devices would make every later computation with
+    it a multi-device one.
     """
     grid = build_static(tris, resolution, capacity, tighten, sort, mesh)
     if mesh is None or mesh.size == 1:
@@ -356,7 +397,7 @@ def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=No
     tris = jnp.asarray(tris, jnp.float32)
     _check_resolution(resolution)
     ncells = int(np.prod(resolution))
-    mode = sort_mode(ncells, tris.shape[0], sort)
+    mode = sort_mode(ncells, tris.shape[0], sort, capacity)
     build = (functools.partial(_build_sharded, mesh=mesh) if mesh is not None and mesh.size > 1
              else _build_one)
     lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals = build(
@@ -419,7 +460,8 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         cell, tri, total = _references(whole, cmin, ext, count, lo, inv, resolution, slots,
                                        tighten, first=d * slots)
         cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
-        cell, tri = sort_references(cell, tri, bits, mode)
+        # XLA's sort: a host callback inside this shard_map hangs XLA:CPU's host devices
+        cell, tri = sort_references(cell, tri, bits, xla_sort(mode, ncells, bits), ncells)
         counts = cell_counts(cell, ncells)
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
         cell_start = cell_starts(jnp.sum(every, axis=0))

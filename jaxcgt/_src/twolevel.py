@@ -134,7 +134,7 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
     keep2 = keep2 & (leaf < leaf_capacity)
     leaf = jnp.where(keep2, leaf, leaf_capacity)
     cell_start, tri_ids = sort_into_csr(leaf, tri[owner], leaf_capacity, tri_bits(num_tris),
-                                        sort_mode(leaf_capacity, num_tris))
+                                        sort_mode(leaf_capacity, num_tris, capacity=capacity))
     canon, order = canonical_triangles(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
                 num_refs=total.astype(jnp.int32), tris=canon, normals=world_normals(canon),

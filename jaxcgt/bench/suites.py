@@ -136,7 +136,7 @@ def bench_build_scaling(names, runs, peers=False):
         res, cap = grid.resolution, grid.capacity
         row = {"scene": name, "triangles": mesh.num_triangles, "resolution": list(res),
                "refs": int(grid.num_refs), "capacity": cap,
-               "sort": sort_mode(int(np.prod(res)), mesh.num_triangles),
+               "sort": sort_mode(int(np.prod(res)), mesh.num_triangles, capacity=cap),
                "devices": 1 if default is None else default.size,
                "sharded_devices": 1 if mesh_all is None else mesh_all.size}
         for label, dmesh in (("", default), ("_sharded", mesh_all)):
