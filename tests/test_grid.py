@@ -121,9 +121,34 @@ def test_large_builds_sort_on_the_host_and_give_xla_s_lists():
         if len(jax.local_devices()) >= 2:
             _same_grid(host, build_grid_static(tris, res, cap, mesh=device_mesh(2)))
     batch = jnp.stack([tris, tris * 0.5 + 0.25])
-    lists = {sort: jax.vmap(lambda t, s=sort: build_static(t, (9, 9, 9), 8192, False, s).tri_ids)(
-        batch) for sort in ("host", "packed")}
-    np.testing.assert_array_equal(lists["host"], lists["packed"])
+    lists = {host: jax.vmap(lambda t, h=host: build_static(t, (9, 9, 9), 8192, False, "host",
+                                                           None, h).tri_ids)(batch)
+             for host in (True, False)}
+    np.testing.assert_array_equal(lists[True], lists[False])
+
+
+def test_a_build_sorts_on_the_host_only_where_a_callback_is_safe():
+    """A host callback in a program over several host devices hangs them (measured): a
+    build of sharded triangles, or one inside a caller's jit or vmap, sorts with XLA, and
+    gives the same lists."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jaxcgt._src.grid import HOST_SORT_MIN, host_sort_safe
+    rng = np.random.default_rng(7)
+    tris = _odd_soup(rng, 3000)
+    res = (40, 40, 40)
+    ref = build_grid_static(tris, res, HOST_SORT_MIN, sort="packed")
+    assert host_sort_safe(tris) and host_sort_safe(jnp.asarray(tris))
+    seen = []
+    jax.jit(lambda t: seen.append(host_sort_safe(t)) or t)(tris)
+    assert seen == [False]                                   # traced: its devices unknown
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two host devices (conftest configures them)")
+    sharded = jax.device_put(jnp.asarray(tris), NamedSharding(
+        Mesh(np.array(jax.local_devices()[:2]), ("x",)), PartitionSpec("x")))
+    assert not host_sort_safe(sharded)
+    _same_grid(ref, build_grid_static(sharded, res, HOST_SORT_MIN))
+    in_jit = jax.jit(lambda t: build_grid_static(t, res, HOST_SORT_MIN).tri_ids)(sharded)
+    np.testing.assert_array_equal(in_jit, ref.tri_ids)
 
 
 def test_past_31_bits_the_build_sorts_one_int64_key():

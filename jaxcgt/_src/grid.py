@@ -246,17 +246,32 @@ SORTS = ("auto", "packed", "wide", "keyed", "host")
 HOST_SORT_MIN = 1 << 16
 
 
-def sort_mode(ncells: int, num_tris: int, sort: str = "auto", capacity: int = 0) -> str:
+def sort_mode(ncells: int, num_tris: int, sort: str = "auto", capacity: int = 0,
+              host: bool = True) -> str:
     """The sort `sort_into_csr` runs for ``ncells`` cells (plus the sentinel) of
-    ``num_tris`` triangles in ``capacity`` reference slots."""
+    ``num_tris`` triangles in ``capacity`` reference slots (``host``: a host callback is
+    safe, `host_sort_safe`)."""
     if sort not in SORTS:
         raise ValueError(f"sort must be one of {SORTS}, got {sort!r}")
     fits = not _wide(ncells, tri_bits(num_tris))
     if sort == "packed" and not fits:
         raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
+    if sort == "host" or (sort == "auto" and capacity >= HOST_SORT_MIN):
+        return "host" if host else "packed" if fits else "wide"
     if sort == "auto":
-        return "host" if capacity >= HOST_SORT_MIN else "packed" if fits else "wide"
+        return "packed" if fits else "wide"
     return sort
+
+
+def host_sort_safe(tris) -> bool:
+    """Whether a build of ``tris`` may sort through a host callback: outside a trace and on
+    one device. A callback in a program over several XLA:CPU host devices (a caller's
+    sharded ``jit``, the build's own ``shard_map``) hung them all, measured; such builds,
+    and builds inside a caller's ``jit`` or ``vmap`` (whose devices are unknown here), sort
+    with XLA."""
+    if isinstance(tris, jax.core.Tracer):
+        return False
+    return not isinstance(tris, jax.Array) or len(tris.sharding.device_set) == 1
 
 
 def tri_bits(num_tris: int) -> int:
@@ -283,7 +298,7 @@ def sort_references(cell, tri, bits: int, mode: str, ncells: int):
         return lax.platform_dependent(
             cell, tri, cpu=functools.partial(_host_sort, bits=bits, wide=_wide(ncells, bits)),
             default=functools.partial(sort_references, bits=bits, ncells=ncells,
-                                      mode=xla_sort(mode, ncells, bits)))
+                                      mode="wide" if _wide(ncells, bits) else "packed"))
     if mode == "packed":
         key = lax.sort((cell << bits) | tri)
         return key >> bits, key & ((1 << bits) - 1)
@@ -297,11 +312,6 @@ def sort_references(cell, tri, bits: int, mode: str, ncells: int):
 
 def _wide(ncells: int, bits: int) -> bool:
     return int(ncells).bit_length() + bits > 31
-
-
-def xla_sort(mode: str, ncells: int, bits: int) -> str:
-    """``mode`` with ``"host"`` replaced by the XLA sort of the same key."""
-    return ("wide" if _wide(ncells, bits) else "packed") if mode == "host" else mode
 
 
 def _host_sort(cell, tri, bits: int, wide: bool):
@@ -361,14 +371,14 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto",
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
     ``sort``: one of `SORTS` (``"auto"``: one int32 key when cell and triangle fit 31
-    bits, else one int64 key, sorted by NumPy on a CPU from `HOST_SORT_MIN` slots on, by
-    XLA otherwise; the lists are the same). ``mesh``: a 1-D device mesh
+    bits, else one int64 key, sorted by NumPy on a CPU from `HOST_SORT_MIN` slots on where
+    `host_sort_safe`, by XLA otherwise; the lists are the same). ``mesh``: a 1-D device mesh
     (`devices.device_mesh`) to share the build over (`_build_sharded`, with XLA's sort); the
     grid is the same, bit for bit, and (outside a trace) on the mesh's first device, as a
     one-device build's is: a grid that spans devices would make every later computation with
     it a multi-device one.
     """
-    grid = build_static(tris, resolution, capacity, tighten, sort, mesh)
+    grid = build_static(tris, resolution, capacity, tighten, sort, mesh, host_sort_safe(tris))
     if mesh is None or mesh.size == 1:
         return grid
     return jax.tree.map(_first_shard, grid)
@@ -391,13 +401,16 @@ def _first_shard(a):
         return jnp.asarray(np.asarray(shard))
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
-def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=None) -> Grid:
-    """The jitted program of `build_grid_static` (its result replicated over ``mesh``)."""
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
+def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=None,
+                 host=False) -> Grid:
+    """The jitted program of `build_grid_static` (its result replicated over ``mesh``;
+    ``host``: `host_sort_safe`)."""
     tris = jnp.asarray(tris, jnp.float32)
     _check_resolution(resolution)
     ncells = int(np.prod(resolution))
-    mode = sort_mode(ncells, tris.shape[0], sort, capacity)
+    host = host and (mesh is None or mesh.size == 1)
+    mode = sort_mode(ncells, tris.shape[0], sort, capacity, host)
     build = (functools.partial(_build_sharded, mesh=mesh) if mesh is not None and mesh.size > 1
              else _build_one)
     lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals = build(
@@ -460,8 +473,7 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         cell, tri, total = _references(whole, cmin, ext, count, lo, inv, resolution, slots,
                                        tighten, first=d * slots)
         cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
-        # XLA's sort: a host callback inside this shard_map hangs XLA:CPU's host devices
-        cell, tri = sort_references(cell, tri, bits, xla_sort(mode, ncells, bits), ncells)
+        cell, tri = sort_references(cell, tri, bits, mode, ncells)
         counts = cell_counts(cell, ncells)
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
         cell_start = cell_starts(jnp.sum(every, axis=0))
