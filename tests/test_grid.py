@@ -103,7 +103,7 @@ def test_every_sort_gives_the_same_lists():
         build_grid_static(tris, (9, 9, 9), 8192, sort="radix")
 
 
-def test_large_builds_sort_on_the_host_and_give_xla_s_lists():
+def test_large_builds_sort_on_the_host_and_give_the_xla_lists():
     """From `HOST_SORT_MIN` slots on, ``"auto"`` sorts with NumPy (on a CPU); the lists are
     XLA's, bit for bit, for packed and 64-bit keys, under vmap, and shared over devices."""
     from jaxcgt._src.devices import device_mesh
@@ -132,12 +132,15 @@ def test_a_build_sorts_on_the_host_only_where_a_callback_is_safe():
     build of sharded triangles, or one inside a caller's jit or vmap, sorts with XLA, and
     gives the same lists."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    from jaxcgt._src.grid import HOST_SORT_MIN, host_sort_safe
+    from jaxcgt._src.grid import HOST_SORT_MIN, build_static, host_sort_safe
     rng = np.random.default_rng(7)
     tris = _odd_soup(rng, 3000)
     res = (40, 40, 40)
     ref = build_grid_static(tris, res, HOST_SORT_MIN, sort="packed")
     assert host_sort_safe(tris) and host_sort_safe(jnp.asarray(tris))
+    program = {h: build_static.lower(tris, res, HOST_SORT_MIN, False, "auto", None, h).as_text()
+               for h in (True, False)}
+    assert "callback" in program[True] and "callback" not in program[False]
     seen = []
     jax.jit(lambda t: seen.append(host_sort_safe(t)) or t)(tris)
     assert seen == [False]                                   # traced: its devices unknown
