@@ -95,63 +95,12 @@ def test_every_sort_gives_the_same_lists():
     rng = np.random.default_rng(3)
     tris = jnp.asarray(random_soup(rng, 200))
     a = build_grid_static(tris, (9, 9, 9), 8192, sort="packed")
-    for sort in ("wide", "keyed", "auto", "host"):
+    for sort in ("wide", "keyed", "auto"):
         _same_grid(a, build_grid_static(tris, (9, 9, 9), 8192, sort=sort))
     with pytest.raises(ValueError, match="packed"):
         build_grid_static(tris, (1024, 1024, 512), 8192, sort="packed")
     with pytest.raises(ValueError, match="sort must be"):
         build_grid_static(tris, (9, 9, 9), 8192, sort="radix")
-
-
-def test_large_builds_sort_on_the_host_and_give_the_xla_lists():
-    """From `HOST_SORT_MIN` slots on, ``"auto"`` sorts with NumPy (on a CPU); the lists are
-    XLA's, bit for bit, for packed and 64-bit keys, under vmap, and shared over devices."""
-    from jaxcgt._src.devices import device_mesh
-    from jaxcgt._src.grid import HOST_SORT_MIN, build_static, sort_mode
-    assert sort_mode(729, 200, "auto", HOST_SORT_MIN) == "host"
-    assert sort_mode(729, 200, "auto", HOST_SORT_MIN - 1) == "packed"
-    assert sort_mode(729, 200, "keyed", HOST_SORT_MIN) == "keyed"
-    rng = np.random.default_rng(6)
-    tris = jnp.asarray(_odd_soup(rng, 3000))
-    for res, xla in (((40, 40, 40), "packed"), ((300, 200, 200), "wide")):
-        cap = max(HOST_SORT_MIN, int(count_references(tris, res)))
-        assert sort_mode(int(np.prod(res)), 3000, "auto", cap) == "host"
-        host = build_grid_static(tris, res, cap)
-        _same_grid(host, build_grid_static(tris, res, cap, sort=xla))
-        if len(jax.local_devices()) >= 2:
-            _same_grid(host, build_grid_static(tris, res, cap, mesh=device_mesh(2)))
-    batch = jnp.stack([tris, tris * 0.5 + 0.25])
-    lists = {host: jax.vmap(lambda t, h=host: build_static(t, (9, 9, 9), 8192, False, "host",
-                                                           None, h).tri_ids)(batch)
-             for host in (True, False)}
-    np.testing.assert_array_equal(lists[True], lists[False])
-
-
-def test_a_build_sorts_on_the_host_only_where_a_callback_is_safe():
-    """A host callback in a program over several host devices hangs them (measured): a
-    build of sharded triangles, or one inside a caller's jit or vmap, sorts with XLA, and
-    gives the same lists."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    from jaxcgt._src.grid import HOST_SORT_MIN, build_static, host_sort_safe
-    rng = np.random.default_rng(7)
-    tris = _odd_soup(rng, 3000)
-    res = (40, 40, 40)
-    ref = build_grid_static(tris, res, HOST_SORT_MIN, sort="packed")
-    assert host_sort_safe(tris) and host_sort_safe(jnp.asarray(tris))
-    program = {h: build_static.lower(tris, res, HOST_SORT_MIN, False, "auto", None, h).as_text()
-               for h in (True, False)}
-    assert "callback" in program[True] and "callback" not in program[False]
-    seen = []
-    jax.jit(lambda t: seen.append(host_sort_safe(t)) or t)(tris)
-    assert seen == [False]                                   # traced: its devices unknown
-    if len(jax.local_devices()) < 2:
-        pytest.skip("needs two host devices (conftest configures them)")
-    sharded = jax.device_put(jnp.asarray(tris), NamedSharding(
-        Mesh(np.array(jax.local_devices()[:2]), ("x",)), PartitionSpec("x")))
-    assert not host_sort_safe(sharded)
-    _same_grid(ref, build_grid_static(sharded, res, HOST_SORT_MIN))
-    in_jit = jax.jit(lambda t: build_grid_static(t, res, HOST_SORT_MIN).tri_ids)(sharded)
-    np.testing.assert_array_equal(in_jit, ref.tri_ids)
 
 
 def test_past_31_bits_the_build_sorts_one_int64_key():

@@ -22,8 +22,7 @@ import numpy as np
 from .config import check_devices, traced
 from .devices import device_mesh
 from .errors import MemoryBudgetError, memory_budget
-from .grid import (Grid, build_grid_static, count_references, grid_resolution,
-                   host_sort_safe)
+from .grid import Grid, build_grid_static, count_references, grid_resolution
 from .mesh import Mesh, is_trimesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_bucket
 from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
@@ -319,8 +318,7 @@ def _build_two_level(tris, resolution, capacity, leaf_capacity, top_capacity, ti
     while True:
         if not traced:
             _check_budget(tris.shape[0], resolution, budget, **caps)
-        grid = build_two_level_static(tris, resolution, tighten=tighten,
-                                      host=host_sort_safe(tris), **caps)
+        grid = build_two_level_static(tris, resolution, tighten=tighten, **caps)
         if traced:
             return grid
         top_need, leaf_need = (int(x) for x in grid.sub_need)

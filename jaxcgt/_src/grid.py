@@ -233,45 +233,21 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
 
 #: how `build_grid_static` sorts references: ``"packed"`` (cell and triangle in one int32
 #: key, when they fit 31 bits), ``"wide"`` (one int64 key, any size), ``"keyed"`` (a keyed
-#: two-operand int32 sort, kept to measure against), all three by XLA's sort; ``"host"``
-#: (the same key sorted by NumPy through a callback on a CPU, by XLA elsewhere); ``"auto"``
-#: (``"host"`` from `HOST_SORT_MIN` reference slots on, else packed or wide)
-SORTS = ("auto", "packed", "wide", "keyed", "host")
-
-#: reference slots from which ``sort="auto"`` sorts on the host (on a CPU). NumPy's
-#: vectorised sort runs 6-8x faster than XLA:CPU's comparison sort (3.15M int64 keys: 31
-#: against 251 ms), but JAX keeps no program with a host callback in its persistent cache,
-#: so such a build compiles once in every process (about 1 s): small builds, whose XLA sort
-#: takes a few ms, stay with XLA (BENCHMARKS.md, "Grid build ... NumPy's sort")
-HOST_SORT_MIN = 1 << 16
+#: two-operand int32 sort, kept to measure against), ``"auto"`` (packed, else wide)
+SORTS = ("auto", "packed", "wide", "keyed")
 
 
-def sort_mode(ncells: int, num_tris: int, sort: str = "auto", capacity: int = 0,
-              host: bool = True) -> str:
+def sort_mode(ncells: int, num_tris: int, sort: str = "auto") -> str:
     """The sort `sort_into_csr` runs for ``ncells`` cells (plus the sentinel) of
-    ``num_tris`` triangles in ``capacity`` reference slots (``host``: a host callback is
-    safe, `host_sort_safe`)."""
+    ``num_tris`` triangles."""
     if sort not in SORTS:
         raise ValueError(f"sort must be one of {SORTS}, got {sort!r}")
-    fits = not _wide(ncells, tri_bits(num_tris))
+    fits = int(ncells).bit_length() + tri_bits(num_tris) <= 31
     if sort == "packed" and not fits:
         raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
-    if sort == "host" or (sort == "auto" and capacity >= HOST_SORT_MIN):
-        return "host" if host else "packed" if fits else "wide"
     if sort == "auto":
         return "packed" if fits else "wide"
     return sort
-
-
-def host_sort_safe(tris) -> bool:
-    """Whether a build of ``tris`` may sort through a host callback: outside a trace and on
-    one device. A callback in a program over several XLA:CPU host devices (a caller's
-    sharded ``jit``, the build's own ``shard_map``) hung them all, measured; such builds,
-    and builds inside a caller's ``jit`` or ``vmap`` (whose devices are unknown here), sort
-    with XLA."""
-    if isinstance(tris, jax.core.Tracer):
-        return False
-    return not isinstance(tris, jax.Array) or len(tris.sharding.device_set) == 1
 
 
 def tri_bits(num_tris: int) -> int:
@@ -285,20 +261,14 @@ def _x64():
     return ctx(True)
 
 
-def sort_references(cell, tri, bits: int, mode: str, ncells: int):
+def sort_references(cell, tri, bits: int, mode: str):
     """``(cell, tri)`` pairs sorted by cell, then triangle.
 
     A triangle appears at most once per cell, so (cell, tri) is unique, and packed into one
     integer key it carries its own payload: a one-operand sort is ~4-7x faster on XLA:CPU
     than a keyed two-operand sort (BENCHMARKS.md, "Grid build"), and an int64 one as fast as
     an int32 one. The int64 key is built and sorted with 64-bit types enabled for those few
-    operations only (outside them JAX's default stays 32-bit). Unique keys make any sort
-    stable, so NumPy's (``"host"``) gives the same lists, bit for bit."""
-    if mode == "host":
-        return lax.platform_dependent(
-            cell, tri, cpu=functools.partial(_host_sort, bits=bits, wide=_wide(ncells, bits)),
-            default=functools.partial(sort_references, bits=bits, ncells=ncells,
-                                      mode="wide" if _wide(ncells, bits) else "packed"))
+    operations only (outside them JAX's default stays 32-bit)."""
     if mode == "packed":
         key = lax.sort((cell << bits) | tri)
         return key >> bits, key & ((1 << bits) - 1)
@@ -308,25 +278,6 @@ def sort_references(cell, tri, bits: int, mode: str, ncells: int):
             return ((key >> bits).astype(jnp.int32),
                     (key & ((1 << bits) - 1)).astype(jnp.int32))
     return lax.sort((cell, tri), num_keys=2)
-
-
-def _wide(ncells: int, bits: int) -> bool:
-    return int(ncells).bit_length() + bits > 31
-
-
-def _host_sort(cell, tri, bits: int, wide: bool):
-    """`sort_references` by NumPy, through a callback: the key packed there (int64 only
-    where cells and triangles need more than 31 bits), so no 64-bit array enters JAX."""
-    out = jax.ShapeDtypeStruct(jnp.broadcast_shapes(cell.shape, tri.shape), jnp.int32)
-    return jax.pure_callback(functools.partial(_numpy_sort, bits=bits, wide=wide), (out, out),
-                             cell, tri, vmap_method="expand_dims")
-
-
-def _numpy_sort(cell, tri, bits: int, wide: bool):
-    cell, tri = np.asarray(cell), np.asarray(tri)
-    dtype = np.int64 if wide else np.int32
-    key = np.sort((cell.astype(dtype) << bits) | tri.astype(dtype), axis=-1)
-    return (key >> bits).astype(np.int32), (key & ((1 << bits) - 1)).astype(np.int32)
 
 
 def cell_counts(cell, ncells: int):
@@ -342,7 +293,7 @@ def cell_starts(counts):
 def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
     """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
     (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there)."""
-    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode, ncells)
+    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode)
     cell_start = cell_starts(cell_counts(cell_sorted, ncells))
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
     return cell_start.astype(jnp.int32), tri_ids
@@ -371,14 +322,12 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto",
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
     ``sort``: one of `SORTS` (``"auto"``: one int32 key when cell and triangle fit 31
-    bits, else one int64 key, sorted by NumPy on a CPU from `HOST_SORT_MIN` slots on where
-    `host_sort_safe`, by XLA otherwise; the lists are the same). ``mesh``: a 1-D device mesh
-    (`devices.device_mesh`) to share the build over (`_build_sharded`, with XLA's sort); the
-    grid is the same, bit for bit, and (outside a trace) on the mesh's first device, as a
-    one-device build's is: a grid that spans devices would make every later computation with
-    it a multi-device one.
+    bits, else one int64 key). ``mesh``: a 1-D device mesh (`devices.device_mesh`) to
+    share the build over (`_build_sharded`); the grid is the same, bit for bit, and (outside
+    a trace) on the mesh's first device, as a one-device build's is: a grid that spans
+    devices would make every later computation with it a multi-device one.
     """
-    grid = build_static(tris, resolution, capacity, tighten, sort, mesh, host_sort_safe(tris))
+    grid = build_static(tris, resolution, capacity, tighten, sort, mesh)
     if mesh is None or mesh.size == 1:
         return grid
     return jax.tree.map(_first_shard, grid)
@@ -401,16 +350,13 @@ def _first_shard(a):
         return jnp.asarray(np.asarray(shard))
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
-def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=None,
-                 host=False) -> Grid:
-    """The jitted program of `build_grid_static` (its result replicated over ``mesh``;
-    ``host``: `host_sort_safe`)."""
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def build_static(tris, resolution, capacity, tighten=False, sort="auto", mesh=None) -> Grid:
+    """The jitted program of `build_grid_static` (its result replicated over ``mesh``)."""
     tris = jnp.asarray(tris, jnp.float32)
     _check_resolution(resolution)
     ncells = int(np.prod(resolution))
-    host = host and (mesh is None or mesh.size == 1)
-    mode = sort_mode(ncells, tris.shape[0], sort, capacity, host)
+    mode = sort_mode(ncells, tris.shape[0], sort)
     build = (functools.partial(_build_sharded, mesh=mesh) if mesh is not None and mesh.size > 1
              else _build_one)
     lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals = build(
@@ -473,7 +419,7 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         cell, tri, total = _references(whole, cmin, ext, count, lo, inv, resolution, slots,
                                        tighten, first=d * slots)
         cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
-        cell, tri = sort_references(cell, tri, bits, mode, ncells)
+        cell, tri = sort_references(cell, tri, bits, mode)
         counts = cell_counts(cell, ncells)
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
         cell_start = cell_starts(jnp.sum(every, axis=0))

@@ -112,15 +112,11 @@ def two_level_sizes(tris, resolution, top_capacity, density=LEAF_DENSITY, max_su
 
 
 @functools.partial(jax.jit, static_argnames=("resolution", "top_capacity", "leaf_capacity",
-                                             "capacity", "density", "max_sub", "tighten",
-                                             "host"))
+                                             "capacity", "density", "max_sub", "tighten"))
 def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capacity,
-                           density=LEAF_DENSITY, max_sub=MAX_SUB, tighten=False,
-                           host=False) -> Grid:
+                           density=LEAF_DENSITY, max_sub=MAX_SUB, tighten=False) -> Grid:
     """Jitted two-level build from ``tris (F, 3, 3)`` with static top resolution and
-    buckets; check ``grid.overflowed`` (or use `jaxcgt.build_grid`, which grows them).
-    ``host``: the leaf references may be sorted through a host callback
-    (`grid.host_sort_safe`)."""
+    buckets; check ``grid.overflowed`` (or use `jaxcgt.build_grid`, which grows them)."""
     tris = jnp.asarray(tris, jnp.float32)
     num_tris = tris.shape[0]
     if int(np.prod(resolution)) >= (1 << 31) - 1 or leaf_capacity >= (1 << 31) - 1:
@@ -137,9 +133,8 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
         keep2 = keep2 & plane_overlaps(sub[owner], sxyz)
     keep2 = keep2 & (leaf < leaf_capacity)
     leaf = jnp.where(keep2, leaf, leaf_capacity)
-    mode = sort_mode(leaf_capacity, num_tris, capacity=capacity, host=host)
     cell_start, tri_ids = sort_into_csr(leaf, tri[owner], leaf_capacity, tri_bits(num_tris),
-                                        mode)
+                                        sort_mode(leaf_capacity, num_tris))
     canon, order = canonical_triangles(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
                 num_refs=total.astype(jnp.int32), tris=canon, normals=world_normals(canon),

@@ -14,7 +14,7 @@ from .._src.animate import AnimationRenderer
 from .._src.config import TILES, CGTConfig
 from .._src.devices import device_loads, device_mesh
 from .._src.farm import farm
-from .._src.grid import build_grid_static, build_static, host_sort_safe, sort_mode
+from .._src.grid import build_grid_static, build_static, sort_mode
 from .._src.mesh import Mesh
 from .._src.query import intersect
 from .._src.build import build_checked, build_grid, build_mesh, grid_buckets
@@ -136,8 +136,7 @@ def bench_build_scaling(names, runs, peers=False):
         res, cap = grid.resolution, grid.capacity
         row = {"scene": name, "triangles": mesh.num_triangles, "resolution": list(res),
                "refs": int(grid.num_refs), "capacity": cap,
-               "sort": sort_mode(int(np.prod(res)), mesh.num_triangles, capacity=cap,
-                                 host=host_sort_safe(tris)),
+               "sort": sort_mode(int(np.prod(res)), mesh.num_triangles),
                "devices": 1 if default is None else default.size,
                "sharded_devices": 1 if mesh_all is None else mesh_all.size}
         for label, dmesh in (("", default), ("_sharded", mesh_all)):
@@ -146,8 +145,7 @@ def bench_build_scaling(names, runs, peers=False):
         row["page_faults"], row["kernel_ms"] = page_faults(
             lambda: build_grid_static(tris, res, cap, mesh=default), runs)
         # peak device memory of the build: XLA's buffer assignment (inputs, outputs, temps)
-        ma = build_static.lower(tris, res, cap, False, "auto", default,
-                                host_sort_safe(tris)).compile().memory_analysis()
+        ma = build_static.lower(tris, res, cap, False, "auto", default).compile().memory_analysis()
         peak = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
         med = row["build_ms"] / 1e3
         if peers:
