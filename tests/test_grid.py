@@ -95,7 +95,7 @@ def test_every_sort_gives_the_same_lists():
     rng = np.random.default_rng(3)
     tris = jnp.asarray(random_soup(rng, 200))
     a = build_grid_static(tris, (9, 9, 9), 8192, sort="packed")
-    for sort in ("wide", "keyed", "auto"):
+    for sort in ("wide", "keyed", "auto", "host"):
         _same_grid(a, build_grid_static(tris, (9, 9, 9), 8192, sort=sort))
     with pytest.raises(ValueError, match="packed"):
         build_grid_static(tris, (1024, 1024, 512), 8192, sort="packed")
@@ -105,16 +105,22 @@ def test_every_sort_gives_the_same_lists():
 
 def test_past_31_bits_the_build_sorts_one_int64_key():
     """100K cells x 20K triangles do not fit a packed int32 key: the default sorts one
-    int64 key (no keyed two-operand sort, no cliff) and gives the keyed sort's lists."""
-    from jaxcgt._src.grid import sort_mode
+    int64 key (no keyed two-operand sort, no cliff), by NumPy on this CPU, and gives the
+    lists of XLA's sort of the same key and of the keyed sort."""
+    from jaxcgt._src import hostsort
+    from jaxcgt._src.grid import build_static, sort_mode
     rng = np.random.default_rng(4)
     tris = jnp.asarray(random_soup(rng, 20000, size=0.02))
     res = (50, 50, 40)
-    assert sort_mode(int(np.prod(res)), 20000) == "wide"
+    assert sort_mode(int(np.prod(res)), 20000) == "host"
     cap = jaxcgt.grid_buckets(jaxcgt.build_grid(np.asarray(tris).reshape(-1, 3),
                                                 np.arange(60000).reshape(-1, 3),
                                                 resolution=res))["capacity"]
+    program = jax.jit(lambda t: build_static(t, res, cap)).lower(tris).as_text()
+    call = [line for line in program.splitlines() if hostsort.TARGET in line]
+    assert len(call) == 1 and f"tensor<{cap}xi64>" in call[0]
     wide = build_grid_static(tris, res, cap)
+    _same_grid(wide, build_grid_static(tris, res, cap, sort="wide"))
     _same_grid(wide, build_grid_static(tris, res, cap, sort="keyed"))
     assert wide.tri_ids.dtype == jnp.int32 and wide.cell_start.dtype == jnp.int32
     lists, (cmin, cmax) = _cell_lists(wide), _expected_cells(wide, tris)
@@ -132,7 +138,7 @@ def test_the_int64_sort_grows_its_bucket_and_compiles_nothing_for_new_frames():
     v, f = tris.reshape(-1, 3), np.arange(60000).reshape(-1, 3)
     res = (50, 50, 40)
     from jaxcgt._src.grid import sort_mode
-    assert sort_mode(int(np.prod(res)), 20000) == "wide"
+    assert sort_mode(int(np.prod(res)), 20000) == "host"
     direct = jaxcgt.build_grid(v, f, resolution=res, reuse=False)
     small = jaxcgt.build_grid(v, f, resolution=res, capacity=1024, reuse=False)
     assert small.capacity >= int(direct.num_refs) and not bool(small.overflowed)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from . import hostsort
 from .mesh import triangle_valid
 from .triangle import canonical_triangles, world_normals
 
@@ -233,8 +234,10 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
 
 #: how `build_grid_static` sorts references: ``"packed"`` (cell and triangle in one int32
 #: key, when they fit 31 bits), ``"wide"`` (one int64 key, any size), ``"keyed"`` (a keyed
-#: two-operand int32 sort, kept to measure against), ``"auto"`` (packed, else wide)
-SORTS = ("auto", "packed", "wide", "keyed")
+#: two-operand int32 sort, kept to measure against), all three by XLA's sort; ``"host"``
+#: (the packed key, int64 past 31 bits, sorted by NumPy on a CPU: `hostsort`), ``"auto"``
+#: (host where `hostsort.available`, else packed or wide)
+SORTS = ("auto", "packed", "wide", "keyed", "host")
 
 
 def sort_mode(ncells: int, num_tris: int, sort: str = "auto") -> str:
@@ -242,16 +245,20 @@ def sort_mode(ncells: int, num_tris: int, sort: str = "auto") -> str:
     ``num_tris`` triangles."""
     if sort not in SORTS:
         raise ValueError(f"sort must be one of {SORTS}, got {sort!r}")
-    fits = int(ncells).bit_length() + tri_bits(num_tris) <= 31
+    fits = not _wide(ncells, tri_bits(num_tris))
     if sort == "packed" and not fits:
         raise ValueError("cells x triangles do not fit a packed 31-bit sort key")
     if sort == "auto":
-        return "packed" if fits else "wide"
+        return "host" if hostsort.available() else "packed" if fits else "wide"
     return sort
 
 
 def tri_bits(num_tris: int) -> int:
     return max(1, int(num_tris - 1).bit_length())
+
+
+def _wide(ncells: int, bits: int) -> bool:
+    return int(ncells).bit_length() + bits > 31
 
 
 def _x64():
@@ -261,23 +268,26 @@ def _x64():
     return ctx(True)
 
 
-def sort_references(cell, tri, bits: int, mode: str):
-    """``(cell, tri)`` pairs sorted by cell, then triangle.
+def sort_references(cell, tri, bits: int, mode: str, ncells: int):
+    """``(cell, tri)`` pairs sorted by cell, then triangle (``cell <= ncells``, the
+    sentinel included).
 
     A triangle appears at most once per cell, so (cell, tri) is unique, and packed into one
     integer key it carries its own payload: a one-operand sort is ~4-7x faster on XLA:CPU
     than a keyed two-operand sort (BENCHMARKS.md, "Grid build"), and an int64 one as fast as
     an int32 one. The int64 key is built and sorted with 64-bit types enabled for those few
-    operations only (outside them JAX's default stays 32-bit)."""
-    if mode == "packed":
-        key = lax.sort((cell << bits) | tri)
+    operations only (outside them JAX's default stays 32-bit). Unique keys make any sort
+    stable, so NumPy's (``"host"``, 6-8x faster than XLA:CPU's) gives the same lists."""
+    if mode == "keyed":
+        return lax.sort((cell, tri), num_keys=2)
+    sort = hostsort.sort if mode == "host" else lax.sort
+    if mode == "packed" or (mode == "host" and not _wide(ncells, bits)):
+        key = sort((cell << bits) | tri)
         return key >> bits, key & ((1 << bits) - 1)
-    if mode == "wide":
-        with _x64():
-            key = lax.sort((cell.astype(jnp.int64) << bits) | tri.astype(jnp.int64))
-            return ((key >> bits).astype(jnp.int32),
-                    (key & ((1 << bits) - 1)).astype(jnp.int32))
-    return lax.sort((cell, tri), num_keys=2)
+    with _x64():
+        key = sort((cell.astype(jnp.int64) << bits) | tri.astype(jnp.int64))
+        return ((key >> bits).astype(jnp.int32),
+                (key & ((1 << bits) - 1)).astype(jnp.int32))
 
 
 def cell_counts(cell, ncells: int):
@@ -293,7 +303,7 @@ def cell_starts(counts):
 def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
     """CSR lists ``(cell_start (ncells + 1,), tri_ids)`` from (cell, triangle) references
     (unused slots have ``cell == ncells`` and sort last, ``tri_ids`` -1 there)."""
-    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode)
+    cell_sorted, tri_sorted = sort_references(cell, tri, bits, mode, ncells)
     cell_start = cell_starts(cell_counts(cell_sorted, ncells))
     tri_ids = jnp.where(cell_sorted < ncells, tri_sorted, -1).astype(jnp.int32)
     return cell_start.astype(jnp.int32), tri_ids
@@ -322,10 +332,11 @@ def build_grid_static(tris, resolution, capacity, tighten=False, sort="auto",
     Count, prefix sum, scatter, sort by cell id (Sec. 3 of the paper: no refit, a full
     rebuild). Check ``grid.overflowed`` (or use `build_grid`, which grows the bucket).
     ``sort``: one of `SORTS` (``"auto"``: one int32 key when cell and triangle fit 31
-    bits, else one int64 key). ``mesh``: a 1-D device mesh (`devices.device_mesh`) to
-    share the build over (`_build_sharded`); the grid is the same, bit for bit, and (outside
-    a trace) on the mesh's first device, as a one-device build's is: a grid that spans
-    devices would make every later computation with it a multi-device one.
+    bits, else one int64 key, sorted by NumPy on a CPU, `hostsort`, by XLA elsewhere).
+    ``mesh``: a 1-D device mesh (`devices.device_mesh`) to share the build over
+    (`_build_sharded`); the grid is the same, bit for bit, and (outside a trace) on the
+    mesh's first device, as a one-device build's is: a grid that spans devices would make
+    every later computation with it a multi-device one.
     """
     grid = build_static(tris, resolution, capacity, tighten, sort, mesh)
     if mesh is None or mesh.size == 1:
@@ -419,7 +430,7 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         cell, tri, total = _references(whole, cmin, ext, count, lo, inv, resolution, slots,
                                        tighten, first=d * slots)
         cell = jnp.where(d * slots + jnp.arange(slots) < capacity, cell, ncells)
-        cell, tri = sort_references(cell, tri, bits, mode)
+        cell, tri = sort_references(cell, tri, bits, mode, ncells)
         counts = cell_counts(cell, ncells)
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
         cell_start = cell_starts(jnp.sum(every, axis=0))

@@ -1,0 +1,225 @@
+"""NumPy's sort of integer keys inside a jitted program on a CPU, as an XLA FFI handler.
+
+XLA:CPU sorts with a comparison sort: 3.15M int64 keys take 230-250 ms, NumPy's vectorised
+sort 28-31 ms (BENCHMARKS.md, "Grid build"). A `jax.pure_callback` was as fast but
+``device_put``s its arguments onto CPU device 0 first, and that could deadlock behind the
+program that called it; an FFI handler reads and writes the program's own buffers, so
+nothing waits on a device, and a program that holds one is kept in JAX's compilation cache.
+
+The handler is a `ctypes` function that speaks XLA's typed FFI C ABI (the few structs of
+``xla/ffi/api/c_api.h`` it reads, version 0.x), so the package needs no compiled extension.
+`available` registers it and checks it once per process on a small sort; where that fails
+(an ABI this module does not speak, no ``jax.ffi``) `sort` is XLA's sort, as it is on every
+platform but the CPU.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import jax
+import numpy as np
+from jax import lax
+
+__all__ = ["available", "sort", "TARGET"]
+
+#: the FFI target name the handler is registered under (named in the compiled programs)
+TARGET = "jaxcgt_numpy_sort"
+
+
+class _Extension(ctypes.Structure):
+    pass
+
+
+_Extension._fields_ = [("struct_size", ctypes.c_size_t), ("type", ctypes.c_int),
+                       ("next", ctypes.POINTER(_Extension))]
+
+
+class _Version(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("major_version", ctypes.c_int), ("minor_version", ctypes.c_int)]
+
+
+class _Buffer(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("dtype", ctypes.c_int), ("data", ctypes.c_void_p), ("rank", ctypes.c_int64),
+                ("dims", ctypes.POINTER(ctypes.c_int64))]
+
+
+class _Args(ctypes.Structure):                   # XLA_FFI_Args and XLA_FFI_Rets alike
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("size", ctypes.c_int64), ("types", ctypes.POINTER(ctypes.c_int)),
+                ("args", ctypes.POINTER(ctypes.c_void_p))]
+
+
+class _Attrs(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("size", ctypes.c_int64), ("types", ctypes.c_void_p),
+                ("names", ctypes.c_void_p), ("attrs", ctypes.c_void_p)]
+
+
+class _CallFrame(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t),
+                ("extension_start", ctypes.POINTER(_Extension)),
+                ("api", ctypes.c_void_p), ("ctx", ctypes.c_void_p), ("stage", ctypes.c_int),
+                ("args", _Args), ("rets", _Args), ("attrs", _Attrs),
+                ("future", ctypes.c_void_p)]
+
+
+class _Metadata(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("api_version", _Version),
+                ("traits", ctypes.c_uint32), ("state_type_id", ctypes.c_int64)]
+
+
+class _MetadataExtension(ctypes.Structure):
+    _fields_ = [("extension_base", _Extension), ("metadata", ctypes.POINTER(_Metadata))]
+
+
+class _ErrorArgs(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("message", ctypes.c_char_p), ("errc", ctypes.c_int)]
+
+
+class _Api(ctypes.Structure):                    # its head, up to XLA_FFI_Error_Create
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("api_version", _Version), ("internal_api", ctypes.c_void_p),
+                ("error_create", ctypes.CFUNCTYPE(ctypes.c_void_p,
+                                                  ctypes.POINTER(_ErrorArgs)))]
+
+
+def _size_to(struct, field: str) -> int:
+    """``XLA_FFI_STRUCT_SIZE``: the bytes up to and including ``field``."""
+    f = getattr(struct, field)
+    return f.offset + f.size
+
+
+_FRAME_SIZE = _size_to(_CallFrame, "attrs")
+_BUFFER_SIZE = _size_to(_Buffer, "dims")
+_ARGS_SIZE = _size_to(_Args, "args")
+_METADATA_SIZE = _size_to(_Metadata, "traits")
+_EXTENSION_METADATA, _EXECUTE, _BUFFER_TYPE, _INVALID_ARGUMENT = 1, 3, 1, 3
+_API_MAJOR, _API_MINOR = 0, 1                   # the oldest ABI whose structs these are
+_DTYPES = {4: np.dtype(np.int32), 5: np.dtype(np.int64)}
+
+
+def _array(address: int) -> np.ndarray:
+    """The ``XLA_FFI_Buffer`` at ``address`` as a NumPy view of XLA's memory."""
+    buf = _Buffer.from_address(address)
+    if buf.struct_size < _BUFFER_SIZE or buf.dtype not in _DTYPES:
+        raise ValueError("an int32 or int64 buffer expected")
+    shape = tuple(buf.dims[i] for i in range(buf.rank))
+    dtype = _DTYPES[buf.dtype]
+    size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if size == 0:
+        return np.zeros(shape, dtype)
+    return np.frombuffer((ctypes.c_char * size).from_address(buf.data), dtype).reshape(shape)
+
+
+def _one_buffer(args: _Args) -> np.ndarray:
+    if args.struct_size < _ARGS_SIZE or args.size != 1 or args.types[0] != _BUFFER_TYPE:
+        raise ValueError("one buffer expected")
+    return _array(args.args[0])
+
+
+def _metadata(extension) -> None:
+    """Answer XLA's metadata query: the ABI version this handler speaks, no traits."""
+    ext = ctypes.cast(extension, ctypes.POINTER(_MetadataExtension)).contents
+    meta = ext.metadata.contents
+    if meta.struct_size < _METADATA_SIZE:
+        raise ValueError("XLA_FFI_Metadata is smaller than expected")
+    meta.api_version.struct_size = _size_to(_Version, "minor_version")
+    meta.api_version.extension_start = None
+    meta.api_version.major_version = _API_MAJOR
+    meta.api_version.minor_version = _API_MINOR
+    meta.traits = 0
+
+
+def _handle(frame_ptr):
+    """``XLA_FFI_Handler``: the output is the input sorted along its last axis (with
+    ``vmap``, a batch of rows). Returns NULL, or an ``XLA_FFI_Error`` that XLA raises."""
+    frame = frame_ptr.contents
+    try:
+        if frame.struct_size < _FRAME_SIZE:
+            raise ValueError("XLA_FFI_CallFrame is smaller than expected")
+        ext = frame.extension_start
+        if ext and ext.contents.type == _EXTENSION_METADATA:
+            _metadata(ext)
+            return None
+        if frame.stage != _EXECUTE:
+            return None
+        src, dst = _one_buffer(frame.args), _one_buffer(frame.rets)
+        if src.shape != dst.shape or src.dtype != dst.dtype:
+            raise ValueError("the output must have the input's shape and type")
+        if dst.size:
+            if dst.ctypes.data != src.ctypes.data:
+                dst[...] = src
+            dst.sort(axis=-1)                   # releases the GIL while it sorts
+        return None
+    except Exception as exc:                    # XLA must get an error, never an exception
+        return _error(frame.api, f"{TARGET}: {type(exc).__name__}: {exc}")
+
+
+def _error(api: int, message: str):
+    api = _Api.from_address(api)
+    args = _ErrorArgs(struct_size=_size_to(_ErrorArgs, "errc"), extension_start=None,
+                      message=message.encode(), errc=_INVALID_ARGUMENT)
+    return api.error_create(ctypes.byref(args))
+
+
+_HANDLER = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_CallFrame))(_handle)
+_state = {"available": None}
+_lock = threading.Lock()
+
+
+def _ffi_sort(key):
+    typeof = getattr(jax, "typeof", None)          # inside shard_map: the key's axes too
+    out = typeof(key) if typeof else jax.ShapeDtypeStruct(key.shape, key.dtype)
+    return jax.ffi.ffi_call(TARGET, out, vmap_method="broadcast_all",
+                            input_output_aliases={0: 0})(key)
+
+
+def _self_test() -> bool:
+    """Register the handler and check it on a batch of int32 rows and on int64 keys."""
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(_HANDLER), platform="cpu")
+    rng = np.random.default_rng(0)
+    rows = rng.integers(-(1 << 31), (1 << 31) - 1, (3, 1000)).astype(np.int32)
+    cpu = jax.devices("cpu")[0]
+    with jax.transfer_guard("allow"):
+        got = np.asarray(jax.jit(jax.vmap(_ffi_sort))(jax.device_put(rows, cpu)))
+        ok = np.array_equal(got, np.sort(rows, axis=-1))
+        with jax.enable_x64(True):
+            wide = rng.integers(-(1 << 62), 1 << 62, 777)
+            got = np.asarray(jax.jit(_ffi_sort)(jax.device_put(wide, cpu)))
+            ok = ok and got.dtype == np.int64 and np.array_equal(got, np.sort(wide))
+    return bool(ok)
+
+
+def available() -> bool:
+    """Whether `sort` runs NumPy's sort on a CPU in this process (checked once, on a thread
+    of its own: a caller may be inside a trace, whose state is per thread)."""
+    with _lock:
+        if _state["available"] is None:
+            result = []
+            check = threading.Thread(target=lambda: result.append(_checked()), daemon=True)
+            check.start()
+            check.join()
+            _state["available"] = bool(result and result[0])
+        return _state["available"]
+
+
+def _checked() -> bool:
+    try:
+        return hasattr(jax, "ffi") and _self_test()
+    except Exception:                           # an ABI or a JAX this module does not speak
+        return False
+
+
+def sort(key):
+    """``lax.sort(key)`` of int32 or int64 keys (last axis); NumPy's sort on a CPU where
+    `available`, XLA's elsewhere. The same result either way, bit for bit."""
+    if np.dtype(key.dtype) not in _DTYPES.values():
+        raise TypeError(f"integer keys (int32 or int64) expected, got {key.dtype}")
+    if not available():
+        return lax.sort(key)
+    return lax.platform_dependent(key, cpu=_ffi_sort, default=lax.sort)
