@@ -118,3 +118,23 @@ def test_a_program_with_the_sort_is_kept_in_the_compilation_cache(tmp_path):
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=120, check=True).stdout
     assert "jit_sorted_plus_one" in out
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_process_that_exits_with_sorts_in_flight_exits(keep):
+    """JAX waits for them before it tears its clients down (the sort is a JAX effect): a
+    handler started after that would wait for the GIL held by the exiting thread, forever."""
+    script = textwrap.dedent(f"""
+        import numpy as np, jax, jax.numpy as jnp
+        from jaxcgt._src import hostsort
+        assert hostsort.available()
+        keys = jnp.asarray(np.random.default_rng(0).integers(0, 1 << 30, 2_000_000, np.int32))
+        step = jax.jit(lambda k: hostsort.sort(k * 3) + 1)
+        kept = [step(keys + i) for i in range(6)] if {keep} else None
+        if not {keep}:
+            for i in range(6):
+                step(keys + i)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr

@@ -16,9 +16,11 @@ platform but the CPU.
 from __future__ import annotations
 
 import ctypes
+import functools
 import threading
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
@@ -173,10 +175,41 @@ _lock = threading.Lock()
 
 
 def _ffi_sort(key):
-    typeof = getattr(jax, "typeof", None)          # inside shard_map: the key's axes too
-    out = typeof(key) if typeof else jax.ShapeDtypeStruct(key.shape, key.dtype)
-    return jax.ffi.ffi_call(TARGET, out, vmap_method="broadcast_all",
-                            input_output_aliases={0: 0})(key)
+    return _primitive().bind(key)
+
+
+@functools.lru_cache(maxsize=None)
+def _primitive():
+    """The handler as a JAX primitive: an output like its input, sorted rows under ``vmap``,
+    no derivative (integer keys have none), and a JAX effect but no side effect in XLA.
+
+    The effect makes JAX wait for every program holding the sort before it tears its
+    clients down at exit (`jax.effects_barrier`): a handler that starts then would wait for
+    the GIL while the exiting thread, holding it, waits for XLA's threads (measured: a
+    script that exits with builds in flight hung). No side effect in XLA, so that XLA's
+    partitioner may still place it in a program over several devices (a side-effecting
+    custom call needs a sharding there)."""
+    from jax._src import effects
+    from jax.extend.core import Primitive
+    from jax.interpreters import batching, mlir
+
+    class HostWork(effects.Effect):
+        pass
+    work = HostWork()
+
+    for allowed in (effects.lowerable_effects, effects.control_flow_allowed_effects,
+                    effects.custom_derivatives_allowed_effects,
+                    effects.remat_allowed_effects):
+        allowed.add_type(HostWork)
+    prim = Primitive(TARGET)
+    prim.def_effectful_abstract_eval(lambda key: (key, {work}))
+
+    def batched(args, dims):
+        return prim.bind(jnp.moveaxis(args[0], dims[0], 0)), 0
+    batching.primitive_batchers[prim] = batched
+    mlir.register_lowering(prim, jax.ffi.ffi_lowering(TARGET, operand_output_aliases={0: 0}),
+                           platform="cpu")
+    return prim
 
 
 def _self_test() -> bool:
@@ -222,4 +255,9 @@ def sort(key):
         raise TypeError(f"integer keys (int32 or int64) expected, got {key.dtype}")
     if not available():
         return lax.sort(key)
+    return _platform_sort(key)
+
+
+@jax.jit                                        # a primitive with no eager rule: always staged
+def _platform_sort(key):
     return lax.platform_dependent(key, cpu=_ffi_sort, default=lax.sort)
