@@ -71,7 +71,7 @@ def test_the_scene_table_keeps_every_figure_whatever_the_methods(methods):
 def test_the_build_table_has_both_device_settings_the_sort_faults_and_the_peers():
     res = bench.bench_build_scaling(["ico5"], runs=1, peers=True)
     (row,) = res["rows"]
-    assert row["sort"] in ("packed", "wide") and row["refs"] > row["triangles"] == 20480
+    assert row["sort"] in ("host", "packed", "wide") and row["refs"] > row["triangles"] == 20480
     assert row["build_ms"] > 0 and row["build_ms_sharded"] > 0 and row["mtris_s"] > 0
     line = next(x for x in bench.markdown_builds(res).splitlines() if x.startswith("| ico5 |"))
     cells = [c.strip() for c in line.strip("|").split("|")]
