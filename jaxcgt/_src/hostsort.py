@@ -101,7 +101,7 @@ _BUFFER_SIZE = _size_to(_Buffer, "dims")
 _ARGS_SIZE = _size_to(_Args, "args")
 _METADATA_SIZE = _size_to(_Metadata, "traits")
 _EXTENSION_METADATA, _EXECUTE, _BUFFER_TYPE, _INVALID_ARGUMENT = 1, 3, 1, 3
-_API_MAJOR, _API_MINOR = 0, 1                   # the oldest ABI whose structs these are
+_API_MAJOR, _API_MINOR = 0, 1                   # what the metadata query is told
 _DTYPES = {4: np.dtype(np.int32), 5: np.dtype(np.int64)}
 
 
