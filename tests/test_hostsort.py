@@ -138,3 +138,30 @@ def test_a_process_that_exits_with_sorts_in_flight_exits(keep):
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def test_each_process_of_a_distributed_run_checks_the_handler_on_its_own_device():
+    """With ``jax.distributed``, ``jax.devices()`` lists the other process's devices too; the
+    check must run on one of this process's, or a follower would silently lose the sort."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    script = textwrap.dedent("""
+        import sys, jax
+        jax.distributed.initialize("127.0.0.1:%d", num_processes=2,
+                                   process_id=int(sys.argv[1]))
+        from jaxcgt._src import hostsort
+        print("available", hostsort.available(), len(jax.devices()), flush=True)
+        jax.distributed.shutdown()
+    """ % port)
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    try:
+        logs = [p.communicate(timeout=120)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [0, 0], logs
+    for log in logs:
+        assert "available True" in log, log

@@ -217,7 +217,7 @@ def _self_test() -> bool:
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(_HANDLER), platform="cpu")
     rng = np.random.default_rng(0)
     rows = rng.integers(-(1 << 31), (1 << 31) - 1, (3, 1000)).astype(np.int32)
-    cpu = jax.devices("cpu")[0]
+    cpu = jax.local_devices(backend="cpu")[0]     # this process's (with jax.distributed)
     with jax.transfer_guard("allow"):
         got = np.asarray(jax.jit(jax.vmap(_ffi_sort))(jax.device_put(rows, cpu)))
         ok = np.array_equal(got, np.sort(rows, axis=-1))
