@@ -42,7 +42,7 @@ def test_int64_keys_sort_as_xla_sorts_them():
                                             0, 0]]))
         got = jax.jit(lambda k: hostsort.sort(k * 1) + 0)(keys)
         assert got.dtype == jnp.int64
-        np.testing.assert_array_equal(got, np.sort(np.asarray(keys)))
+        np.testing.assert_array_equal(got, lax.sort(keys))
 
 
 def test_under_vmap_each_row_is_sorted():

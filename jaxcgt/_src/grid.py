@@ -277,7 +277,7 @@ def sort_references(cell, tri, bits: int, mode: str, ncells: int):
     than a keyed two-operand sort (BENCHMARKS.md, "Grid build"), and an int64 one as fast as
     an int32 one. The int64 key is built and sorted with 64-bit types enabled for those few
     operations only (outside them JAX's default stays 32-bit). Unique keys make any sort
-    stable, so NumPy's (``"host"``, 6-8x faster than XLA:CPU's) gives the same lists."""
+    stable, so NumPy's (``"host"``, 8-13x faster than XLA:CPU's) gives the same lists."""
     if mode == "keyed":
         return lax.sort((cell, tri), num_keys=2)
     sort = hostsort.sort if mode == "host" else lax.sort

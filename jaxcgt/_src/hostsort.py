@@ -153,10 +153,9 @@ def _handle(frame_ptr):
         src, dst = _one_buffer(frame.args), _one_buffer(frame.rets)
         if src.shape != dst.shape or src.dtype != dst.dtype:
             raise ValueError("the output must have the input's shape and type")
-        if dst.size:
-            if dst.ctypes.data != src.ctypes.data:
-                dst[...] = src
-            dst.sort(axis=-1)                   # releases the GIL while it sorts
+        if dst.ctypes.data != src.ctypes.data:
+            dst[...] = src
+        dst.sort(axis=-1)                       # releases the GIL while it sorts
         return None
     except Exception as exc:                    # XLA must get an error, never an exception
         return _error(frame.api, f"{TARGET}: {type(exc).__name__}: {exc}")
