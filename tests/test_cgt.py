@@ -347,3 +347,26 @@ def test_hits_without_the_record_name_the_same_triangles(teapot, method):
     assert np.all(np.isinf(np.asarray(raw.t)[~hit]))
     assert not np.asarray(raw.u).any() and not np.asarray(raw.v).any()
     assert np.asarray(full.u)[hit].any()
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_the_cells_counter_counts_the_cells_a_packet_visits(axis):
+    """A packet that hits nothing walks every slice of its frustum: its ``cells`` counter
+    is the sum of `packet_frustum`'s boxes, whether cells are fetched one at a time or
+    as runs along the grid's fastest axis (rays along x or z)."""
+    rng = np.random.default_rng(3)
+    c = rng.uniform(0, 10, (400, 3))
+    c[:, 1] = np.where(c[:, 1] < 5, c[:, 1] * 0.7, 6.5 + (c[:, 1] - 5) * 0.7)  # none in y 3.5-6.5
+    tris = (c[:, None, :] + rng.uniform(-0.3, 0.3, (400, 3, 3))).astype(np.float32)
+    grid = jaxcgt.build_grid(tris.reshape(-1, 3), np.arange(1200).reshape(-1, 3))
+    a, b = np.meshgrid(np.linspace(4.6, 5.4, 8), np.linspace(4.2, 5.8, 8))
+    o = np.zeros((64, 3), np.float32)
+    o[:, axis], o[:, 1], o[:, 2 - axis] = -1.0, a.ravel(), b.ravel()
+    d = np.zeros((64, 3), np.float32)
+    d[:, axis], d[:, 1] = 1.0, 0.01
+    hits, st = jaxcgt.intersect(grid, o, d, method="cgt", packet_size=8, stats=True)
+    assert np.all(np.asarray(hits.prim) == -1)
+    fr = jaxcgt.packet_frustum(grid, o, d)
+    assert fr["axes"][0] == axis
+    boxes = (fr["u1"] - fr["u0"] + 1) * (fr["v1"] - fr["v0"] + 1)
+    assert int(np.asarray(st["cells"])[0]) == int(boxes.sum()) > 0

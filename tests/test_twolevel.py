@@ -136,6 +136,23 @@ def test_clustered_scenes_match_reference(seed, n_objects, spread, floor):
         assert_hits_match(h, tris, o2, d2, label=f"{method}2 incoherent")
 
 
+def test_the_top_scan_width_never_changes_a_hit():
+    """How many top cells and slices one scan looks at (``top_window``, ``top_lookahead``)
+    trades iterations for work per iteration; the hits and the cells walked are the same."""
+    v, f = clustered_scene(1, n_objects=40, spread=3.0, floor=200.0)
+    grid = jaxcgt.build_grid(v, f, levels=2)
+    o, d = camera_rays(-3 * np.ones(3), 3 * np.ones(3), 64, P=8, offset=(0.4, 0.3, 1.0))
+    runs = [jaxcgt.intersect(grid, o, d, stats=True, config=jaxcgt.TraceConfig(
+        cgt=jaxcgt.CGTConfig(top_window=w, top_lookahead=k))) for w, k in
+        ((1, 1), (8, 8), (32, 16))]
+    for hits, st in runs[1:]:
+        assert_same_hits(hits, runs[0][0], np.asarray(v[f]), o, d, label="top scan")
+        for name in ("cells", "refs", "tested"):
+            np.testing.assert_array_equal(np.asarray(st[name]), np.asarray(runs[0][1][name]))
+    iters = [int(np.sum(np.asarray(st["iterations"]))) for _, st in runs]
+    assert iters[0] > iters[1] >= iters[2]
+
+
 @pytest.mark.parametrize("name", [("utah_teapot", "teapot.obj"), ("utah_hand", "hand_00.obj")])
 def test_real_meshes_over_two_levels(name):
     mesh = jaxcgt.load_mesh(shared_scene(*name))

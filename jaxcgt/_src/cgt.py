@@ -510,7 +510,8 @@ def _walk(grid, cfg: CGTConfig, s: _Setup, rays: _Setup, mail, best, j, g, r, ba
     if cfg.stats:
         i32 = lambda x: jnp.sum(x).astype(jnp.int32)             # noqa: E731
         ntest = i32(cand & used)
-        counts = jnp.stack([i32(jnp.where(jnp.arange(W) < wstar, win.ncell[:W], 0)), cut,
+        seen = win.in_win[:W] & (jnp.arange(W) < wstar)
+        counts = jnp.stack([i32(jnp.where(seen, win.ncell[:W], 0)), cut,
                             i32(culled & used), i32(mailboxed & used), ntest,
                             ntest * i32(rays.live)])
     return best, mail, (j, g, r), counts
@@ -598,7 +599,7 @@ def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
     contents the packet's frustum reaches: ``(j, g, found, cell id)``; not found: the
     cursor past them. Empty cells, and cells whose contents lie outside the frustum's box
     in their slice, are passed over."""
-    S, W = cfg.lookahead, cfg.window
+    S, W = cfg.top_lookahead, cfg.top_window
     nK = s.n[s.K]
     js = j + jnp.arange(S, dtype=jnp.int32)
     u0, u1, v0, v1 = _slice_boxes(s, js)
@@ -630,7 +631,7 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     """One iteration over a two-level grid: a window of the current top cell's sub-grid
     (`_walk`); when that walk is over, the scan to the next occupied top cell and its
     frustum."""
-    ss = _sub_setup(s, st.sub)
+    ss = _sub_setup(s, st.sub._replace(j_last=jnp.where(st.in_sub, st.sub.j_last, -1)))
     best, mail, (sj, sg, sr), counts = _walk(grid, cfg, ss, s, st.mail, st.best, st.sj,
                                              st.sg, st.sr, st.sub.base, st.sub.off,
                                              st.sub.scale)
@@ -795,7 +796,11 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
         r = jnp.clip(rank, 0, F - 1)
         pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
-        st = jax.tree.map(pick, nst, st)
+        if isinstance(st, _State2):       # a new walk's sub-grid is unread until it scans
+            st = jax.tree.map(pick, nst._replace(sub=None), st._replace(sub=None))._replace(
+                sub=st.sub)
+        else:
+            st = jax.tree.map(pick, nst, st)
         pid = jnp.where(take, npk[r], pid)
         return pid, nxt + ntake, s, st, out_fb, queue2, n2
 

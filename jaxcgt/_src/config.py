@@ -75,6 +75,8 @@ class CGTConfig:
     test: int = 16            # triangles tested against the packet per iteration
     window: int = 32          # cell runs (segments) visible to one fetch
     lookahead: int = 16       # slices visible to one fetch
+    top_window: int = 8       # two-level grids: top cells one scan looks at
+    top_lookahead: int = 8    # two-level grids: slices one scan looks at
     mailbox_size: int = 64    # per-packet mailbox: a table of tested ids (a power of 2)
     mailbox: bool = True
     cull: bool = True
@@ -91,7 +93,8 @@ class CGTConfig:
 
     def __post_init__(self):
         one_of("packet_size", self.packet_size, PACKET_SIZES)
-        for name in ("fetch", "test", "window", "lookahead", "mailbox_size", "dda_batch"):
+        for name in ("fetch", "test", "window", "lookahead", "top_window", "top_lookahead",
+                     "mailbox_size", "dda_batch"):
             _positive_int(name, getattr(self, name))
         for name in ("batch", "refill", "drain"):
             if getattr(self, name) is not None:
