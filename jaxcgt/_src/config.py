@@ -71,8 +71,8 @@ class CGTConfig:
     speed and never change a hit."""
 
     packet_size: int = 8      # P: packets are P x P rays
-    fetch: int = 32           # references fetched per iteration
-    test: int = 16            # triangles tested against the packet per iteration
+    fetch: int = 48           # references fetched per iteration
+    test: int = 12            # triangles tested against the packet per iteration
     window: int = 32          # cell runs (segments) visible to one fetch
     lookahead: int = 16       # slices visible to one fetch
     top_window: int = 8       # two-level grids: top cells one scan looks at
