@@ -538,7 +538,7 @@ def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
 # occupied top cell it walks that cell's sub-grid with the same machinery (slices, box,
 # window, culling, mailboxing), using the frustum of only the rays that cross the cell,
 # until every such ray hit before the current sub-slice (or left the cell). Empty top
-# cells cost nothing: the scan passes over up to ``window`` of them in one iteration.
+# cells cost nothing: the scan passes over up to ``top_window`` of them in one iteration.
 
 class _Sub(NamedTuple):
     """The frustum of the rays that cross one top cell, in its sub-grid's coordinates."""
