@@ -1,5 +1,6 @@
 """The benchmark's own checks: peers agree with us on the same rays, or are skipped."""
 
+import mmap
 import sys
 
 import numpy as np
@@ -81,10 +82,20 @@ def test_the_build_table_has_both_device_settings_the_sort_faults_and_the_peers(
     assert cells[10] == "-" or cells[10] == f"{row['page_faults']} ({row['kernel_ms']:.0f})"
     if sys.platform.startswith("linux"):                  # counted there: the column is filled
         assert row["page_faults"] >= 0 and row["kernel_ms"] >= 0 and cells[10] != "-"
-        # and the counter counts: 64 MB, over glibc's largest mmap threshold, are mapped
-        # afresh and touched by every call (in 2 MB pages where the kernel makes them huge)
-        faults, _ = page_faults(lambda: np.ones(1 << 24, np.float32), 3)
+        # and the counter counts: 64 MB mapped afresh and touched by every call (in 2 MB
+        # pages where the kernel makes them huge). A fresh mapping, not NumPy's allocation:
+        # glibc may serve that from memory an earlier test freed (0 faults once, in a run
+        # of the whole suite)
+        faults, _ = page_faults(_touch_fresh_pages, 3)
         assert faults >= 32
+
+
+def _touch_fresh_pages(size=64 << 20):
+    m = mmap.mmap(-1, size)
+    pages = np.frombuffer(m, np.uint8)
+    pages[::4096] = 1
+    del pages                                     # no view may outlive the mapping
+    m.close()
 
 
 def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():

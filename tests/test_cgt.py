@@ -356,7 +356,8 @@ def test_the_cells_counter_counts_the_cells_a_packet_visits(axis):
     as runs along the grid's fastest axis (rays along x or z)."""
     rng = np.random.default_rng(3)
     c = rng.uniform(0, 10, (400, 3))
-    c[:, 1] = np.where(c[:, 1] < 5, c[:, 1] * 0.7, 6.5 + (c[:, 1] - 5) * 0.7)  # none in y 3.5-6.5
+    # triangles below y = 3.8 and above 6.2: the packet's rays (y 4.6-5.5) cross none
+    c[:, 1] = np.where(c[:, 1] < 5, c[:, 1] * 0.7, 6.5 + (c[:, 1] - 5) * 0.7)
     tris = (c[:, None, :] + rng.uniform(-0.3, 0.3, (400, 3, 3))).astype(np.float32)
     grid = jaxcgt.build_grid(tris.reshape(-1, 3), np.arange(1200).reshape(-1, 3))
     a, b = np.meshgrid(np.linspace(4.6, 5.4, 8), np.linspace(4.2, 5.8, 8))

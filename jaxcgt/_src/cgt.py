@@ -595,10 +595,12 @@ def _sub_setup(s: _Setup, sub: _Sub) -> _Setup:
 
 
 def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
-    """The first top cell from the cursor ``(j, g)`` on, among the next ``window``, whose
-    contents the packet's frustum reaches: ``(j, g, found, cell id)``; not found: the
-    cursor past them. Empty cells, and cells whose contents lie outside the frustum's box
-    in their slice, are passed over."""
+    """The first top cell from the cursor ``(j, g)`` on, among the next ``top_window`` (over
+    at most ``top_lookahead`` slices), whose contents the packet's frustum reaches: ``(j,
+    g, found, cell id)``; not found: the cursor past them. Empty cells, and cells whose
+    contents lie outside the frustum's box in their slice, are passed over. Narrower than
+    a sub-grid's window: most scans stop at a nearby cell, and a scan costs what its width
+    costs (the cluster 486 -> 435 ms at 8 cells over 8 slices instead of 32 over 16)."""
     S, W = cfg.top_lookahead, cfg.top_window
     nK = s.n[s.K]
     js = j + jnp.arange(S, dtype=jnp.int32)
