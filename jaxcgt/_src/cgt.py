@@ -599,8 +599,8 @@ def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
     at most ``top_lookahead`` slices), whose contents the packet's frustum reaches: ``(j,
     g, found, cell id)``; not found: the cursor past them. Empty cells, and cells whose
     contents lie outside the frustum's box in their slice, are passed over. Narrower than
-    a sub-grid's window: most scans stop at a nearby cell, and a scan costs what its width
-    costs (the cluster 486 -> 435 ms at 8 cells over 8 slices instead of 32 over 16)."""
+    a sub-grid's window: a scan costs what its width costs, and a narrow one adds few
+    trips (the cluster 486 -> 435 ms at 8 cells over 8 slices instead of 32 over 16)."""
     S, W = cfg.top_lookahead, cfg.top_window
     nK = s.n[s.K]
     js = j + jnp.arange(S, dtype=jnp.int32)
@@ -633,6 +633,7 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     """One iteration over a two-level grid: a window of the current top cell's sub-grid
     (`_walk`); when that walk is over, the scan to the next occupied top cell and its
     frustum."""
+    # outside a sub-grid nothing is walked (the slot's sub may be a finished walk's)
     ss = _sub_setup(s, st.sub._replace(j_last=jnp.where(st.in_sub, st.sub.j_last, -1)))
     best, mail, (sj, sg, sr), counts = _walk(grid, cfg, ss, s, st.mail, st.best, st.sj,
                                              st.sg, st.sr, st.sub.base, st.sub.off,
@@ -661,10 +662,20 @@ def _init_state2(grid, cfg: CGTConfig, s: _Setup, R: int) -> _State2:
 
 
 def _loop(grid, cfg: CGTConfig):
-    """``(init, step)`` of the packet loop over ``grid``'s structure."""
+    """``(init, step, load)`` of the packet loop over ``grid``'s structure; ``load(pick,
+    new, old)`` selects new walks' states into slots (``pick(new_leaf, old_leaf)``)."""
     if grid.levels == 1:
-        return (lambda s, R: _init_state(cfg, s, R)), (lambda s, st: _step(grid, cfg, s, st))
-    return (lambda s, R: _init_state2(grid, cfg, s, R)), (lambda s, st: _step2(grid, cfg, s, st))
+        return ((lambda s, R: _init_state(cfg, s, R)), (lambda s, st: _step(grid, cfg, s, st)),
+                lambda pick, new, old: jax.tree.map(pick, new, old))
+    return ((lambda s, R: _init_state2(grid, cfg, s, R)),
+            (lambda s, st: _step2(grid, cfg, s, st)), _load_state2)
+
+
+def _load_state2(pick, new, old):
+    """A two-level slot's sub-grid frustum is left as it is: a new walk reads it only once
+    it has scanned into a sub-grid (`_step2` walks it only ``in_sub``)."""
+    keep = jax.tree.map(pick, new._replace(sub=None), old._replace(sub=None))
+    return keep._replace(sub=old.sub)
 
 
 def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
@@ -678,7 +689,7 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
 
 def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
     s, fallback, _ = _setup(grid, o, d, tmin, tmax, active)
-    init, step = _loop(grid, cfg)
+    init, step, _ = _loop(grid, cfg)
     st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
 
@@ -730,7 +741,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
             w = lax.cond(jnp.any(w["wide"]), jax.vmap(functools.partial(_halves, grid)),
                          lambda w, rank: w, w, rank)
         return finish(w, tmin, tmax, rank)
-    init1, step1 = _loop(grid, cfg)
+    init1, step1, load_walks = _loop(grid, cfg)
     init = jax.vmap(lambda s: init1(s, R))
     step = jax.vmap(step1)
     touch = _touches_grid(grid, *scale_rays(o, d, tmin, tmax, scale), active)
@@ -798,11 +809,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
         r = jnp.clip(rank, 0, F - 1)
         pick = lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (b.ndim - 1)), a[r], b)
         s = jax.tree.map(pick, ns, s)
-        if isinstance(st, _State2):       # a new walk's sub-grid is unread until it scans
-            st = jax.tree.map(pick, nst._replace(sub=None), st._replace(sub=None))._replace(
-                sub=st.sub)
-        else:
-            st = jax.tree.map(pick, nst, st)
+        st = load_walks(pick, nst, st)
         pid = jnp.where(take, npk[r], pid)
         return pid, nxt + ntake, s, st, out_fb, queue2, n2
 
