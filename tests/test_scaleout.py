@@ -96,11 +96,22 @@ def _journal(d):
 def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_path):
     anim = jaxcgt.builtin_animation("marbles")
     vertices = anim.vertices
+    frames_dir, gate = tmp_path / "frames", tmp_path / "gate"
+    gate.mkdir()
+    hold = gate / "hold"
 
-    def slow_vertices(t):        # slow frames, so that a worker dies in the middle of a run
-        time.sleep(0.4)
+    def held_vertices(t):
+        # host motion (float(t) cannot be traced, so this runs on every frame, not once):
+        # once a frame is on disk (a worker has compiled), a frame's motion waits while
+        # ``hold`` exists and leaves its worker's pid: the test kills a worker mid-frame
+        t = float(t)
+        if hold.exists() and any(frames_dir.glob("frame_*.png")):
+            (gate / f"inside.{os.getpid()}").touch()
+            deadline = time.time() + 120
+            while hold.exists() and time.time() < deadline:
+                time.sleep(0.01)
         return vertices(t)
-    slow = dataclasses.replace(anim, vertices=slow_vertices)
+    slow = dataclasses.replace(anim, vertices=held_vertices)
     frames, size = 10, dict(width=48, height=40, mode="raycast")
     cluster = local_cluster(2)
     from distributed import Client
@@ -108,50 +119,51 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
     try:
         pids = client.run(os.getpid)
         out, killed = [], []
+        hold.touch()
         run = threading.Thread(target=lambda: out.append(
-            farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)))
+            farm(slow, frames_dir, frames=frames, scheduler=client, progress=False, **size)))
         run.start()
         deadline = time.time() + 180
-        while not os.path.exists(frame_path(tmp_path, 0)) and time.time() < deadline:
-            time.sleep(0.02)
-        busy = []
-        while not busy and time.time() < deadline:
-            busy = [w for w, keys in client.processing().items() if keys and w in pids]
+        inside = []
+        while not inside and time.time() < deadline:
+            inside = [int(p.name.split(".")[1]) for p in gate.glob("inside.*")]
             time.sleep(0.01)
-        assert busy, "no worker was busy after the first frame"
-        # mid-frame, the busy worker and every other that holds the scene (Dask's memory
+        busy = [w for w, pid in pids.items() if pid in inside]
+        assert busy, "no worker was held in a frame after the first one"
+        # mid-frame, the held worker and every other that holds the scene (Dask's memory
         # manager may leave one copy, on either): the farm must get it back, not lose it
         holders = {w for key, ws in client.who_has().items()
                    if not key.startswith("jaxcgt-frame") for w in ws}
         for w in [busy[0]] + sorted(holders - {busy[0]}):
             os.kill(pids[w], signal.SIGKILL)
             killed.append(w)
+        hold.unlink()
         run.join(timeout=300)
         assert not run.is_alive() and out, "the farm did not finish"
         report = out[0]
         # this run rendered every frame: the killed worker's too, if it had written it
         assert report.rendered == list(range(frames)) and report.skipped == []
         # every frame is on disk, written exactly once, and equals a one-process render
-        names = sorted(f for f in os.listdir(tmp_path) if f.endswith(".png"))
+        names = sorted(f for f in os.listdir(frames_dir) if f.endswith(".png"))
         assert names == [f"frame_{k:04d}.png" for k in range(frames)]
-        assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
-        assert sorted(_journal(tmp_path)) == list(range(frames))
+        assert not [f for f in os.listdir(frames_dir) if f.endswith(".tmp")]
+        assert sorted(_journal(frames_dir)) == list(range(frames))
         ref = jaxcgt.AnimationRenderer(anim, devices=1, **size)
         for k, t in enumerate(anim.times(frames)):
             img, _ = ref.render(t)
-            np.testing.assert_array_equal(np.asarray(Image.open(frame_path(tmp_path, k))),
+            np.testing.assert_array_equal(np.asarray(Image.open(frame_path(frames_dir, k))),
                                           to_uint8(img))
         # a re-run renders nothing; after losing two frames it renders exactly those
-        stamp = {k: os.stat(frame_path(tmp_path, k)).st_mtime_ns for k in range(frames)}
-        again = farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)
+        stamp = {k: os.stat(frame_path(frames_dir, k)).st_mtime_ns for k in range(frames)}
+        again = farm(slow, frames_dir, frames=frames, scheduler=client, progress=False, **size)
         assert again.rendered == [] and again.skipped == list(range(frames))
-        assert stamp == {k: os.stat(frame_path(tmp_path, k)).st_mtime_ns
+        assert stamp == {k: os.stat(frame_path(frames_dir, k)).st_mtime_ns
                          for k in range(frames)}
         for k in (3, 7):
-            os.unlink(frame_path(tmp_path, k))
-        resumed = farm(slow, tmp_path, frames=frames, scheduler=client, progress=False, **size)
+            os.unlink(frame_path(frames_dir, k))
+        resumed = farm(slow, frames_dir, frames=frames, scheduler=client, progress=False, **size)
         assert resumed.rendered == [3, 7]
-        assert sorted(_journal(tmp_path)) == sorted(list(range(frames)) + [3, 7])
+        assert sorted(_journal(frames_dir)) == sorted(list(range(frames)) + [3, 7])
     finally:
         client.close()
         cluster.close()
