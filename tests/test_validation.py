@@ -74,6 +74,39 @@ def test_bad_rays_raise(grid, o, d, kw, match):
         jaxcgt.occluded(grid, o, d, **kw)
 
 
+@pytest.mark.parametrize("field, value, match", [
+    ("o", np.nan, "origins contain NaN"), ("d", np.inf, "directions contain NaN"),
+    ("d0", 0.0, "zero-length"), ("d0", 1e-40, "denormal"), ("o", 2e18, "beyond"),
+    ("t0", 6.0, "tmin > tmax"), ("t1", np.nan, "NaN")])
+def test_bad_rays_raise_when_they_come_as_jax_arrays_of_a_whole_bucket(grid, field, value,
+                                                                       match):
+    """A batch of JAX arrays that needs no padding goes to the traversal without a copy
+    through NumPy: its one-pass check must still find one bad ray among thousands."""
+    from jaxcgt._src.query import ray_bucket
+    n = ray_bucket(3000)
+    rng = np.random.default_rng(7)
+    o = np.concatenate([rng.uniform(0, 1, (n, 2)), np.ones((n, 1))], 1).astype(np.float32)
+    d = np.tile(np.float32([0, 0, -1]), (n, 1))
+    t0, t1 = np.zeros(n, np.float32), np.full(n, 5.0, np.float32)
+    k = int(rng.integers(n))
+    if field == "d0":
+        d[k] = value
+    else:
+        {"o": o, "d": d, "t0": t0, "t1": t1}[field][k, ...] = value
+    args = [jnp.asarray(a) for a in (o, d, t0, t1)]
+    assert not args[0].committed
+    with pytest.raises(ValueError, match=match):
+        jaxcgt.intersect(grid, args[0], args[1], tmin=args[2], tmax=args[3])
+    # the good rays alone, as JAX arrays (used as they are) or NumPy's, hit the same
+    d[k], o[k], t0[k], t1[k] = (0, 0, -1), (0.5, 0.5, 1), 0, 5
+    a = jaxcgt.intersect(grid, jnp.asarray(o), jnp.asarray(d), tmin=jnp.asarray(t0),
+                         tmax=jnp.asarray(t1))
+    b = jaxcgt.intersect(grid, o, d, tmin=t0, tmax=t1)
+    np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
+    assert np.all(np.asarray(a.prim) >= 0)
+
+
 def test_not_a_grid_raises():
     with pytest.raises(TypeError, match="Grid"):
         jaxcgt.intersect(jaxcgt.Mesh(vertices=V, faces=F), np.zeros((1, 3)), np.ones((1, 3)))

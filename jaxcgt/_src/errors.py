@@ -13,6 +13,7 @@ are all misses (``prim = -1``).
 from __future__ import annotations
 
 import enum
+import functools
 import os
 
 import jax
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["ResultCode", "check", "describe", "result_code", "ERRORS", "raise_in_jit",
+__all__ = ["ResultCode", "check", "describe", "result_code", "ray_codes", "any_code",
+           "ERRORS", "raise_in_jit",
            "did_you_mean",
            "MemoryBudgetError", "memory_budget", "COORD_MAX", "tiny_directions"]
 
@@ -92,6 +94,31 @@ def tiny_directions(directions):
     return (mag > 0) & (mag < 0x00800000)
 
 
+def ray_codes(origins, directions, tmin, tmax):
+    """``(N,) int32``: each ray's `ResultCode` bits, elementwise per coordinate (one pass
+    over the rays, fused; as a dozen reductions over ``(N, 3)`` the checks took 6-8 ms a
+    million rays)."""
+    o = [origins[..., k] for k in range(3)]
+    d = [directions[..., k] for k in range(3)]
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in o + d])
+    bits = [lax.bitcast_convert_type(x.astype(jnp.float32), jnp.int32) & 0x7FFFFFFF for x in d]
+    mag = functools.reduce(jnp.maximum, bits)
+    tiny = (mag > 0) & (mag < 0x00800000)
+    zero = functools.reduce(jnp.logical_and, [x == 0 for x in d]) & ~tiny
+    far = functools.reduce(jnp.logical_or, [jnp.abs(x) > COORD_MAX for x in o])
+    interval = jnp.isnan(tmin) | jnp.isnan(tmax) | (tmin > tmax)
+    flags = [(~finite, ResultCode.NONFINITE_RAYS), (zero, ResultCode.ZERO_DIRECTION),
+             (tiny, ResultCode.TINY_DIRECTION), (far, ResultCode.COORD_RANGE),
+             (interval, ResultCode.BAD_INTERVAL)]
+    return functools.reduce(jnp.bitwise_or, [jnp.where(c, jnp.int32(b), jnp.int32(0))
+                                            for c, b in flags])
+
+
+def any_code(codes):
+    """``() int32``: the bitwise or of ``codes``."""
+    return lax.reduce(codes, jnp.int32(0), lax.bitwise_or, tuple(range(codes.ndim)))
+
+
 def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
                 vertices=None):
     """``() int32`` code of the given arrays, computed with jax.numpy (works under jit)."""
@@ -101,7 +128,11 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
         return jnp.where(cond, jnp.int32(bit), jnp.int32(0))
     if grid is not None:
         code |= flag(grid.overflowed, ResultCode.GRID_OVERFLOW)
-    if origins is not None:
+    if origins is not None and tmin is not None:
+        n = origins.shape[:-1]
+        code |= any_code(ray_codes(origins, directions, jnp.broadcast_to(tmin, n),
+                                   jnp.broadcast_to(tmax, n)))
+    elif origins is not None:
         bad = ~jnp.all(jnp.isfinite(origins)) | ~jnp.all(jnp.isfinite(directions))
         code |= flag(bad, ResultCode.NONFINITE_RAYS)
         tiny = tiny_directions(directions)
@@ -109,7 +140,7 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
                      ResultCode.ZERO_DIRECTION)
         code |= flag(jnp.any(tiny), ResultCode.TINY_DIRECTION)
         code |= flag(jnp.any(jnp.abs(origins) > COORD_MAX), ResultCode.COORD_RANGE)
-    if tmin is not None:
+    elif tmin is not None:
         bad = jnp.any(jnp.isnan(tmin)) | jnp.any(jnp.isnan(tmax)) | jnp.any(tmin > tmax)
         code |= flag(bad, ResultCode.BAD_INTERVAL)
     if vertices is not None:
