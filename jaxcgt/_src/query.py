@@ -107,14 +107,15 @@ def _prepare(grid, origins, directions, tmin, tmax, errors="raise"):
     pad = ray_bucket(n) - n
 
     def put(a, given, v):
-        """``a`` padded with ``v`` on the device; a float32 JAX array free to move (not
-        committed to a device) or a scalar that needs no padding is used or filled there,
-        not copied through the host (2 of 4 ms on 1M rays)."""
+        """``a`` padded with ``v`` on the device: a float32 JAX array free to move (not
+        committed to a device) that needs no padding is used as it is, and a scalar is
+        filled there (one program per bucket, whatever the length), not copied through the
+        host (2 of 4 ms on 1M rays)."""
         if pad == 0 and isinstance(given, jax.Array) and not given.committed \
                 and given.dtype == jnp.float32 and given.shape == a.shape:
             return given
-        if pad == 0 and np.ndim(given) == 0:
-            return jnp.full(a.shape, a.flat[0], jnp.float32)
+        if np.ndim(given) == 0:
+            return _filled(a.flat[0], np.float32(v), np.int32(n), total=n + pad)
         return jax.device_put(a if pad == 0 else np.concatenate(
             [a, np.full((pad,) + a.shape[1:], v, a.dtype)]))
     rays = (put(on, origins, 0.0), put(dn, directions, 1.0), put(t0n, tmin, 1.0),
@@ -139,6 +140,12 @@ def _guarded(grid, o, d, t0, t1):
     ok = code == 0
     return (jnp.where(ok, o, 0.0), jnp.where(ok, d, 1.0), jnp.where(ok, t0, 1.0),
             jnp.where(ok, t1, 0.0), code)
+
+
+@functools.partial(jax.jit, static_argnames=("total",))
+def _filled(value, fill, n, total):
+    """``(total,)`` float32: ``value`` for the first ``n`` entries, ``fill`` after them."""
+    return jnp.where(jnp.arange(total) < n, value, fill).astype(jnp.float32)
 
 
 @jax.jit
