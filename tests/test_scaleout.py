@@ -118,7 +118,7 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
     client = Client(cluster)
     try:
         pids = client.run(os.getpid)
-        out, killed = [], []
+        out = []
         hold.touch()
         run = threading.Thread(target=lambda: out.append(
             farm(slow, frames_dir, frames=frames, scheduler=client, progress=False, **size)))
@@ -136,7 +136,6 @@ def test_farm_survives_a_killed_worker_writes_each_frame_once_and_resumes(tmp_pa
                    if not key.startswith("jaxcgt-frame") for w in ws}
         for w in [busy[0]] + sorted(holders - {busy[0]}):
             os.kill(pids[w], signal.SIGKILL)
-            killed.append(w)
         hold.unlink()
         run.join(timeout=300)
         assert not run.is_alive() and out, "the farm did not finish"

@@ -88,9 +88,11 @@ def check(code) -> None:
 
 def tiny_directions(directions):
     """``(N,) bool``: directions whose largest component is denormal (not zero), found with
-    integer arithmetic because XLA:CPU flushes denormal floats to zero."""
-    bits = lax.bitcast_convert_type(jnp.asarray(directions, jnp.float32), jnp.int32)
-    mag = jnp.max(bits & 0x7FFFFFFF, axis=-1)
+    integer arithmetic because XLA:CPU flushes denormal floats to zero (per coordinate, so
+    that it fuses into `ray_codes`' one pass)."""
+    bits = [lax.bitcast_convert_type(jnp.asarray(directions[..., k], jnp.float32), jnp.int32)
+            & 0x7FFFFFFF for k in range(3)]
+    mag = functools.reduce(jnp.maximum, bits)
     return (mag > 0) & (mag < 0x00800000)
 
 
@@ -101,9 +103,7 @@ def ray_codes(origins, directions, tmin, tmax):
     o = [origins[..., k] for k in range(3)]
     d = [directions[..., k] for k in range(3)]
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in o + d])
-    bits = [lax.bitcast_convert_type(x.astype(jnp.float32), jnp.int32) & 0x7FFFFFFF for x in d]
-    mag = functools.reduce(jnp.maximum, bits)
-    tiny = (mag > 0) & (mag < 0x00800000)
+    tiny = tiny_directions(directions)
     zero = functools.reduce(jnp.logical_and, [x == 0 for x in d]) & ~tiny
     far = functools.reduce(jnp.logical_or, [jnp.abs(x) > COORD_MAX for x in o])
     interval = jnp.isnan(tmin) | jnp.isnan(tmax) | (tmin > tmax)
@@ -128,21 +128,11 @@ def result_code(grid=None, origins=None, directions=None, tmin=None, tmax=None,
         return jnp.where(cond, jnp.int32(bit), jnp.int32(0))
     if grid is not None:
         code |= flag(grid.overflowed, ResultCode.GRID_OVERFLOW)
-    if origins is not None and tmin is not None:
+    if origins is not None:
         n = origins.shape[:-1]
-        code |= any_code(ray_codes(origins, directions, jnp.broadcast_to(tmin, n),
-                                   jnp.broadcast_to(tmax, n)))
-    elif origins is not None:
-        bad = ~jnp.all(jnp.isfinite(origins)) | ~jnp.all(jnp.isfinite(directions))
-        code |= flag(bad, ResultCode.NONFINITE_RAYS)
-        tiny = tiny_directions(directions)
-        code |= flag(jnp.any(jnp.all(directions == 0, axis=-1) & ~tiny),
-                     ResultCode.ZERO_DIRECTION)
-        code |= flag(jnp.any(tiny), ResultCode.TINY_DIRECTION)
-        code |= flag(jnp.any(jnp.abs(origins) > COORD_MAX), ResultCode.COORD_RANGE)
-    elif tmin is not None:
-        bad = jnp.any(jnp.isnan(tmin)) | jnp.any(jnp.isnan(tmax)) | jnp.any(tmin > tmax)
-        code |= flag(bad, ResultCode.BAD_INTERVAL)
+        t0 = jnp.broadcast_to(0.0 if tmin is None else tmin, n)
+        t1 = jnp.broadcast_to(jnp.inf if tmax is None else tmax, n)
+        code |= any_code(ray_codes(origins, directions, t0, t1))
     if vertices is not None:
         code |= flag(~jnp.all(jnp.isfinite(vertices)), ResultCode.NONFINITE_VERTICES)
         code |= flag(jnp.any(jnp.abs(vertices) > COORD_MAX), ResultCode.COORD_RANGE)
