@@ -31,6 +31,48 @@ def _env():
             if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXCGT_HOST_DEVICES")}
 
 
+def _reap(procs):
+    for p in procs:
+        p.kill()
+        p.wait()                                # none outlives its test
+
+
+_LATE_PEER = """
+import sys, time
+import numpy as np
+import jax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+import jaxcgt
+
+port, rank = sys.argv[1], int(sys.argv[2])
+jaxcgt.distributed.initialize(f"127.0.0.1:{port}", 2, rank, local_devices=1)
+mesh = Mesh(np.array(jax.devices()), ("d",))    # both backends up (they start together)
+if rank == 1:
+    time.sleep(40)                # past the 30 s XLA:CPU waits while it makes a communicator
+x = jax.make_array_from_callback((2,), NamedSharding(mesh, P("d")),
+                                 lambda i: np.full(1, rank + 1.0, np.float32))
+total = jax.jit(jax.shard_map(lambda v: jax.lax.psum(v, "d"), mesh=mesh, in_specs=P("d"),
+                              out_specs=P()))(x)
+print("sum", float(total.addressable_data(0)[0]))
+jaxcgt.distributed.shutdown()
+"""
+
+
+def test_a_process_that_reaches_its_first_collective_late_is_waited_for():
+    # One process compiling a frame's programs 30 s longer than its peer (a loaded machine)
+    # used to fail the peer's first collective and leave it hung until the shutdown timeout.
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, "-c", _LATE_PEER, str(port), str(i)], env=_env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    try:
+        logs = [p.communicate(timeout=150)[0] for p in procs]
+    finally:
+        _reap(procs)
+    assert [p.returncode for p in procs] == [0, 0], logs
+    assert all("sum 3.0" in log for log in logs), logs
+
+
 def test_two_processes_render_one_frame_together(tmp_path):
     port = _free_port()
     cmd = [sys.executable, "-m", "jaxcgt.cli", "render", "toys", "--width", "64", "--height",
@@ -41,8 +83,7 @@ def test_two_processes_render_one_frame_together(tmp_path):
     try:
         logs = [p.communicate(timeout=240)[0] for p in procs]
     finally:                                  # a failed peer would leave the other waiting
-        for p in procs:
-            p.kill()
+        _reap(procs)
     assert [p.returncode for p in procs] == [0, 0], logs
     assert "2 devices in 2 processes" in logs[0]
     assert not (tmp_path / "1.npy").exists()                  # only the leader writes

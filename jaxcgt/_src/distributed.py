@@ -15,6 +15,8 @@ loopback on one machine (as the tests do) and over a cluster network.
 from __future__ import annotations
 
 import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .runtime import configure_host_devices
 
@@ -40,6 +42,25 @@ def initialize(coordinator_address: str, num_processes: int, process_id: int, *,
     jax.distributed.initialize(coordinator_address=coordinator_address,
                                num_processes=int(num_processes), process_id=int(process_id),
                                initialization_timeout=int(timeout_s))
+    _handshake()
+
+
+def _handshake() -> None:
+    """One collective over every device, while the processes are in step.
+
+    They have just met at ``initialize``'s barrier. XLA:CPU makes the Gloo communicator of a
+    set of devices at its first collective and waits only 30 s there for the other processes;
+    a process that compiled the frame's programs more slowly than its peer would fail it.
+    Once made, the communicator is cached and a collective waits as long as its peers take.
+    """
+    mesh = Mesh(np.array(jax.devices()), ("d",))
+    spec = NamedSharding(mesh, PartitionSpec("d"))
+    ones = jax.make_array_from_callback((jax.device_count(),), spec,
+                                        lambda index: np.ones(1, np.int32))
+    total = jax.jit(jax.shard_map(lambda x: jax.lax.psum(x, "d"), mesh=mesh,
+                                  in_specs=PartitionSpec("d"), out_specs=PartitionSpec()))(ones)
+    if int(total.addressable_data(0)[0]) != jax.device_count():
+        raise RuntimeError("jaxcgt.distributed: the processes' first collective came out wrong")
 
 
 def shutdown() -> None:
