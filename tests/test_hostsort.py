@@ -162,6 +162,7 @@ def test_each_process_of_a_distributed_run_checks_the_handler_on_its_own_device(
     finally:
         for p in procs:
             p.kill()
+            p.wait()                              # none outlives its test
     assert [p.returncode for p in procs] == [0, 0], logs
     for log in logs:
         assert "available True" in log, log
