@@ -330,3 +330,47 @@ def test_a_second_process_loads_what_the_first_compiled(tmp_path):
     assert f"cache {tmp_path / 'xla'}" in runs[0].stdout
     assert first == 0 and second > 0
     assert any((tmp_path / "xla").iterdir())
+
+
+def _pretend_the_map_limit_is_reached(monkeypatch):
+    """`relieve_memory_maps` watching, with a ``vm.max_map_count`` that the next
+    compilation passes."""
+    from jaxcgt._src import runtime
+    if not runtime.memory_maps() or not runtime.max_map_count():
+        pytest.skip("no /proc/self/maps or vm.max_map_count here")
+    runtime.relieve_memory_maps()                       # watching from its first call on
+    monkeypatch.setitem(runtime._maps, "floor", 0)
+    monkeypatch.setitem(runtime._maps, "full", False)
+    monkeypatch.setitem(runtime._maps, "limit", int(runtime.memory_maps() / runtime.MAP_SHARE) - 1)
+    fresh = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
+    jax.block_until_ready(fresh(jnp.ones(13)))          # a compilation past the limit
+    assert runtime._maps["full"]
+    return fresh
+
+
+def test_a_long_session_clears_jax_caches_before_memory_mappings_run_out(sphere, monkeypatch):
+    # Every loaded XLA:CPU executable holds memory mappings (a traversal about 1,400); past
+    # vm.max_map_count the next compilation aborts the process. The next call clears first.
+    tm, grid = sphere
+    o, d = _rays(300)
+    before = jaxcgt.intersect(grid, o, d)
+    fresh = _pretend_the_map_limit_is_reached(monkeypatch)
+    assert fresh._cache_size() == 1
+    with pytest.warns(RuntimeWarning, match="vm.max_map_count"):
+        after = jaxcgt.intersect(grid, o, d)
+    assert fresh._cache_size() == 0                     # JAX's caches were cleared
+    np.testing.assert_array_equal(np.asarray(after.prim), np.asarray(before.prim))
+    np.testing.assert_array_equal(np.asarray(after.t), np.asarray(before.t))
+
+
+def test_memory_mappings_are_never_relieved_inside_a_trace(sphere, monkeypatch):
+    import warnings
+    from jaxcgt._src import runtime
+    tm, grid = sphere
+    o, d = _rays(64)
+    fresh = _pretend_the_map_limit_is_reached(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        t = jax.jit(lambda o, d: jaxcgt.intersect(grid, o, d).t)(o, d)
+    assert np.isfinite(np.asarray(t)).any()
+    assert runtime._maps["full"] and fresh._cache_size() == 1     # left for the next call

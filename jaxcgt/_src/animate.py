@@ -29,6 +29,7 @@ from .build import build_checked, grid_buckets
 from .errors import ResultCode, describe
 from .image import FrameWriter, check_video_path, encode_srgb, no_nan, to_uint8
 from .numerics import next_pow2
+from .runtime import relieve_memory_maps
 from .camera import untile
 from .render import check_frame, check_image_size, render_tiled
 
@@ -127,6 +128,7 @@ class AnimationRenderer:
         """The frame at ``t`` built and rendered stage by stage: ``(image, code, grid,
         timings, start)``; ``code`` is the on-device result code when ``deferred`` (the
         build then reads nothing back and the buckets stay), else None."""
+        relieve_memory_maps()
         start = time.perf_counter()
         scene, frame = self.animation.scene, self.animation.frame(t)
         jax.block_until_ready(frame.vertices)

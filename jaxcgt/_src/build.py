@@ -25,6 +25,7 @@ from .errors import MemoryBudgetError, memory_budget
 from .grid import Grid, build_grid_static, count_references, grid_resolution
 from .mesh import Mesh, is_trimesh, triangle_valid, validate_mesh_arrays
 from .numerics import next_bucket
+from .runtime import relieve_memory_maps
 from .twolevel import TOP_DENSITY, build_two_level_static, prefers_two_levels, two_level_sizes
 
 __all__ = ["build_grid", "build_checked", "grid_buckets", "default_resolution", "build_bytes",
@@ -128,6 +129,7 @@ def build_grid(vertices, faces=None, *, levels=None, resolution=None,
         sharing was measured slower; one inside a caller's ``jit`` / ``vmap``), ``"all"`` or
         an int. The grid is the same, bit for bit, on any number.
     """
+    relieve_memory_maps()
     if faces is None and is_trimesh(vertices):
         vertices = Mesh(vertices)
     if isinstance(vertices, Mesh):

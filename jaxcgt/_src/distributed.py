@@ -28,7 +28,9 @@ def initialize(coordinator_address: str, num_processes: int, process_id: int, *,
     """Join a group of ``num_processes`` processes coordinated at ``host:port``.
 
     Call it before anything runs on JAX. ``local_devices`` sets this process's XLA CPU device
-    count (default: one per core, or ``$JAXCGT_HOST_DEVICES``).
+    count (default: one per core, or ``$JAXCGT_HOST_DEVICES``); it cannot be set afterwards,
+    since `initialize` ends with one collective over every device (`_handshake`), which
+    starts JAX's backend.
     """
     if not 0 <= int(process_id) < int(num_processes):
         raise ValueError(f"process_id must be in [0, {num_processes}), got {process_id}")

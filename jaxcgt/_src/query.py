@@ -26,6 +26,7 @@ from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, any_code,
 from .grid import Grid
 from .hits import Hits
 from .numerics import fence, pow2, scale_rays
+from .runtime import relieve_memory_maps
 from .record import differentiable_hits
 
 __all__ = ["intersect", "occluded", "trace", "run_query", "ray_bucket", "METHODS",
@@ -389,6 +390,7 @@ def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     ``t``, ``u``, ``v`` and the surface keep the traversal's values. Which triangle is hit
     is piecewise constant and has no derivative.
     """
+    relieve_memory_maps()
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
     hits, st, code = run_query(grid, origins, directions, tmin, tmax, errors, config,
@@ -408,6 +410,7 @@ def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     between a surface point and a light, ``t`` in ``[0, 1]``). The other arguments as in
     `intersect`; it has no derivative (and stops none).
     """
+    relieve_memory_maps()
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
     hits, _, code = run_query(grid, origins, directions, tmin, tmax, errors, config, True)

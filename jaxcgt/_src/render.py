@@ -32,6 +32,7 @@ from .build import build_checked, build_grid
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
 from .numerics import fence
+from .runtime import relieve_memory_maps
 from .query import run_query, trace
 from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
 from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
@@ -345,6 +346,7 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
         runs); ``"return"``: return ``(image, code)`` (a `ResultCode`; the image is NaN
         when the code fails).
     """
+    relieve_memory_maps()
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     width, height = check_frame(scene, frame, width, height, config.mode, errors)
@@ -377,6 +379,7 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     derivatives of ``rgb`` and ``alpha`` include the motion of the image's edges
     (`jaxcgt.visibility`); the other buffers' are those at fixed visibility.
     Arguments as in `render_frame`."""
+    relieve_memory_maps()
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     width, height = check_frame(scene, frame, width, height, config.mode)
@@ -421,6 +424,7 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     ``"full"`` on a `Mesh` adds ``lights``, by default a `headlight`, and shadows).
     ``config`` and the options as in `render_frame`.
     """
+    relieve_memory_maps()
     if is_trimesh(subject):
         subject = Mesh(subject)
     if mode is None and config is None:

@@ -9,17 +9,21 @@ benchmark, a notebook's first cell) calls these once, before its first JAX compu
 - `configure_compilation_cache`: JAX's persistent compilation cache in the user's cache
   directory, so a second run of the same program loads its executables instead of compiling
   them again (a CGT query: 26 s to first hit, then 5 s).
+
+One thing is automatic, from jaxcgt's first call on: `relieve_memory_maps` keeps a long
+session from crashing in XLA compilation once it has loaded too many executables.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 
 import jax
 import numpy as np
 
 __all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
-           "cache_dir", "cache_environment"]
+           "cache_dir", "cache_environment", "relieve_memory_maps", "memory_maps"]
 
 #: the environment variable JAX reads its CPU device count from (children inherit it)
 DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
@@ -114,3 +118,80 @@ def cache_environment() -> dict:
     return {"JAX_COMPILATION_CACHE_DIR": path,
             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(CACHE_MIN_COMPILE_S),
             "JAX_COMPILATION_CACHE_MAX_SIZE": str(CACHE_MAX_BYTES)}
+
+
+#: the event JAX records after every executable it compiles or loads from the persistent cache
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+#: share of ``vm.max_map_count`` in use past which `relieve_memory_maps` clears JAX's caches
+MAP_SHARE = 0.5
+
+_maps = {"watching": False, "limit": 0, "full": False, "floor": 0}
+
+
+def memory_maps() -> int:
+    """This process's memory mappings (lines of ``/proc/self/maps``; 0 where there is none)."""
+    try:
+        with open("/proc/self/maps", "rb") as fh:
+            return sum(1 for _ in fh)
+    except OSError:
+        return 0
+
+
+def max_map_count() -> int:
+    """Linux's ``vm.max_map_count`` (0 where it cannot be read)."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as fh:
+            return int(fh.read())
+    except (OSError, ValueError):
+        return 0
+
+
+def _after_compile(event: str, duration: float, **_) -> None:
+    if event == _COMPILE_EVENT and not _maps["full"]:
+        n = memory_maps()
+        _maps["full"] = n > max(MAP_SHARE * _maps["limit"], _maps["floor"])
+
+
+def _outside_traces() -> bool:
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:                        # never clear where it cannot be told
+        return False
+    return trace_state_clean()
+
+
+def relieve_memory_maps() -> bool:
+    """Clear JAX's compiled-program caches once this process's memory mappings pass
+    `MAP_SHARE` of ``vm.max_map_count``, before they run out; True when it cleared them.
+
+    Every loaded XLA:CPU executable maps three pages a kernel: a CGT traversal about 1,400
+    mappings, a full frame's programs about 4,400. Linux refuses ``mmap`` past
+    ``vm.max_map_count`` (65,530 by default), and LLVM's JIT then fails inside a compile and
+    the process dies: a session that had tried about 45 traversal configurations did. jaxcgt's
+    entry points call this outside any trace; it registers one JAX monitoring listener on
+    its first call, counts the mappings only after a compilation, and clears (with a
+    warning) at the next call. Programs used again are compiled again, or loaded from the
+    persistent cache. ``$JAXCGT_MAP_GUARD=0`` turns it off."""
+    if not _maps["watching"]:
+        _maps["watching"] = True
+        _maps["limit"] = max_map_count()
+        if (not _maps["limit"] or not memory_maps()
+                or os.environ.get("JAXCGT_MAP_GUARD", "") in ("0", "off")):
+            return False
+        jax.monitoring.register_event_duration_secs_listener(_after_compile)
+    if not _maps["full"] or not _outside_traces():
+        return False
+    before = memory_maps()
+    jax.clear_caches()
+    after = memory_maps()
+    # executables that something else still holds stay mapped: clear again only after the
+    # mappings have grown by another quarter of the limit
+    _maps["floor"] = after + _maps["limit"] // 4
+    _maps["full"] = False
+    warnings.warn(f"jaxcgt: {before} memory mappings of a limit of {_maps['limit']} "
+                  f"(vm.max_map_count) in use, mostly by loaded XLA executables; cleared JAX's "
+                  f"caches ({after} now) so that the next compilation cannot abort the process. "
+                  "Programs used again compile again (JAXCGT_MAP_GUARD=0 turns this off).",
+                  RuntimeWarning, stacklevel=3)
+    return True
