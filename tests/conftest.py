@@ -225,7 +225,9 @@ def _memory_map_guard():
     holds about 19 memory mappings (measured: 300 small jitted functions took 425 -> 5959
     maps, 527 after `jax.clear_caches`), and Linux refuses mmap past ``vm.max_map_count``
     (65530 by default), which LLVM's JIT answers with an abort. Within a module, clear the
-    caches whenever half the limit is in use, so no module can reach it."""
+    caches whenever 40% of the limit is in use, so no module can reach it, and a test
+    seldom reaches half, where jaxcgt's own guard (`runtime.relieve_memory_maps`) would
+    clear them in the middle of a test that counts its compilations."""
     yield
-    if MAX_MAPS and _memory_maps() > MAX_MAPS // 2:
+    if MAX_MAPS and _memory_maps() > 0.4 * MAX_MAPS:
         jax.clear_caches()

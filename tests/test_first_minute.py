@@ -356,7 +356,7 @@ def test_a_long_session_clears_jax_caches_before_memory_mappings_run_out(sphere,
     before = jaxcgt.intersect(grid, o, d)
     fresh = _pretend_the_map_limit_is_reached(monkeypatch)
     assert fresh._cache_size() == 1
-    with pytest.warns(RuntimeWarning, match="vm.max_map_count"):
+    with pytest.warns(RuntimeWarning, match="cleared JAX.s caches"):
         after = jaxcgt.intersect(grid, o, d)
     assert fresh._cache_size() == 0                     # JAX's caches were cleared
     np.testing.assert_array_equal(np.asarray(after.prim), np.asarray(before.prim))

@@ -182,16 +182,18 @@ def relieve_memory_maps() -> bool:
         jax.monitoring.register_event_duration_secs_listener(_after_compile)
     if not _maps["full"] or not _outside_traces():
         return False
+    _maps["full"] = False
     before = memory_maps()
+    if before <= max(MAP_SHARE * _maps["limit"], _maps["floor"]):
+        return False                           # cleared since (`jax.clear_caches` elsewhere)
     jax.clear_caches()
     after = memory_maps()
     # executables that something else still holds stay mapped: clear again only after the
     # mappings have grown by another quarter of the limit
     _maps["floor"] = after + _maps["limit"] // 4
-    _maps["full"] = False
-    warnings.warn(f"jaxcgt: {before} memory mappings of a limit of {_maps['limit']} "
-                  f"(vm.max_map_count) in use, mostly by loaded XLA executables; cleared JAX's "
-                  f"caches ({after} now) so that the next compilation cannot abort the process. "
-                  "Programs used again compile again (JAXCGT_MAP_GUARD=0 turns this off).",
-                  RuntimeWarning, stacklevel=3)
+    warnings.warn(f"jaxcgt cleared JAX's caches: {before} memory mappings of a limit of "
+                  f"{_maps['limit']} (vm.max_map_count) were in use, mostly by loaded XLA "
+                  f"executables ({after} now), and a compilation past the limit aborts the "
+                  "process. Programs used again compile again (JAXCGT_MAP_GUARD=0 turns this "
+                  "off).", RuntimeWarning, stacklevel=3)
     return True
