@@ -11,6 +11,7 @@ from hypothesis import settings
 
 import jax
 import jaxcgt
+from jaxcgt._src.runtime import max_map_count, memory_maps
 
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
 jaxcgt.configure_compilation_cache()    # as the CLI does: modules and subprocesses share it
@@ -200,23 +201,7 @@ def _fresh_compile_caches():
     jax.clear_caches()
 
 
-def _memory_maps() -> int:
-    try:
-        with open("/proc/self/maps", "rb") as fh:
-            return sum(1 for _ in fh)
-    except OSError:
-        return 0
-
-
-def _max_map_count() -> int:
-    try:
-        with open("/proc/sys/vm/max_map_count") as fh:
-            return int(fh.read())
-    except (OSError, ValueError):
-        return 0
-
-
-MAX_MAPS = _max_map_count()
+MAX_MAPS = max_map_count()
 
 
 @pytest.fixture(autouse=True)
@@ -229,5 +214,5 @@ def _memory_map_guard():
     seldom reaches half, where jaxcgt's own guard (`runtime.relieve_memory_maps`) would
     clear them in the middle of a test that counts its compilations."""
     yield
-    if MAX_MAPS and _memory_maps() > 0.4 * MAX_MAPS:
+    if MAX_MAPS and memory_maps() > 0.4 * MAX_MAPS:
         jax.clear_caches()
