@@ -2,6 +2,8 @@
 meshes as trimesh has them, hit points and normals, gradients through `intersect` in both
 modes (issue 21), and bad names caught before any compilation."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -338,7 +340,10 @@ def _pretend_the_map_limit_is_reached(monkeypatch):
     from jaxcgt._src import runtime
     if not runtime.memory_maps() or not runtime.max_map_count():
         pytest.skip("no /proc/self/maps or vm.max_map_count here")
+    if os.environ.get("JAXCGT_MAP_GUARD", "") in ("0", "off"):
+        pytest.skip("the guard is turned off here")
     runtime.relieve_memory_maps()                       # watching from its first call on
+    monkeypatch.setitem(runtime._maps, "since_n", runtime.COUNT_EVERY_N)   # count at the next
     monkeypatch.setitem(runtime._maps, "floor", 0)
     monkeypatch.setitem(runtime._maps, "full", False)
     monkeypatch.setitem(runtime._maps, "limit", int(runtime.memory_maps() / runtime.MAP_SHARE) - 1)

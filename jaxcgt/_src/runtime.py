@@ -126,7 +126,13 @@ _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 #: share of ``vm.max_map_count`` in use past which `relieve_memory_maps` clears JAX's caches
 MAP_SHARE = 0.5
 
-_maps = {"watching": False, "limit": 0, "full": False, "floor": 0}
+#: count the mappings once this much compile time, or this many compilations, went by
+#: since the last count (reading ``/proc/self/maps`` takes 10-70 ms at 5-30K mappings; a
+#: traversal compiles in seconds and adds ~1,400, a small program in milliseconds and ~19)
+COUNT_EVERY_S, COUNT_EVERY_N = 0.5, 100
+
+_maps = {"watching": False, "limit": 0, "full": False, "floor": 0, "since_s": 0.0,
+         "since_n": 0}
 
 
 def memory_maps() -> int:
@@ -148,9 +154,13 @@ def max_map_count() -> int:
 
 
 def _after_compile(event: str, duration: float, **_) -> None:
-    if event == _COMPILE_EVENT and not _maps["full"]:
-        n = memory_maps()
-        _maps["full"] = n > max(MAP_SHARE * _maps["limit"], _maps["floor"])
+    if event != _COMPILE_EVENT or _maps["full"]:
+        return
+    _maps["since_s"] += duration
+    _maps["since_n"] += 1
+    if _maps["since_s"] >= COUNT_EVERY_S or _maps["since_n"] >= COUNT_EVERY_N:
+        _maps["since_s"], _maps["since_n"] = 0.0, 0
+        _maps["full"] = memory_maps() > max(MAP_SHARE * _maps["limit"], _maps["floor"])
 
 
 def _outside_traces() -> bool:
@@ -170,8 +180,8 @@ def relieve_memory_maps() -> bool:
     ``vm.max_map_count`` (65,530 by default), and LLVM's JIT then fails inside a compile and
     the process dies: a session that had tried about 45 traversal configurations did. jaxcgt's
     entry points call this outside any trace; it registers one JAX monitoring listener on
-    its first call, counts the mappings only after a compilation, and clears (with a
-    warning) at the next call. Programs used again are compiled again, or loaded from the
+    its first call, counts the mappings after compilations (`COUNT_EVERY_S`), and clears
+    (with a warning) at the next call. Programs used again are compiled again, or loaded from the
     persistent cache. ``$JAXCGT_MAP_GUARD=0`` turns it off."""
     if not _maps["watching"]:
         _maps["watching"] = True
