@@ -11,6 +11,7 @@ from hypothesis import settings
 
 import jax
 import jaxcgt
+from jaxcgt._src import runtime
 from jaxcgt._src.runtime import max_map_count, memory_maps
 
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
@@ -202,6 +203,7 @@ def _fresh_compile_caches():
 
 
 MAX_MAPS = max_map_count()
+runtime.MAP_SHARE = 0.7                 # see `_memory_map_guard`
 
 
 @pytest.fixture(autouse=True)
@@ -210,9 +212,9 @@ def _memory_map_guard():
     holds about 19 memory mappings (measured: 300 small jitted functions took 425 -> 5959
     maps, 527 after `jax.clear_caches`), and Linux refuses mmap past ``vm.max_map_count``
     (65530 by default), which LLVM's JIT answers with an abort. Within a module, clear the
-    caches whenever 40% of the limit is in use, so no module can reach it, and a test
-    seldom reaches half, where jaxcgt's own guard (`runtime.relieve_memory_maps`) would
-    clear them in the middle of a test that counts its compilations."""
+    caches whenever half the limit is in use, so no module can reach it. jaxcgt's own guard
+    (`runtime.relieve_memory_maps`) waits here until 70%: it clears in the middle of a
+    test, which a test that counts its compilations would not survive."""
     yield
-    if MAX_MAPS and memory_maps() > 0.4 * MAX_MAPS:
+    if MAX_MAPS and memory_maps() > MAX_MAPS // 2:
         jax.clear_caches()

@@ -178,7 +178,7 @@ def relieve_memory_maps() -> bool:
     Every loaded XLA:CPU executable maps three pages a kernel: a CGT traversal about 1,400
     mappings, a full frame's programs about 4,400. Linux refuses ``mmap`` past
     ``vm.max_map_count`` (65,530 by default), and LLVM's JIT then fails inside a compile and
-    the process dies: a session that had tried about 45 traversal configurations did. jaxcgt's
+    the process dies, about 45 traversal programs into a session. jaxcgt's
     entry points call this outside any trace; it registers one JAX monitoring listener on
     its first call, counts the mappings after compilations (`COUNT_EVERY_S`), and clears
     (with a warning) at the next call. Programs used again are compiled again, or loaded from the
