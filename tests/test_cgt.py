@@ -371,3 +371,18 @@ def test_the_cells_counter_counts_the_cells_a_packet_visits(axis):
     assert fr["axes"][0] == axis
     boxes = (fr["u1"] - fr["u0"] + 1) * (fr["v1"] - fr["v0"] + 1)
     assert int(np.asarray(st["cells"])[0]) == int(boxes.sum()) > 0
+
+
+def test_the_windows_cell_arithmetic_divides_exactly_for_every_int32():
+    # the windows' cell positions are split into rows and columns by float quotients (XLA:CPU
+    # runs an integer division lane by lane); they must equal floor division everywhere
+    from jaxcgt._src.numerics import divmod_exact
+    rng = np.random.default_rng(7)
+    edge = np.array([-2**31, -2**31 + 1, -1, 0, 1, 2**24 - 1, 2**24, 2**24 + 1, 2**31 - 1])
+    a = np.concatenate([rng.integers(-2**31, 2**31, 400_000), np.tile(edge, 9)])
+    b = np.concatenate([rng.integers(1, 300, 200_000), rng.integers(1, 2**31, 200_000),
+                        np.repeat([1, 2, 3, 7, 2**24 - 1, 2**24 + 1, 2**30 + 3, 2**31 - 1, 97],
+                                  len(edge))])
+    q, r = jax.jit(divmod_exact)(a.astype(np.int32), b.astype(np.int32))
+    np.testing.assert_array_equal(np.asarray(q), np.floor_divide(a, b))
+    np.testing.assert_array_equal(np.asarray(r), np.mod(a, b))

@@ -95,6 +95,34 @@ def test_sphere_over_plane_casts_the_geometric_shadow():
     assert np.all(img[lit].min(-1) > ambient + 0.05)
 
 
+def test_texture_coordinates_far_outside_the_unit_square_wrap_to_the_same_texels():
+    # the wrap is computed without integer division; it must be the integer modulo for
+    # any coordinate, negative and huge ones included
+    from jaxcgt._src.shading import texture_lookup
+    rng = np.random.default_rng(11)
+    tex = rng.uniform(0.05, 1.0, (5, 7, 3)).astype(np.float32)
+    scene, _ = _quad_scene(jaxcgt.Material(diffuse=(1, 1, 1), texture=tex), half=1.0)
+    n = 4096
+    k = rng.integers(-10**6, 10**6, (n, 2)) * np.array([7, 5])     # whole periods
+    frac = rng.integers(0, 35, (n, 2)) / 35.0
+    uv = (k / np.array([7, 5]) + frac).astype(np.float32)
+    # (up to where u * width still fits an int32: beyond it the float-to-int conversion,
+    # and with it the texel, is the platform's)
+    uv[:8] = [[-3e6, 2e6], [2.5e8, -2.5e8], [-0.5, 1.5], [0, 0], [1, 1], [-1e-7, 1e-7],
+              [2.0**24, -2.0**24], [-1.0, -1.0]]
+    got = np.asarray(texture_lookup(scene.materials, np.zeros(n, np.int32), uv))
+    # the same bilinear lookup written out in float32, wrapped by the integer modulo
+    x = uv[:, 0] * np.float32(7) - np.float32(0.5)
+    y = (np.float32(1) - uv[:, 1]) * np.float32(5) - np.float32(0.5)
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    T = lambda yy, xx: tex[yy % 5, xx % 7]                 # noqa: E731
+    want = ((1 - fy) * ((1 - fx) * T(y0, x0) + fx * T(y0, x0 + 1))
+            + fy * ((1 - fx) * T(y0 + 1, x0) + fx * T(y0 + 1, x0 + 1)))
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
 def test_checker_texture_maps_to_the_right_texels():
     rng = np.random.default_rng(3)
     tex = rng.uniform(0.05, 1.0, (4, 6, 3)).astype(np.float32)

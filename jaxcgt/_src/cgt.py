@@ -44,7 +44,7 @@ from .config import CGTConfig
 from .dda import clip_axes, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
-from .numerics import scale_rays
+from .numerics import divmod_exact, scale_rays
 from .record import finish_hits, raw_hits
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
                        pick_xyz, ray_dir, split_tris)
@@ -377,8 +377,9 @@ def _window(grid, cfg: CGTConfig, s: _Setup, j, g, r, base=0) -> _Window:
     swc = jnp.minimum(sw, S - 1)
     # segment -> first/last cell
     nu_w = nu[swc]
-    useg = jnp.where(contig, u0[swc], u0[swc] + gw % jnp.maximum(nu_w, 1))
-    vseg = jnp.where(contig, v0[swc] + gw, v0[swc] + gw // jnp.maximum(nu_w, 1))
+    gv, gu = divmod_exact(gw, jnp.maximum(nu_w, 1))
+    useg = jnp.where(contig, u0[swc], u0[swc] + gu)
+    vseg = jnp.where(contig, v0[swc] + gw, v0[swc] + gv)
     kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
     first = base + kreal * s.stride[s.K] + useg * s.stride[s.U] + vseg * s.stride[s.V]
     last = first + jnp.where(contig, nu_w - 1, 0)
@@ -612,7 +613,8 @@ def _top_scan(grid, cfg: CGTConfig, s: _Setup, j, g):
     sw, gw, in_win = _positions(avail, g, W + 1)
     swc = jnp.minimum(sw, S - 1)
     nu_w = jnp.maximum(nu[swc], 1)
-    uc, vc = u0[swc] + gw % nu_w, v0[swc] + gw // nu_w
+    gv, gu = divmod_exact(gw, nu_w)
+    uc, vc = u0[swc] + gu, v0[swc] + gv
     kreal = jnp.where(s.sgn > 0, js[swc], nK - 1 - js[swc])
     top = jnp.where(in_win, kreal * s.stride[s.K] + uc * s.stride[s.U] + vc * s.stride[s.V], 0)
     # the frustum's box in the cell's slice must overlap the bounds of the cell's contents

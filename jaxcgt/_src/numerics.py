@@ -25,6 +25,26 @@ def sum_last(x, keepdims=False):
     return out[..., None] if keepdims else out
 
 
+def divmod_exact(a, b):
+    """``(a // b, a % b)`` (floor division, as `jnp.floor_divide` and `jnp.mod`) for int32
+    ``a`` and ``b >= 1``, exact for every int32, without an integer division: XLA:CPU runs
+    those lane by lane (a 33-lane window's ``%`` and ``//`` were 3-4 ms of a 160 ms
+    traversal, a texture's four wraps 12 of a 160 ms pixel pass). A float quotient of an
+    int32 is off by at most a few hundred, a second one of the remainder by at most 1, and
+    two selects finish (int32 products wrap, the remainders do not)."""
+    a = jnp.asarray(a, jnp.int32)
+    b = jnp.asarray(b, jnp.int32)
+    bf = b.astype(jnp.float32)
+    q = jnp.zeros_like(a + b)
+    r = a + jnp.zeros_like(q)
+    for _ in range(2):
+        k = jnp.floor(r.astype(jnp.float32) / bf).astype(jnp.int32)
+        q, r = q + k, r - k * b
+    low, high = r < 0, r >= b
+    q = jnp.where(low, q - 1, jnp.where(high, q + 1, q))
+    return q, jnp.where(low, r + b, jnp.where(high, r - b, r))
+
+
 def max_last(x):
     """Maximum over a short last axis by explicit maxima (see `sum_last`)."""
     if x.shape[-1] > 4:

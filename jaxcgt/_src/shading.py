@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 
 from .mesh import vertex_normals
-from .numerics import fence, max_last, safe_div, safe_norm, safe_normalize, sum_last
+from .numerics import (divmod_exact, fence, max_last, safe_div, safe_norm, safe_normalize,
+                       sum_last)
 from .record import moller_trumbore, stand_in
 
 __all__ = ["Surface", "surface", "face_table", "FACE_COLUMNS", "vertex_normals", "texture_lookup",
@@ -114,8 +115,11 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
     if table.shape[-1] != want:
         raise ValueError(f"table has {table.shape[-1]} columns, a face_table with "
                          f"geometric_only={geometric_only} has {want}")
-    row = table[p]
-    tri, o, d = stand_in(hit, row[:, cols["vertices"]].reshape(-1, 3, 3), origins, directions)
+
+    def part(name):         # the face's three vertices' values, one narrow gather each
+        a, w = cols[name].start, (cols[name].stop - cols[name].start) // 3
+        return [table[:, a + k * w:a + (k + 1) * w][p] for k in range(3)]
+    tri, o, d = stand_in(hit, jnp.stack(part("vertices"), 1), origins, directions)
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     # Moller-Trumbore: the triangle is known, only t and the barycentrics are wanted
     t, b1, b2, e1, e2 = fence(moller_trumbore(tri, o, d, lambda det: safe_div(1.0, det)),
@@ -133,21 +137,19 @@ def surface(scene, vertices, origins, directions, prim, normals=None,
                        b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
                        position=keep(pos), geometric=keep(ng), shading=keep(ng),
                        uv=jnp.zeros_like(pos[:, :2]), material=m)
-    vn = row[:, cols["normals"]]
-    n0, n1, n2 = (jnp.where(h3, vn[:, 3 * k:3 * k + 3], ng) for k in range(3))
+    n0, n1, n2 = (jnp.where(h3, x, ng) for x in part("normals"))
     ns_raw = b0[:, None] * n0 + b1[:, None] * n1 + b2[:, None] * n2
     ns = safe_normalize(ns_raw) * side
     # geometric normal where the material is flat, the interpolation degenerates or turns
     # the shading normal below the surface
     use_ng = (~scene.materials.smooth[m]) | (safe_norm(ns_raw) < 1e-6) | (_dot(ns, ng) <= 0)
     ns = jnp.where(use_ng[:, None], ng, ns)
-    uv_f = jnp.where(hit[:, None, None], row[:, cols["uvs"]].reshape(-1, 3, 2), 0.0)
-    uv = b0[:, None] * uv_f[:, 0] + b1[:, None] * uv_f[:, 1] + b2[:, None] * uv_f[:, 2]
+    uv_f = [jnp.where(h3, x, 0.0) for x in part("uvs")]
+    uv = b0[:, None] * uv_f[0] + b1[:, None] * uv_f[1] + b2[:, None] * uv_f[2]
     color = None
     if scene.colors is not None:
-        c_f = jnp.where(hit[:, None, None], row[:, cols["colors"]].reshape(-1, 3, 3), 0.0)
-        color = keep(b0[:, None] * c_f[:, 0] + b1[:, None] * c_f[:, 1]
-                     + b2[:, None] * c_f[:, 2])
+        c_f = [jnp.where(h3, x, 0.0) for x in part("colors")]
+        color = keep(b0[:, None] * c_f[0] + b1[:, None] * c_f[1] + b2[:, None] * c_f[2])
     return Surface(hit=hit, prim=jnp.where(hit, prim, -1), t=jnp.where(hit, t, jnp.inf),
                    b1=jnp.where(hit, b1, zero), b2=jnp.where(hit, b2, zero),
                    position=keep(pos), geometric=keep(ng), shading=keep(ns), uv=keep(uv),
@@ -173,9 +175,9 @@ def texture_lookup(materials, material, uv):
     y = (1.0 - uv[:, 1]) * h.astype(uv.dtype) - 0.5
     x0, y0 = jnp.floor(x), jnp.floor(y)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    ix0, ix1 = jnp.mod(x0, w), jnp.mod(x0 + 1, w)
-    iy0, iy1 = jnp.mod(y0, h), jnp.mod(y0 + 1, h)
+    # wrapped without integer division (`divmod_exact`); the second taps by a select
+    ix0, iy0 = (divmod_exact(c.astype(jnp.int32), n)[1] for c, n in ((x0, w), (y0, h)))
+    ix1, iy1 = jnp.where(ix0 + 1 == w, 0, ix0 + 1), jnp.where(iy0 + 1 == h, 0, iy0 + 1)
 
     def at(iy, ix):
         return tex[material, iy, ix]
