@@ -82,9 +82,12 @@ def _face_layout(geometric_only: bool, colored: bool):
 def face_table(scene, vertices, normals=None, geometric_only: bool = False):
     """``(F, K)`` per-face rows of what a hit on the face needs: its three vertices, and
     unless ``geometric_only`` its three vertex normals (``normals``, default
-    `vertex_normals`), texture coordinates and colours, so that one gather of a row per
-    hit fetches them (a dozen gathers of 2-3 values each did; built once per frame and
-    differentiable like the vertices)."""
+    `vertex_normals`), texture coordinates and colours, built once per frame and
+    differentiable like the vertices (a dozen small tables, gathered one by one, cost
+    more). `surface` gathers a vertex's 2-3 columns of it at a time: XLA:CPU gathers up
+    to 6 values per index through a fast loop and a wider slice element by element, 10x
+    slower a value (1M indices: 6 columns 1.2 ms, 8 columns 11.5, 24 columns 35); Fairy's
+    full pixel pass, one device at 1024x1024, went from 159 to 130 ms."""
     f = scene.faces
     cols = [vertices[f].reshape(-1, 9)]
     if not geometric_only:
