@@ -103,9 +103,8 @@ def test_texture_coordinates_far_outside_the_unit_square_wrap_to_the_same_texels
     tex = rng.uniform(0.05, 1.0, (5, 7, 3)).astype(np.float32)
     scene, _ = _quad_scene(jaxcgt.Material(diffuse=(1, 1, 1), texture=tex), half=1.0)
     n = 4096
-    k = rng.integers(-10**6, 10**6, (n, 2)) * np.array([7, 5])     # whole periods
-    frac = rng.integers(0, 35, (n, 2)) / 35.0
-    uv = (k / np.array([7, 5]) + frac).astype(np.float32)
+    periods = rng.integers(-10**6, 10**6, (n, 2))
+    uv = (periods + rng.integers(0, 35, (n, 2)) / 35.0).astype(np.float32)
     # (up to where u * width still fits an int32: beyond it the float-to-int conversion,
     # and with it the texel, is the platform's)
     uv[:8] = [[-3e6, 2e6], [2.5e8, -2.5e8], [-0.5, 1.5], [0, 0], [1, 1], [-1e-7, 1e-7],
