@@ -1,5 +1,7 @@
 """Bad input gives a clear ValueError that names the problem; degenerate input is fine."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -225,6 +227,40 @@ def test_nan_images_and_negative_lights_raise(tmp_path):
                                                       errors="return"))(
         jaxcgt.Frame(v, cam, lights))
     assert int(code) & jaxcgt.ResultCode.BAD_FRAME and np.isnan(np.asarray(img)).all()
+
+
+def _two_material_scene():
+    red, green = jaxcgt.Material(diffuse=(1, 0, 0)), jaxcgt.Material(diffuse=(0, 1, 0))
+    return jaxcgt.make_scene([(jaxcgt.Mesh(V, F), red), (jaxcgt.Mesh(V + 2, F), green)])
+
+
+_R = dataclasses.replace
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda s: _R(s, face_material=s.face_material + 2), r"face_material must index the 2 "),
+    (lambda s: _R(s, face_material=s.face_material - 1), r"got values -1 \.\. 0"),
+    (lambda s: _R(s, face_material=s.face_material[:3]), r"face_material must have shape"),
+    (lambda s: _R(s, uvs=s.uvs.at[5, 1].set(jnp.nan)), "uvs contains NaN"),
+    (lambda s: _R(s, uvs=s.uvs[:, :1]), r"uvs must have shape \(8, 2\)"),
+    (lambda s: _R(s, materials=_R(s.materials, texture_size=s.materials.texture_size + 2)),
+     "texture_size must lie within"),
+    (lambda s: _R(s, materials=_R(s.materials, diffuse=s.materials.diffuse.at[1, 0].set(
+        jnp.inf))), "diffuse contains NaN or inf"),
+    (lambda s: _R(s, faces=s.faces.astype(jnp.float32)), "faces must be integers"),
+])
+def test_a_scene_whose_tables_disagree_raises_instead_of_rendering(change, match):
+    """A `Scene` made by hand or changed with `dataclasses.replace` is checked like one
+    from `make_scene`: indices are clamped on the device, so it would render a wrong
+    picture. The unchanged scene renders."""
+    scene, v = _two_material_scene()
+    frame = jaxcgt.Frame(v, jaxcgt.Camera(eye=(1.5, 1.5, 6.0), target=(1.5, 1.5, 0.0)),
+                         jaxcgt.point_lights([1.5, 1.5, 4.0]))
+    assert np.isfinite(np.asarray(jaxcgt.render_frame(scene, frame, 8, 8))).all()
+    with pytest.raises(ValueError, match=match):
+        jaxcgt.render_frame(change(scene), frame, 8, 8)
+    with pytest.raises(TypeError, match="must be jaxcgt.Materials"):
+        jaxcgt.render_frame(_R(scene, materials=V), frame, 8, 8)
 
 
 # ---- extreme magnitudes: handled, or a clear error; never a silent miss ----------------------

@@ -6,9 +6,8 @@ separate jitted functions so that an animation can time each of them (`render_fr
 (grid build and traversals) are kept out of differentiation (`lax.stop_gradient` on their
 inputs); everything they feed is recomputed differentiably in `shading`.
 
-A frame's static data (the `Scene`) was validated when it was made; `check_frame` validates
-the per-frame data once (vertices, camera, lights, image size), and the stages below run on
-checked data. Rows are shaded over the devices by `devices.pixel_plan`; images go out
+`check_frame` validates a frame's data once (the `Scene`'s tables, vertices, camera, lights,
+image size), and the stages below run on checked data. Rows are shaded over the devices by `devices.pixel_plan`; images go out
 through `image`.
 """
 
@@ -34,7 +33,8 @@ from .mesh import Mesh, check_vertices, is_trimesh
 from .numerics import fence
 from .runtime import relieve_memory_maps
 from .query import run_query, trace
-from .scene import Frame, Lights, Material, Scene, check_lights, headlight, make_scene
+from .scene import (Frame, Lights, Material, Scene, check_lights, check_scene, headlight,
+                    make_scene)
 from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
                       shade_terms, shadow_directions, shadow_ends, surface)
 from .visibility import attach
@@ -68,13 +68,15 @@ def check_image_size(width, height, mode="full", budget=None):
 
 
 def check_frame(scene, frame, width, height, mode="full", errors="raise", values=True):
-    """The per-frame checks, once per frame: types, image size, vertex positions (on the
-    host unless traced), camera and lights. ``values=False`` checks types and shapes only
+    """The per-frame checks, once per frame: types, image size, the scene's tables
+    (`check_scene`), vertex positions (on the host unless traced), camera and lights.
+    ``values=False`` checks types and shapes only
     (no device array is read; the frame's result code checks the values on the device).
     Returns ``(width, height)`` as ints."""
     one_of("errors", errors, ERRORS)
     if not isinstance(scene, Scene) or not isinstance(frame, Frame):
         raise TypeError("render_frame needs a jaxcgt.Scene and a jaxcgt.Frame")
+    check_scene(scene, values=values)
     width, height = check_image_size(width, height, mode)
     if tuple(frame.vertices.shape) != (scene.num_vertices, 3):
         raise ValueError(f"frame.vertices must have shape ({scene.num_vertices}, 3), got "

@@ -22,7 +22,7 @@ from .config import traced
 from .mesh import Mesh, is_trimesh, load_mesh, read_trimesh, validate_mesh_arrays
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
-           "point_lights", "check_lights", "headlight"]
+           "point_lights", "check_lights", "check_scene", "headlight"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +104,72 @@ def check_lights(lights) -> None:
         raise ValueError("lights contain NaN or inf")
     if np.any(np.asarray(lights.intensity) < 0):
         raise ValueError("light intensities must be non-negative")
+
+
+def _finite_fields(scene):
+    m = scene.materials
+    return {"uvs": scene.uvs, "colors": scene.colors, "materials.diffuse": m.diffuse,
+            "materials.specular": m.specular, "materials.shininess": m.shininess,
+            "materials.texture": m.texture, "ambient": scene.ambient,
+            "background": scene.background}
+
+
+@jax.jit
+def _scene_bad(scene):
+    """Whether any of `check_scene`'s value checks fails: one compiled pass on the device
+    (reading a large scene's uvs and textures back for NumPy cost more than its frame's
+    checks)."""
+    m = scene.materials
+    bad = [jnp.any((scene.face_material < 0) | (scene.face_material >= m.diffuse.shape[0])),
+           jnp.any((m.texture_size < 0) | (m.texture_size > jnp.array(m.texture.shape[1:3])))]
+    bad += [~jnp.all(jnp.isfinite(a)) for a in _finite_fields(scene).values() if a is not None]
+    return jnp.any(jnp.stack(bad))
+
+
+def check_scene(scene, values: bool = True) -> None:
+    """Raise unless the `Scene`'s tables agree: a material in the table for every face,
+    texture coordinates (and colours) for every vertex, texture sizes within the padded
+    texture array, all of it finite. `make_scene` always makes such a scene; one made by
+    hand or changed with `dataclasses.replace` may not, and would render a wrong picture
+    (indices are clamped on the device). ``values=False`` (or a traced scene): shapes
+    and types only, nothing read from the device."""
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a jaxcgt.Scene (see make_scene), got {type(scene)}")
+    m = scene.materials
+    if not isinstance(m, Materials):
+        raise TypeError(f"scene.materials must be jaxcgt.Materials, got {type(m)}")
+    F, V, M = np.shape(scene.faces)[0], np.shape(scene.uvs)[0], np.shape(m.diffuse)[0]
+    shapes = {"face_material": (scene.face_material, (F,)), "uvs": (scene.uvs, (V, 2)),
+              "materials.diffuse": (m.diffuse, (M, 3)),
+              "materials.specular": (m.specular, (M, 3)),
+              "materials.shininess": (m.shininess, (M,)), "materials.smooth": (m.smooth, (M,)),
+              "materials.texture_size": (m.texture_size, (M, 2)),
+              "ambient": (scene.ambient, (3,)), "background": (scene.background, (3,))}
+    if scene.colors is not None:
+        shapes["colors"] = (scene.colors, (V, 3))
+    for name, (a, want) in shapes.items():
+        if tuple(np.shape(a)) != want:
+            raise ValueError(f"scene.{name} must have shape {want}, got {tuple(np.shape(a))}")
+    tex = tuple(np.shape(m.texture))
+    if len(tex) != 4 or tex[0] != M or tex[-1] != 3:
+        raise ValueError(f"scene.materials.texture must have shape ({M}, H, W, 3), got {tex}")
+    for name, a in (("faces", scene.faces), ("face_material", scene.face_material),
+                    ("materials.texture_size", m.texture_size)):
+        if not jnp.issubdtype(jnp.result_type(a), jnp.integer):
+            raise ValueError(f"scene.{name} must be integers, got {jnp.result_type(a)}")
+    if not values or traced(scene) or not bool(_scene_bad(scene)):
+        return
+    fm = np.asarray(scene.face_material)
+    if F and (fm.min() < 0 or fm.max() >= M):
+        raise ValueError(f"scene.face_material must index the {M} materials, got values "
+                         f"{int(fm.min())} .. {int(fm.max())}")
+    size = np.asarray(m.texture_size)
+    if np.any(size < 0) or np.any(size > np.array(tex[1:3])):
+        raise ValueError(f"scene.materials.texture_size must lie within the padded textures' "
+                         f"{tex[1:3]}, got values {int(size.min())} .. {int(size.max())}")
+    for name, a in _finite_fields(scene).items():
+        if a is not None and not np.all(np.isfinite(np.asarray(a))):
+            raise ValueError(f"scene.{name} contains NaN or inf")
 
 
 def headlight(camera: Camera, extent: float, strength: float = 1.0, bounds=None) -> Lights:

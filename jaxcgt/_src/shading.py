@@ -181,11 +181,15 @@ def texture_lookup(materials, material, uv):
     # wrapped without integer division (`divmod_exact`); the second taps by a select
     ix0, iy0 = (divmod_exact(c.astype(jnp.int32), n)[1] for c, n in ((x0, w), (y0, h)))
     ix1, iy1 = jnp.where(ix0 + 1 == w, 0, ix0 + 1), jnp.where(iy0 + 1 == h, 0, iy0 + 1)
-
-    def at(iy, ix):
-        return tex[material, iy, ix]
-    rgb = ((1 - fy) * ((1 - fx) * at(iy0, ix0) + fx * at(iy0, ix1))
-           + fy * ((1 - fx) * at(iy1, ix0) + fx * at(iy1, ix1)))
+    # the four taps' rows of the flattened textures, computed once a hit: fused into the
+    # blend, XLA:CPU redid the wrap for each of a texel's three channels (Marbles' pixel
+    # pass: 25 of 107 ms in that one kernel)
+    rows = [(material * tex.shape[1] + iy) * tex.shape[2] + ix
+            for iy, ix in ((iy0, ix0), (iy0, ix1), (iy1, ix0), (iy1, ix1))]
+    rows, fx, fy = fence((rows, fx, fy), tex)
+    flat = tex.reshape(-1, tex.shape[-1])
+    at = [flat[r] for r in rows]
+    rgb = (1 - fy) * ((1 - fx) * at[0] + fx * at[1]) + fy * ((1 - fx) * at[2] + fx * at[3])
     return jnp.where(has[:, None], rgb, 1.0)
 
 
