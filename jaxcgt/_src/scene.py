@@ -114,25 +114,15 @@ def _finite_fields(scene):
             "background": scene.background}
 
 
-@jax.jit
-def _scene_bad(scene):
-    """Whether any of `check_scene`'s value checks fails: one compiled pass on the device
-    (reading a large scene's uvs and textures back for NumPy cost more than its frame's
-    checks)."""
-    m = scene.materials
-    bad = [jnp.any((scene.face_material < 0) | (scene.face_material >= m.diffuse.shape[0])),
-           jnp.any((m.texture_size < 0) | (m.texture_size > jnp.array(m.texture.shape[1:3])))]
-    bad += [~jnp.all(jnp.isfinite(a)) for a in _finite_fields(scene).values() if a is not None]
-    return jnp.any(jnp.stack(bad))
-
-
 def check_scene(scene, values: bool = True) -> None:
     """Raise unless the `Scene`'s tables agree: a material in the table for every face,
     texture coordinates (and colours) for every vertex, texture sizes within the padded
     texture array, all of it finite. `make_scene` always makes such a scene; one made by
     hand or changed with `dataclasses.replace` may not, and would render a wrong picture
     (indices are clamped on the device). ``values=False`` (or a traced scene): shapes
-    and types only, nothing read from the device."""
+    and types only, nothing read from the device. The values are read by NumPy: that
+    works inside a caller's trace (a compiled check would be staged into it) and costs
+    less than a compiled pass did (Fairy's 3 x 1024 x 1024 texels: 2.3 against 5.5 ms)."""
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a jaxcgt.Scene (see make_scene), got {type(scene)}")
     m = scene.materials
@@ -157,7 +147,7 @@ def check_scene(scene, values: bool = True) -> None:
                     ("materials.texture_size", m.texture_size)):
         if not jnp.issubdtype(jnp.result_type(a), jnp.integer):
             raise ValueError(f"scene.{name} must be integers, got {jnp.result_type(a)}")
-    if not values or traced(scene) or not bool(_scene_bad(scene)):
+    if not values or traced(scene):
         return
     fm = np.asarray(scene.face_material)
     if F and (fm.min() < 0 or fm.max() >= M):
