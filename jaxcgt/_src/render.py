@@ -7,8 +7,8 @@ separate jitted functions so that an animation can time each of them (`render_fr
 inputs); everything they feed is recomputed differentiably in `shading`.
 
 `check_frame` validates a frame's data once (the `Scene`'s tables, vertices, camera, lights,
-image size), and the stages below run on checked data. Rows are shaded over the devices by `devices.pixel_plan`; images go out
-through `image`.
+image size), and the stages below run on checked data. Rows are shaded over the devices by
+`devices.pixel_plan`; images go out through `image`.
 """
 
 from __future__ import annotations
@@ -70,9 +70,8 @@ def check_image_size(width, height, mode="full", budget=None):
 def check_frame(scene, frame, width, height, mode="full", errors="raise", values=True):
     """The per-frame checks, once per frame: types, image size, the scene's tables
     (`check_scene`), vertex positions (on the host unless traced), camera and lights.
-    ``values=False`` checks types and shapes only
-    (no device array is read; the frame's result code checks the values on the device).
-    Returns ``(width, height)`` as ints."""
+    ``values=False`` checks types and shapes only (no device array is read; the frame's
+    result code checks the values on the device). Returns ``(width, height)`` as ints."""
     one_of("errors", errors, ERRORS)
     if not isinstance(scene, Scene) or not isinstance(frame, Frame):
         raise TypeError("render_frame needs a jaxcgt.Scene and a jaxcgt.Frame")
