@@ -263,6 +263,19 @@ def test_a_scene_whose_tables_disagree_raises_instead_of_rendering(change, match
         jaxcgt.render_frame(_R(scene, materials=V), frame, 8, 8)
 
 
+def test_a_scene_with_traced_materials_still_has_its_material_ids_checked():
+    scene, v = _two_material_scene()
+    frame = jaxcgt.Frame(v, jaxcgt.Camera(eye=(1.5, 1.5, 6.0), target=(1.5, 1.5, 0.0)),
+                         jaxcgt.point_lights([1.5, 1.5, 4.0]))
+    bad = _R(scene, face_material=scene.face_material + 2)
+
+    def loss(kd):
+        sc = _R(bad, materials=_R(bad.materials, diffuse=kd))
+        return jnp.sum(jaxcgt.render_frame(sc, frame, 8, 8))
+    with pytest.raises(ValueError, match="face_material must index"):
+        jax.grad(loss)(scene.materials.diffuse)
+
+
 # ---- extreme magnitudes: handled, or a clear error; never a silent miss ----------------------
 
 QUAD_Z5 = (np.array([[-1, -1, 5], [1, -1, 5], [-1, 1, 5], [1, 1, 5]], np.float32), F)

@@ -119,8 +119,9 @@ def check_scene(scene, values: bool = True) -> None:
     texture coordinates (and colours) for every vertex, texture sizes within the padded
     texture array, all of it finite. `make_scene` always makes such a scene; one made by
     hand or changed with `dataclasses.replace` may not, and would render a wrong picture
-    (indices are clamped on the device). ``values=False`` (or a traced scene): shapes
-    and types only, nothing read from the device. The values are read by NumPy: that
+    (indices are clamped on the device). ``values=False``: shapes and types only, nothing
+    read from the device; arrays a caller traces are not read either (a `grad` over the
+    materials still has its material ids checked). The values are read by NumPy: that
     works inside a caller's trace (a compiled check would be staged into it) and costs
     less than a compiled pass did (Fairy's 3 x 1024 x 1024 texels: 2.3 against 5.5 ms)."""
     if not isinstance(scene, Scene):
@@ -147,18 +148,21 @@ def check_scene(scene, values: bool = True) -> None:
                     ("materials.texture_size", m.texture_size)):
         if not jnp.issubdtype(jnp.result_type(a), jnp.integer):
             raise ValueError(f"scene.{name} must be integers, got {jnp.result_type(a)}")
-    if not values or traced(scene):
+    if not values:
         return
-    fm = np.asarray(scene.face_material)
-    if F and (fm.min() < 0 or fm.max() >= M):
-        raise ValueError(f"scene.face_material must index the {M} materials, got values "
-                         f"{int(fm.min())} .. {int(fm.max())}")
-    size = np.asarray(m.texture_size)
-    if np.any(size < 0) or np.any(size > np.array(tex[1:3])):
-        raise ValueError(f"scene.materials.texture_size must lie within the padded textures' "
-                         f"{tex[1:3]}, got values {int(size.min())} .. {int(size.max())}")
+    if not traced(scene.face_material):
+        fm = np.asarray(scene.face_material)
+        if F and (fm.min() < 0 or fm.max() >= M):
+            raise ValueError(f"scene.face_material must index the {M} materials, got values "
+                             f"{int(fm.min())} .. {int(fm.max())}")
+    if not traced(m.texture_size):
+        size = np.asarray(m.texture_size)
+        if np.any(size < 0) or np.any(size > np.array(tex[1:3])):
+            raise ValueError(f"scene.materials.texture_size must lie within the padded "
+                             f"textures' {tex[1:3]}, got values {int(size.min())} .. "
+                             f"{int(size.max())}")
     for name, a in _finite_fields(scene).items():
-        if a is not None and not np.all(np.isfinite(np.asarray(a))):
+        if a is not None and not traced(a) and not np.all(np.isfinite(np.asarray(a))):
             raise ValueError(f"scene.{name} contains NaN or inf")
 
 
