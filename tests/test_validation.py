@@ -230,8 +230,12 @@ def test_nan_images_and_negative_lights_raise(tmp_path):
 
 
 def _two_material_scene():
+    """A scene of two quads, one material each, and a frame that sees both."""
     red, green = jaxcgt.Material(diffuse=(1, 0, 0)), jaxcgt.Material(diffuse=(0, 1, 0))
-    return jaxcgt.make_scene([(jaxcgt.Mesh(V, F), red), (jaxcgt.Mesh(V + 2, F), green)])
+    scene, v = jaxcgt.make_scene([(jaxcgt.Mesh(V, F), red), (jaxcgt.Mesh(V + 2, F), green)])
+    frame = jaxcgt.Frame(v, jaxcgt.Camera(eye=(1.5, 1.5, 6.0), target=(1.5, 1.5, 0.0)),
+                         jaxcgt.point_lights([1.5, 1.5, 4.0]))
+    return scene, frame
 
 
 _R = dataclasses.replace
@@ -253,20 +257,20 @@ def test_a_scene_whose_tables_disagree_raises_instead_of_rendering(change, match
     """A `Scene` made by hand or changed with `dataclasses.replace` is checked like one
     from `make_scene`: indices are clamped on the device, so it would render a wrong
     picture. The unchanged scene renders."""
-    scene, v = _two_material_scene()
-    frame = jaxcgt.Frame(v, jaxcgt.Camera(eye=(1.5, 1.5, 6.0), target=(1.5, 1.5, 0.0)),
-                         jaxcgt.point_lights([1.5, 1.5, 4.0]))
+    scene, frame = _two_material_scene()
     assert np.isfinite(np.asarray(jaxcgt.render_frame(scene, frame, 8, 8))).all()
     with pytest.raises(ValueError, match=match):
         jaxcgt.render_frame(change(scene), frame, 8, 8)
+
+
+def test_a_scene_whose_materials_are_not_a_table_raises():
+    scene, frame = _two_material_scene()
     with pytest.raises(TypeError, match="must be jaxcgt.Materials"):
         jaxcgt.render_frame(_R(scene, materials=V), frame, 8, 8)
 
 
 def test_a_scene_with_traced_materials_still_has_its_material_ids_checked():
-    scene, v = _two_material_scene()
-    frame = jaxcgt.Frame(v, jaxcgt.Camera(eye=(1.5, 1.5, 6.0), target=(1.5, 1.5, 0.0)),
-                         jaxcgt.point_lights([1.5, 1.5, 4.0]))
+    scene, frame = _two_material_scene()
     bad = _R(scene, face_material=scene.face_material + 2)
 
     def loss(kd):
