@@ -318,7 +318,7 @@ def test_a_mesh_that_drifts_far_gets_a_structure_of_its_own():
     assert b.resolution != a.resolution
 
 
-def test_srgb_bytes_follow_the_srgb_formula_within_one_level():
+def test_srgb_bytes_are_the_srgb_formula_in_float64():
     from jaxcgt._src.image import to_uint8
 
     rng = np.random.default_rng(0)
@@ -326,12 +326,39 @@ def test_srgb_bytes_follow_the_srgb_formula_within_one_level():
                           rng.uniform(0.0, 0.01, (64, 64, 3))]).astype(np.float32)
     a = np.clip(img.astype(np.float64), 0.0, 1.0)
     want = np.where(a <= 0.0031308, 12.92 * a, 1.055 * a ** (1 / 2.4) - 0.055) * 255 + 0.5
-    got = to_uint8(img).astype(np.int64)
-    assert np.abs(got - np.floor(want)).max() <= 1
-    assert np.mean(got == np.floor(want)) > 0.999
-    edges = to_uint8(np.array([[[0.0, 1.0, 2.0], [-1.0, 0.0031308, 0.5]]], np.float32))
-    np.testing.assert_array_equal(edges, [[[0, 255, 255], [0, 10, 188]]])
+    np.testing.assert_array_equal(to_uint8(img), np.floor(want))
+    edges = to_uint8(np.array([[[0.0, 1.0, 2.0], [-1.0, 0.0031308, 0.5]],
+                               [[0.1, -0.0, np.inf], [-np.inf, 1e-45, 0.999]]], np.float32))
+    np.testing.assert_array_equal(edges, [[[0, 255, 255], [0, 10, 188]],
+                                          [[89, 0, 255], [0, 0, 255]]])
+    with pytest.raises(ValueError, match="1 NaN pixels"):
+        to_uint8(np.array([[[0.5, np.nan, 0.5]]], np.float32))
     np.testing.assert_array_equal(to_uint8(jnp.asarray(img)), to_uint8(img))   # on device
+
+
+def test_srgb_bytes_are_exact_on_both_sides_of_every_step():
+    """The table lookup is a step function: right on both sides of each of the 255 steps
+    (and monotonic), it is right for every float32 in [0, 1]."""
+    from jaxcgt._src.image import _srgb_byte64, _srgb_thresholds, srgb_bytes
+
+    steps = _srgb_thresholds()
+    assert np.all(np.diff(steps) > 0) and steps.shape == (255,)
+    near = [steps]
+    for direction in (-1.0, 2.0):
+        a = steps
+        for _ in range(3):
+            a = np.nextafter(a, np.float32(direction))
+            near.append(a)
+    a = np.concatenate(near + [np.random.default_rng(1).random(100_000, np.float32),
+                               np.float32([0.0, 1.0])])
+    got = np.asarray(jax.jit(lambda x: srgb_bytes(x[:, None])[0])(a))[:, 0]
+    np.testing.assert_array_equal(got, _srgb_byte64(a))
+    nan, count = srgb_bytes(jnp.array([[np.nan, 0.5, 1.0], [0.5, 0.5, 0.5]]))
+    np.testing.assert_array_equal(nan, [[0, 188, 255], [188] * 3])     # NaN encodes as 0
+    assert int(count) == 1
+    np.testing.assert_array_equal(_srgb_byte64(steps), np.arange(1, 256))
+    np.testing.assert_array_equal(_srgb_byte64(np.nextafter(steps, np.float32(-1))),
+                                  np.arange(0, 255))
 
 
 def test_frames_are_written_as_rendered_and_a_failed_run_writes_no_video(tmp_path,

@@ -27,10 +27,9 @@ from .animation import Animation
 from .config import RenderConfig, resolve
 from .build import build_checked, grid_buckets
 from .errors import ResultCode, describe
-from .image import FrameWriter, check_video_path, encode_srgb, no_nan, to_uint8
+from .image import FrameWriter, check_video_path, no_nan, to_uint8
 from .numerics import next_pow2
 from .runtime import relieve_memory_maps
-from .camera import untile
 from .render import check_frame, check_image_size, render_tiled
 
 __all__ = ["AnimationRenderer", "animate", "FrameTiming", "PendingFrame"]
@@ -118,16 +117,18 @@ class AnimationRenderer:
         Stages are waited for one by one (a wait, not a transfer) and timed, as in
         `render`: dispatched all at once, XLA:CPU's two host devices deadlocked in a
         frame's collectives (5 runs of 9 at 1024x1024, BENCHMARKS.md)."""
-        img, code, grid, timings, start = self._frame(t, host_checks, deferred=True)
+        img, code, grid, timings, start = self._frame(t, host_checks, deferred=True,
+                                                      image="srgb" if encode else "float")
         nan = None
         if encode:
-            img, nan = encode_srgb(img)
+            img, nan = img
         return PendingFrame(self, float(t), img, code, grid.num_refs, nan, start, timings)
 
-    def _frame(self, t, host_checks, deferred):
+    def _frame(self, t, host_checks, deferred, image="float"):
         """The frame at ``t`` built and rendered stage by stage: ``(image, code, grid,
         timings, start)``; ``code`` is the on-device result code when ``deferred`` (the
-        build then reads nothing back and the buckets stay), else None."""
+        build then reads nothing back and the buckets stay), else None. ``image`` as in
+        `render_tiled` (``"srgb"``: the image is ``(bytes, NaN pixel count)``)."""
         relieve_memory_maps()
         start = time.perf_counter()
         scene, frame = self.animation.scene, self.animation.frame(t)
@@ -143,11 +144,10 @@ class AnimationRenderer:
                             for k, v in self.buckets.items()}
         jax.block_until_ready(grid)
         timings["build"] = time.perf_counter() - start - timings["motion"]
-        rgb, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
+        img, *_, code, _ = render_tiled(scene, frame, self.width, self.height, self.config,
                                         grid, timings,
                                         errors="return" if deferred else "raise",
-                                        records=False, distance=False)
-        img = untile(rgb, self.width, self.height, self.config.packet_size)
+                                        records=False, distance=False, image=image)
         return img, code, grid, timings, start
 
     def _timing(self, t, timings, start, refs, submitted):

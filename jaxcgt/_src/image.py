@@ -1,7 +1,7 @@
 """Images and videos out: linear radiance to sRGB bytes, PNG frames, GIF / MP4 files.
 
-The sRGB encoding runs as one jitted XLA program (17 ms against NumPy's 39 ms on a 1024x1024
-frame here), and `FrameWriter` encodes PNG frames and video frames on a thread of its own
+The sRGB encoding runs in jitted XLA programs (a frame's last program encodes it, see
+`srgb_bytes`), and `FrameWriter` encodes PNG frames and video frames on a thread of its own
 while the next frame renders (a GIF frame by frame, `GifStream`: nothing is left to encode
 when the last frame is done).
 """
@@ -44,20 +44,74 @@ def to_uint8(img, gamma: bool = True) -> np.ndarray:
     return np.asarray(out)
 
 
-def encode_srgb(img, gamma: bool = True):
-    """`to_uint8`'s encoding left on the device, nothing read back: ``(bytes, NaN pixel
-    count)`` as device arrays (`AnimationRenderer.submit`)."""
-    return _encode(img.astype(jnp.float32), gamma)
-
-
 @functools.partial(jax.jit, static_argnames=("gamma",))
 def _encode(a, gamma):
+    return srgb_bytes(a, gamma)
+
+
+def srgb_bytes(a, gamma: bool = True):
+    """``(uint8 bytes, NaN pixel count)`` of a float32 linear image ``(..., 3)``, traceable
+    (a frame's last program encodes its pixels with it). NaN encodes as 0, values are
+    clipped to [0, 1]; with ``gamma`` a byte is ``floor(255 s(a) + 0.5)`` for the sRGB curve
+    ``s`` evaluated in float64, looked up in `_srgb_table` (exact for every float32:
+    tested at every byte's threshold; the curve's float32 ``pow`` took 28 ms of a 1024x1024
+    frame on two devices, the table 3 ms)."""
     nan = jnp.sum(jnp.any(jnp.isnan(a), axis=-1), dtype=jnp.int32)
     a = jnp.clip(jnp.where(jnp.isnan(a), 0.0, a), 0.0, 1.0)
-    if gamma:
-        a = jnp.where(a <= 0.0031308, 12.92 * a,
-                      1.055 * jnp.power(jnp.maximum(a, 0.0031308), 1 / 2.4) - 0.055)
-    return (a * 255 + 0.5).astype(jnp.uint8), nan
+    if not gamma:
+        return (a * 255 + 0.5).astype(jnp.uint8), nan
+    base, above = (jnp.asarray(x) for x in _srgb_table())
+    bucket = jnp.clip(jax.lax.bitcast_convert_type(a, jnp.int32) >> _BUCKET_SHIFT, 0,
+                      base.shape[0] - 1)              # -0.0 is negative as an int: bucket 0
+    return base[bucket] + (a >= above[bucket]).astype(jnp.uint8), nan
+
+
+#: float32 bits dropped to choose a table bucket: 7 mantissa bits stay, so that no bucket in
+#: [0, 1] holds more than one byte's threshold (the curve's steepest rise per bucket is
+#: 0.88 of a byte, checked where the table is made)
+_BUCKET_SHIFT = 16
+
+
+def _srgb_byte64(a):
+    """The defining sRGB byte of float values, in float64 (NumPy)."""
+    a = np.clip(np.asarray(a, np.float64), 0.0, 1.0)
+    s = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
+    return np.floor(s * 255 + 0.5).astype(np.int64)
+
+
+def _srgb_thresholds():
+    """``(255,) float32``: the smallest float32 whose byte (`_srgb_byte64`) is k, for
+    k = 1..255, found from the inverse curve and moved ulp by ulp to be exact."""
+    k = np.arange(1, 256, dtype=np.float64)
+    s = (k - 0.5) / 255
+    a = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    for _ in range(64):
+        low = _srgb_byte64(a) >= k                  # a is at or past its threshold
+        prev = np.nextafter(a, np.float32(-1))
+        down = low & (_srgb_byte64(prev) >= k)
+        up = ~low
+        if not (down.any() or up.any()):
+            return a
+        a = np.where(down, prev, np.where(up, np.nextafter(a, np.float32(2)), a))
+    raise AssertionError("sRGB thresholds did not settle")
+
+
+@functools.lru_cache(maxsize=1)
+def _srgb_table():
+    """``(base uint8, above float32)`` per bucket of float32 bits (`_BUCKET_SHIFT`) in
+    [0, 1]: the byte at the bucket's smallest value, and the value from which the byte is
+    one more (inf where the bucket holds no threshold)."""
+    last = int(np.float32(1.0).view(np.int32)) >> _BUCKET_SHIFT
+    bits = np.arange(last + 1, dtype=np.int64) << _BUCKET_SHIFT
+    lo = bits.astype(np.int32).view(np.float32)
+    hi = np.minimum(bits + (1 << _BUCKET_SHIFT) - 1, np.float32(1.0).view(np.int32))
+    hi = hi.astype(np.int32).view(np.float32)
+    thresholds = _srgb_thresholds()
+    base = np.searchsorted(thresholds, lo, side="right")
+    count = np.searchsorted(thresholds, hi, side="right") - base
+    assert count.max() <= 1, "an sRGB table bucket holds two thresholds"
+    above = np.where(count == 1, thresholds[np.minimum(base, 254)], np.inf)
+    return base.astype(np.uint8), above.astype(np.float32)
 
 
 def no_nan(count: int) -> None:

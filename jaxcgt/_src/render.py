@@ -30,6 +30,7 @@ from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise
 from .build import build_checked, build_grid
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
+from .image import srgb_bytes
 from .numerics import fence
 from .runtime import relieve_memory_maps
 from .query import run_query, trace
@@ -185,7 +186,6 @@ def _full_pixels(scene, frame, grid, o, d, prim, packet, shadows, records, chunk
     return base, terms, rec, rays
 
 
-@functools.partial(jax.jit, static_argnames=("lights", "packet"))
 def _combine(base, terms, occluded, lights, packet):
     """A full frame's radiance: `combine` with the tile-major shadow results (None: every
     light visible)."""
@@ -193,6 +193,31 @@ def _combine(base, terms, occluded, lights, packet):
         return combine(base, terms)
     occ = occluded.reshape(-1, lights, packet).swapaxes(1, 2).reshape(-1, lights)
     return combine(base, terms, 1.0 - occ.astype(base.dtype))
+
+
+@functools.partial(jax.jit, static_argnames=("lights", "packet", "image"))
+def _finish(rgb, terms, occluded, code, inverse, lights, packet, image=None):
+    """A frame's last program, ``(image, NaN pixel count or None)``: the radiance
+    (``terms``: `_combine` it with ``rgb`` as its base; None: ``rgb`` is the radiance),
+    NaN where ``code`` is set (None: no code), back in tile order (``inverse`` of
+    `_dealing`, or None) and, with ``image`` ``(width, height, packet size, kind)``, as
+    an ``(H, W, 3)`` image, of floats (kind ``"float"``) or of sRGB bytes (``"srgb"``:
+    encoded in tile order, on the rows each device holds, so a quarter of the bytes move).
+    Without ``image``: in tile order. As five programs (combine, NaN, order, untile,
+    encode), each wrote a fresh image: 56-61 ms of a 1024x1024 frame on two devices, 13 in
+    one."""
+    if terms is not None:
+        rgb = _combine(rgb, terms, occluded, lights, packet)
+    if code is not None:
+        rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
+    nan = None
+    if image is not None and image[3] == "srgb":
+        rgb, nan = srgb_bytes(rgb)
+    if inverse is not None:
+        rgb = reorder_packets(rgb, packet, inverse)
+    if image is not None:
+        rgb = untile(rgb, *image[:3])
+    return rgb, nan
 
 
 @functools.partial(jax.jit, static_argnames=("records", "chunk", "devmesh", "distance"))
@@ -240,14 +265,16 @@ def _frame_pixel_plan(n, grid, tree, devices, packet):
 def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: RenderConfig,
                  grid: Grid | None = None, timings: dict | None = None,
                  grid_kwargs=None, errors: str = "raise", records: bool = True,
-                 distance: bool = True):
+                 distance: bool = True, image: str | None = None):
     """The frame pipeline on data `check_frame` passed: ``(rgb (N, 3), Surface,
     origins, directions, occluded, code, grid)``, all in tile order (see
     `jaxcgt.untile`). With ``records=False`` the second value is only the surface's hit
     distance ``t (N,)`` (None too without ``distance``) and origins, directions and
     occluded are None (what an image needs; a frame traced over several devices then
     puts only those back in tile order, see `_dealing`: the distance's share of that
-    cost 6 ms of 16 at 1024x1024 on two devices)."""
+    cost 6 ms of 16 at 1024x1024 on two devices). ``image``: the first value is instead
+    the ``(H, W, 3)`` image, ``"float"`` radiance or ``"srgb"`` ``(uint8 bytes, NaN pixel
+    count)``, made by the frame's last program (`_finish`)."""
     sync = timings is not None
     clock = [time.perf_counter()]
 
@@ -282,34 +309,37 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
                        record=False)
     prim = lap("primary", hits.prim)
-    occ = None
+    terms = occ = None
+    nl = frame.lights.count
     if config.mode == "raycast":
         rgb, surf = _raycast_pixels(scene, frame, o, d, prim, records, chunk, devmesh,
                                     distance)
     else:
-        nl = frame.lights.count
         shadows = config.shadows and nl > 0
-        base, terms, surf, srays = _full_pixels(scene, frame, grid, o, d, prim, packet,
-                                                shadows, records, chunk, devmesh, distance)
+        rgb, terms, surf, srays = _full_pixels(scene, frame, grid, o, d, prim, packet,
+                                               shadows, records, chunk, devmesh, distance)
         if shadows:
             lap("shade", srays)
             so, sd, t0, t1 = (f32(x) for x in srays)
             occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
             occ = lap("shadows", occ)
-        rgb = _combine(base, terms, occ, nl, packet)
-        if occ is not None and records:
-            occ = _light_major(occ, nl, packet)
     code = None
     if traced(frame, grid) or errors == "return":
         code = _frame_code(grid, frame)
-        rgb = jnp.where(code == 0, rgb, jnp.nan)          # never a plausible wrong picture
-        if errors == "raise":
-            rgb = raise_in_jit(code, rgb)
+    inverse = None if deal is None else deal[1]
+    rgb, nan = _finish(rgb, terms, occ, code, inverse, nl, packet,
+                       None if image is None else (int(width), int(height), P, image))
+    if code is not None and errors == "raise":
+        rgb = raise_in_jit(code, rgb)
+    if nan is not None:
+        rgb = (rgb, nan)
     if not records:                      # the passes kept only what `_record` said
         o, d, occ = None, None, None
-    if deal is not None:                                  # back in tile order
-        rgb, surf, o, d = _undeal((rgb, surf, o, d), deal[1], packet)
-        occ = None if occ is None else _undeal_lights(occ, deal[1], packet)
+    elif occ is not None:
+        occ = _light_major(occ, nl, packet)
+    if deal is not None and any(x is not None for x in (surf, o, d)):   # tile order
+        surf, o, d = _undeal((surf, o, d), inverse, packet)
+        occ = None if occ is None else _undeal_lights(occ, inverse, packet)
     return lap("shade", rgb), surf, o, d, occ, code, grid
 
 
@@ -354,10 +384,9 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     # the hit distance is needed only by the edges' derivatives (`attach`), of a call whose
     # inputs are traced
     edges = config.silhouettes and traced(scene, frame, grid)
-    rgb, t, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
+    img, t, _, _, _, code, grid = render_tiled(scene, frame, width, height, config, grid,
                                                timings, grid_kwargs, errors, records=False,
-                                               distance=edges)
-    img = untile(rgb, width, height, config.packet_size)
+                                               distance=edges, image="float")
     if edges:
         img = attach(img, scene, frame, grid, t, config)
     return (img, code) if errors == "return" else img
