@@ -115,9 +115,9 @@ def _finite_fields(scene):
 
 
 def check_scene(scene, values: bool = True) -> None:
-    """Raise unless the `Scene`'s tables agree: a material in the table for every face,
-    texture coordinates (and colours) for every vertex, texture sizes within the padded
-    texture array, all of it finite. `make_scene` always makes such a scene; one made by
+    """Raise unless the `Scene`'s tables agree: faces that index its vertices, a material in
+    the table for every face, texture coordinates (and colours) for every vertex, texture
+    sizes within the padded texture array, all of it finite. `make_scene` always makes such a scene; one made by
     hand or changed with `dataclasses.replace` may not, and would render a wrong picture
     (indices are clamped on the device). ``values=False``: shapes and types only, nothing
     read from the device; arrays a caller traces are not read either (a `grad` over the
@@ -129,7 +129,10 @@ def check_scene(scene, values: bool = True) -> None:
     m = scene.materials
     if not isinstance(m, Materials):
         raise TypeError(f"scene.materials must be jaxcgt.Materials, got {type(m)}")
-    F, V, M = np.shape(scene.faces)[0], np.shape(scene.uvs)[0], np.shape(m.diffuse)[0]
+    fshape = tuple(np.shape(scene.faces))
+    if len(fshape) != 2 or fshape[1] != 3 or fshape[0] == 0:
+        raise ValueError(f"scene.faces must have shape (F, 3) with F > 0, got {fshape}")
+    F, V, M = fshape[0], np.shape(scene.uvs)[0], np.shape(m.diffuse)[0]
     shapes = {"face_material": (scene.face_material, (F,)), "uvs": (scene.uvs, (V, 2)),
               "materials.diffuse": (m.diffuse, (M, 3)),
               "materials.specular": (m.specular, (M, 3)),
@@ -150,6 +153,11 @@ def check_scene(scene, values: bool = True) -> None:
             raise ValueError(f"scene.{name} must be integers, got {jnp.result_type(a)}")
     if not values:
         return
+    if not traced(scene.faces):
+        f = np.asarray(scene.faces)
+        if f.min() < 0 or f.max() >= V:
+            raise ValueError(f"scene.faces must index the scene's {V} vertices (its uvs' "
+                             f"rows), got values {int(f.min())} .. {int(f.max())}")
     if not traced(scene.face_material):
         fm = np.asarray(scene.face_material)
         if F and (fm.min() < 0 or fm.max() >= M):
