@@ -27,7 +27,7 @@ from .animate import AnimationRenderer
 from .animation import Animation
 from .config import RenderConfig, resolve
 from .runtime import DEVICE_COUNT_ENV, cache_environment
-from .image import PNG_LEVEL, check_video_path, to_uint8, write_video
+from .image import PNG_LEVEL, check_video_path, write_video
 from .scenes import animation_by_name
 
 __all__ = ["farm", "FarmReport", "local_cluster", "frame_path", "JOURNAL"]
@@ -124,8 +124,10 @@ def _render_task(job: _Job, scene, k: int, t: float):
     if os.path.exists(path):
         return k, False, 0.0
     start = time.perf_counter()
-    img, _ = _renderer(job, scene).render(t)
-    wrote = _write_once(path, to_uint8(img))
+    # the sRGB bytes come out of the frame's last program (a frame that outgrew its bucket
+    # is rendered again with a grown one)
+    img, _ = _renderer(job, scene).submit(t, encode=True, host_checks=True).result()
+    wrote = _write_once(path, img)
     secs = time.perf_counter() - start
     if wrote:
         fd = os.open(os.path.join(job.frames_dir, JOURNAL),
