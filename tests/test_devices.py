@@ -105,6 +105,37 @@ def test_a_frame_made_in_device_order_gives_every_buffer_back_in_tile_order():
         np.testing.assert_array_equal(np.asarray(one[key]), np.asarray(two[key]), key)
 
 
+def test_arrays_committed_to_one_device_trace_and_render_as_uncommitted_ones():
+    """Vertices, a frame or a scene put on one device (`jax.device_put(x, device)`, or a
+    jitted function's output on such inputs) still trace over all devices, with the same
+    results: a program over several devices used to refuse them ("incompatible
+    devices")."""
+    if jax.local_device_count() < 2:
+        pytest.skip("one device")
+    one = jax.local_devices()[1]
+    anim = jaxcgt.builtin_animation("toys")
+    scene, frame = anim.scene, anim.frame(0.5)
+    v = np.asarray(frame.vertices)
+    put = jax.device_put(v, one)
+    o, d = frame.camera.rays(48, 40, 8)
+    for method in ("cgt", "dda"):
+        want = jaxcgt.intersect(jaxcgt.build_grid(v, scene.faces), o, d, method=method)
+        got = jaxcgt.intersect(jaxcgt.build_grid(put, scene.faces), o, d, method=method)
+        np.testing.assert_array_equal(np.asarray(want.prim), np.asarray(got.prim))
+        np.testing.assert_array_equal(np.asarray(want.t), np.asarray(got.t))
+    # 48x40: 30 packets, the pixel pass split over two devices; 40x40: 25, on one
+    for w, h in ((48, 40), (40, 40)):
+        want = np.asarray(jaxcgt.render_frame(scene, frame, w, h))
+        for sc, fr in ((scene, jax.device_put(frame, one)),
+                       (jax.device_put(scene, one), jax.device_put(frame, one))):
+            np.testing.assert_array_equal(np.asarray(jaxcgt.render_frame(sc, fr, w, h)), want)
+            np.testing.assert_array_equal(
+                np.asarray(jaxcgt.render_buffers(sc, fr, w, h)["rgb"]), want)
+    np.testing.assert_array_equal(
+        np.asarray(jaxcgt.render(jaxcgt.Mesh(put, scene.faces), frame.camera, 48, 40)),
+        np.asarray(jaxcgt.render(jaxcgt.Mesh(v, scene.faces), frame.camera, 48, 40)))
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 3000), st.integers(1, 70), st.sampled_from(TILES))
 def test_tile_order_deals_every_packet_once_in_equal_shares(npk, ndev, tiles):

@@ -113,6 +113,7 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
         return fn(grid, *rays, **static)
     static = tuple(sorted(static.items()))
     if jax.process_count() == 1 or inner:
+        grid, rays = on_mesh((grid, tuple(rays)), mesh)
         return _sharded(fn, static, mesh, multiple, tiles, False, grid, *rays)
     # multi-process: every process holds the same grid and rays; make them global
     # (replicated) arrays, and bring the replicated result back as local arrays
@@ -122,6 +123,22 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     grid, rays = jax.tree.map(glob, (grid, tuple(rays)))
     out = _sharded(fn, static, mesh, multiple, tiles, True, grid, *rays)
     return jax.tree.map(lambda a: a.addressable_data(0), out)
+
+
+def on_mesh(tree, mesh):
+    """``tree`` with each array committed to other devices than ``mesh``'s (a grid built
+    from vertices put on one device, say) copied to all of them: a program over ``mesh``
+    refuses such an argument ("incompatible devices"), where an uncommitted one is copied
+    for it. Uncommitted arrays, arrays already on ``mesh``'s devices and tracers are kept."""
+    devices = set(mesh.devices.flat)
+    replicated = NamedSharding(mesh, PartitionSpec())
+
+    def put(a):
+        if (isinstance(a, jax.Array) and not isinstance(a, jax.core.Tracer)
+                and a.committed and a.sharding.device_set != devices):
+            return jax.device_put(a, replicated)
+        return a
+    return jax.tree.map(put, tree)
 
 
 def _index(a, idx):

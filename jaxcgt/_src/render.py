@@ -24,7 +24,8 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, bad_camera, check_camera, padded_size, untile
 from .config import MODES, RenderConfig, one_of, resolve, traced
-from .devices import by_pixel, device_mesh, pixel_plan, reorder_packets, tile_order
+from .devices import (by_pixel, device_mesh, on_mesh, pixel_plan, reorder_packets,
+                      tile_order)
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
                      result_code)
 from .build import build_checked, build_grid
@@ -92,8 +93,7 @@ def check_frame(scene, frame, width, height, mode="full", errors="raise", values
     return width, height
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
-def _primary(camera, width, height, packet_size, order=None):
+def _primary_rays(camera, width, height, packet_size, order=None):
     """A frame's primary rays in tile order, or with ``order`` (packet indices) in that
     order of their packets (`_dealing`)."""
     o, d = camera.rays(width, height, packet_size)
@@ -101,6 +101,18 @@ def _primary(camera, width, height, packet_size, order=None):
         return o, d
     R = packet_size ** 2
     return reorder_packets(o, R, order), reorder_packets(d, R, order)
+
+
+_PRIMARY_STATIC = ("width", "height", "packet_size")
+_primary = jax.jit(_primary_rays, static_argnames=_PRIMARY_STATIC)
+
+
+@functools.lru_cache(maxsize=8)
+def _primary_split(rows):
+    """`_primary` with its rays made split over the devices as ``rows`` (a sharding), each
+    device making its own: Marbles at 1024x1024 on two devices, 7.4 / 9.9 ms (min /
+    median) against 8.8 / 16.8 made on one device and then split."""
+    return jax.jit(_primary_rays, static_argnames=_PRIMARY_STATIC, out_shardings=(rows, rows))
 
 
 def _dealing(n: int, packet: int, devmesh, tiles: str):
@@ -292,6 +304,9 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     elif not isinstance(grid, Grid):
         raise TypeError(f"grid must be a jaxcgt.Grid, got {type(grid)}")
     grid = lap("build", grid)
+    everywhere = device_mesh(config.devices, traced(scene, frame, grid))   # the traversals'
+    if everywhere is not None and jax.process_count() == 1:
+        scene, frame, grid = on_mesh((scene, frame, grid), everywhere)
     f32 = lambda x: jax.lax.stop_gradient(x).astype(jnp.float32)      # noqa: E731
     P = config.packet_size
     n = int(np.prod(padded_size(int(width), int(height), P)))
@@ -299,13 +314,11 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices,
                                        packet)
     deal = _dealing(n, packet, devmesh, config.tiles)
-    o, d = _primary(frame.camera, int(width), int(height), P,
-                    None if deal is None else deal[0])
+    make = (_primary if devmesh is None else
+            _primary_split(NamedSharding(devmesh, PartitionSpec("rays"))))
+    o, d = make(frame.camera, int(width), int(height), P, None if deal is None else deal[0])
     if deal is not None:             # rays made in the traversal's device order
         config = dataclasses.replace(config, tiles="contiguous")
-    if devmesh is not None:
-        rows = NamedSharding(devmesh, PartitionSpec("rays"))
-        o, d = jax.device_put(o, rows), jax.device_put(d, rows)
     hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
                        record=False)
     prim = lap("primary", hits.prim)
@@ -415,7 +428,7 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     width, height = check_frame(scene, frame, width, height, config.mode)
     rgb, surf, o, d, occ, _, grid = render_tiled(scene, frame, width, height, config, grid,
                                                  grid_kwargs=grid_kwargs)
-    _, _, fwd = frame.camera.basis()
+    _, _, fwd = _alongside(frame.camera, surf.t).basis()
     depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)
     out = {"rgb": rgb, "depth": depth, "t": surf.t, "position": surf.position,
            "normal": surf.shading, "geometric": surf.geometric, "uv": surf.uv,
@@ -429,6 +442,13 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
         rgba = attach(rgba, scene, frame, grid, surf.t, config, alpha=True)
     out["rgb"], out["alpha"] = rgba[..., :3], rgba[..., 3]
     return out
+
+
+def _alongside(tree, like):
+    """``tree`` with its committed arrays copied onto the devices ``like`` (a traversal's
+    or a frame's result) is split over, when several (see `on_mesh`)."""
+    sharding = getattr(like, "sharding", None)
+    return on_mesh(tree, sharding.mesh) if isinstance(sharding, NamedSharding) else tree
 
 
 def _mesh_frame(mesh: Mesh, camera: Camera, lights):
@@ -486,5 +506,5 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     # the checks and traversal of `intersect`, without the winners' record (the eye light
     # needs only which triangle each ray hit)
     hits = run_query(grid, o, d, 0.0, jnp.inf, "raise", config, False, record=False)[0]
-    rgb = shade_eye_light(grid, d, hits)
+    rgb = shade_eye_light(_alongside(grid, hits.prim), d, hits)
     return untile(rgb, width, height, config.packet_size)
