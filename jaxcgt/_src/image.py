@@ -54,8 +54,9 @@ def srgb_bytes(a, gamma: bool = True):
     (a frame's last program encodes its pixels with it). NaN encodes as 0, values are
     clipped to [0, 1]; with ``gamma`` a byte is ``floor(255 s(a) + 0.5)`` for the sRGB curve
     ``s`` evaluated in float64, looked up in `_srgb_table` (exact for every float32:
-    tested at every byte's threshold; the curve's float32 ``pow`` took 28 ms of a 1024x1024
-    frame on two devices, the table 3 ms)."""
+    tested at every byte's threshold). The curve's float32 ``pow`` took 28-42 ms to encode
+    a 1024x1024 frame on two devices; a frame's whole last program with the table takes
+    8-13 ms."""
     nan = jnp.sum(jnp.any(jnp.isnan(a), axis=-1), dtype=jnp.int32)
     a = jnp.clip(jnp.where(jnp.isnan(a), 0.0, a), 0.0, 1.0)
     if not gamma:

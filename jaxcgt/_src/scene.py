@@ -117,13 +117,14 @@ def _finite_fields(scene):
 def check_scene(scene, values: bool = True) -> None:
     """Raise unless the `Scene`'s tables agree: faces that index its vertices, a material in
     the table for every face, texture coordinates (and colours) for every vertex, texture
-    sizes within the padded texture array, all of it finite. `make_scene` always makes such a scene; one made by
-    hand or changed with `dataclasses.replace` may not, and would render a wrong picture
-    (indices are clamped on the device). ``values=False``: shapes and types only, nothing
-    read from the device; arrays a caller traces are not read either (a `grad` over the
-    materials still has its material ids checked). The values are read by NumPy: that
-    works inside a caller's trace (a compiled check would be staged into it) and costs
-    less than a compiled pass did (Fairy's 3 x 1024 x 1024 texels: 2.3 against 5.5 ms)."""
+    sizes within the padded texture array, all of it finite. `make_scene` always makes
+    such a scene; one made by hand or changed with `dataclasses.replace` may not, and would
+    render a wrong picture (indices are clamped on the device). ``values=False``: shapes
+    and types only, nothing read from the device; arrays a caller traces are not read
+    either (a `grad` over the materials still has its material ids checked). The values
+    are read by NumPy: that works inside a caller's trace (a compiled check would be
+    staged into it) and costs less than a compiled pass did (Fairy's 3 x 1024 x 1024
+    texels: 2.3 against 5.5 ms)."""
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a jaxcgt.Scene (see make_scene), got {type(scene)}")
     m = scene.materials
@@ -160,7 +161,7 @@ def check_scene(scene, values: bool = True) -> None:
                              f"rows), got values {int(f.min())} .. {int(f.max())}")
     if not traced(scene.face_material):
         fm = np.asarray(scene.face_material)
-        if F and (fm.min() < 0 or fm.max() >= M):
+        if fm.min() < 0 or fm.max() >= M:
             raise ValueError(f"scene.face_material must index the {M} materials, got values "
                              f"{int(fm.min())} .. {int(fm.max())}")
     if not traced(m.texture_size):
