@@ -353,8 +353,8 @@ def test_srgb_bytes_are_exact_on_both_sides_of_every_step():
                                np.float32([0.0, 1.0])])
     got = np.asarray(jax.jit(lambda x: srgb_bytes(x[:, None])[0])(a))[:, 0]
     np.testing.assert_array_equal(got, _srgb_byte64(a))
-    nan, count = srgb_bytes(jnp.array([[np.nan, 0.5, 1.0], [0.5, 0.5, 0.5]]))
-    np.testing.assert_array_equal(nan, [[0, 188, 255], [188] * 3])     # NaN encodes as 0
+    out, count = srgb_bytes(jnp.array([[np.nan, 0.5, 1.0], [0.5, 0.5, 0.5]]))
+    np.testing.assert_array_equal(out, [[0, 188, 255], [188] * 3])     # NaN encodes as 0
     assert int(count) == 1
     np.testing.assert_array_equal(_srgb_byte64(steps), np.arange(1, 256))
     np.testing.assert_array_equal(_srgb_byte64(np.nextafter(steps, np.float32(-1))),
