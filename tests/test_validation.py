@@ -252,8 +252,8 @@ _R = dataclasses.replace
     (lambda s: _R(s, materials=_R(s.materials, diffuse=s.materials.diffuse.at[1, 0].set(
         jnp.inf))), "diffuse contains NaN or inf"),
     (lambda s: _R(s, faces=s.faces.astype(jnp.float32)), "faces must be integers"),
-    (lambda s: _R(s, faces=s.faces.at[2, 1].set(8)), r"faces must index the scene's 8 "),
-    (lambda s: _R(s, faces=s.faces.at[0, 0].set(-1)), r"got values -1 \.\. 7"),
+    (lambda s: _R(s, faces=s.faces.at[2, 1].set(8)), r"scene.faces indices out of range \[0, 8\)"),
+    (lambda s: _R(s, faces=s.faces.at[0, 0].set(-1)), r"scene.faces indices .* min -1, max 7"),
     (lambda s: _R(s, faces=s.faces[:, :2]), r"faces must have shape \(F, 3\)"),
     (lambda s: _R(s, faces=s.faces[:0], face_material=s.face_material[:0]), "with F > 0"),
 ])

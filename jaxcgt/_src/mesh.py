@@ -62,17 +62,19 @@ def check_vertices(vertices, name: str = "vertices") -> None:
                          "intersection test's float32 products underflow; scale it up")
 
 
-def check_faces(faces, num_vertices: int) -> None:
+def check_faces(faces, num_vertices: int, name: str = "faces") -> None:
     """Raise ValueError unless ``faces`` are ``(F, 3)`` integer indices into
-    ``num_vertices`` vertices (static data: checked once, when a mesh or scene is made)."""
+    ``num_vertices`` vertices (static data: checked once, when a mesh or scene is made, and
+    when a frame renders a `Scene`, `scene.check_scene`); ``name`` names them in errors."""
     if traced(faces):
         return
-    f = _rows_of_three(faces, "faces", "F", np.integer, "integer indices")
+    f = _rows_of_three(faces, name, "F", np.integer, "integer indices")
     if f.shape[0] == 0:
         raise ValueError(f"empty mesh: {num_vertices} vertices, 0 faces")
     if f.min() < 0 or f.max() >= num_vertices:
+        what = "face indices" if name == "faces" else f"{name} indices"
         raise ValueError(
-            f"face indices out of range [0, {num_vertices}): min {f.min()}, max {f.max()}")
+            f"{what} out of range [0, {num_vertices}): min {f.min()}, max {f.max()}")
 
 
 def validate_mesh_arrays(vertices, faces) -> None:

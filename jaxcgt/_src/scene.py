@@ -19,7 +19,8 @@ import numpy as np
 
 from .camera import Camera
 from .config import traced
-from .mesh import Mesh, is_trimesh, load_mesh, read_trimesh, validate_mesh_arrays
+from .mesh import (Mesh, check_faces, is_trimesh, load_mesh, read_trimesh,
+                   validate_mesh_arrays)
 
 __all__ = ["Material", "Materials", "Lights", "Scene", "Frame", "make_scene", "load_scene",
            "point_lights", "check_lights", "check_scene", "headlight"]
@@ -154,11 +155,7 @@ def check_scene(scene, values: bool = True) -> None:
             raise ValueError(f"scene.{name} must be integers, got {jnp.result_type(a)}")
     if not values:
         return
-    if not traced(scene.faces):
-        f = np.asarray(scene.faces)
-        if f.min() < 0 or f.max() >= V:
-            raise ValueError(f"scene.faces must index the scene's {V} vertices (its uvs' "
-                             f"rows), got values {int(f.min())} .. {int(f.max())}")
+    check_faces(scene.faces, V, "scene.faces")          # V: the scene's uvs' rows
     if not traced(scene.face_material):
         fm = np.asarray(scene.face_material)
         if fm.min() < 0 or fm.max() >= M:
