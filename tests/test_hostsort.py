@@ -45,6 +45,39 @@ def test_int64_keys_sort_as_xla_sorts_them():
         np.testing.assert_array_equal(got, lax.sort(keys))
 
 
+@pytest.fixture(params=hostsort.KERNELS)
+def kernel(request, monkeypatch):
+    """Each sort a handler may run (NumPy's AVX2 sort where this NumPy exports it)."""
+    assert hostsort.available()
+    if request.param == "avx2" and hostsort._avx2_sorts() is None:
+        pytest.skip("this NumPy does not export its AVX2 sort")
+    monkeypatch.setitem(hostsort._state, "kernel", request.param)
+    return request.param
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 17, 1000, 300_001])
+def test_every_kernel_sorts_as_xla_sorts(kernel, n):
+    """Small sizes run sorting networks, large ones partitions: both, for both widths, and
+    rows of a batch (contiguous, as XLA's buffers are)."""
+    rng = np.random.default_rng(n)
+    keys = jnp.asarray(rng.integers(-(1 << 31), (1 << 31) - 1, n, np.int32))
+    np.testing.assert_array_equal(jax.jit(lambda k: hostsort.sort(k + 0))(keys),
+                                  lax.sort(keys))
+    rows = jnp.asarray(rng.integers(-3, 3, (3, n), np.int32))
+    np.testing.assert_array_equal(jax.jit(jax.vmap(hostsort.sort))(rows),
+                                  lax.sort(rows, dimension=-1))
+    with jax.enable_x64(True):
+        wide = jnp.asarray(rng.integers(-(1 << 62), 1 << 62, n))
+        np.testing.assert_array_equal(jax.jit(lambda k: hostsort.sort(k + 0))(wide),
+                                      lax.sort(wide))
+
+
+def test_the_avx2_kernel_is_chosen_on_zen4_only():
+    """NumPy's own dispatch elsewhere: the AVX2 sort only where NumPy's AVX-512 one is slow."""
+    assert hostsort.kernel() == ("avx2" if hostsort._zen4() and hostsort._avx2_sorts()
+                                 else "numpy")
+
+
 def test_under_vmap_each_row_is_sorted():
     rows = jnp.asarray(np.random.default_rng(2).integers(-50, 50, (4, 300), np.int32))
     got = jax.jit(jax.vmap(hostsort.sort))(rows)

@@ -1,7 +1,7 @@
 """NumPy's sort of integer keys inside a jitted program on a CPU, as an XLA FFI handler.
 
 XLA:CPU sorts with a comparison sort: 3.15M int64 keys take 230-250 ms, NumPy's vectorised
-sort 28-31 ms (BENCHMARKS.md, "Grid build"). A `jax.pure_callback` was as fast but
+sort 28-40 ms (BENCHMARKS.md, "Grid build"). A `jax.pure_callback` was as fast but
 ``device_put``s its arguments onto CPU device 0 first, and that could deadlock behind the
 program that called it; an FFI handler reads and writes the program's own buffers, so
 nothing waits on a device, and a program that holds one is kept in JAX's compilation cache.
@@ -11,6 +11,10 @@ The handler is a `ctypes` function that speaks XLA's typed FFI C ABI (the few st
 `available` registers it and checks it once per process on a small sort; where that fails
 (an ABI this module does not speak, no ``jax.ffi``) `sort` is XLA's sort, as it is on every
 platform but the CPU.
+
+On AMD Zen 4 NumPy's AVX-512 sort is 5x slower than its AVX2 one (Zen 4 microcodes the
+compress-store it partitions with: 190 against 36 ms for 3.15M int64 keys), and NumPy picks
+the AVX-512 one there; `_row_sort` then calls NumPy's AVX2 sort directly (`KERNELS`).
 """
 
 from __future__ import annotations
@@ -155,7 +159,7 @@ def _handle(frame_ptr):
             raise ValueError("the output must have the input's shape and type")
         if dst.ctypes.data != src.ctypes.data:
             dst[...] = src
-        dst.sort(axis=-1)                       # releases the GIL while it sorts
+        _row_sort(dst)
         return None
     except Exception as exc:                    # XLA must get an error, never an exception
         return _error(frame.api, f"{TARGET}: {type(exc).__name__}: {exc}")
@@ -168,8 +172,67 @@ def _error(api: int, message: str):
     return api.error_create(ctypes.byref(args))
 
 
+#: the sorts a handler may run: NumPy's own dispatch (``ndarray.sort``), or NumPy's AVX2
+#: sort called by its symbol (the same sort NumPy picks on CPUs without AVX-512)
+KERNELS = ("numpy", "avx2")
+_AVX2_SYMBOLS = {np.dtype(np.int32): "_ZN2np10qsort_simd12QSort_X86_V3IiEEvPT_l",
+                 np.dtype(np.int64): "_ZN2np10qsort_simd12QSort_X86_V3IlEEvPT_l"}
+
+
+def _row_sort(a: np.ndarray) -> None:
+    """Sort ``a`` (C-contiguous) in place along its last axis with the `kernel` chosen."""
+    funcs = _avx2_sorts() if _state["kernel"] == "avx2" else None
+    if a.size == 0:
+        return
+    if funcs is None or not a.flags.c_contiguous:
+        a.sort(axis=-1)                         # releases the GIL while it sorts
+        return
+    rows = a.reshape(-1, a.shape[-1]) if a.ndim else a.reshape(1, 1)
+    func, step = funcs[a.dtype], rows.shape[1] * a.dtype.itemsize
+    for i in range(rows.shape[0]):              # a ctypes call releases the GIL too
+        func(rows.ctypes.data + i * step, rows.shape[1])
+
+
+@functools.lru_cache(maxsize=None)
+def _avx2_sorts():
+    """``{dtype: QSort}``: NumPy's AVX2 sorts by their exported symbols, or None where this
+    NumPy does not export them."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+        lib = ctypes.CDLL(umath.__file__)
+        funcs = {}
+        for dtype, name in _AVX2_SYMBOLS.items():
+            func = getattr(lib, name)
+            func.restype, func.argtypes = None, [ctypes.c_void_p, ctypes.c_ssize_t]
+            funcs[dtype] = func
+        return funcs
+    except (ImportError, AttributeError, OSError):
+        return None
+
+
+def _zen4() -> bool:
+    """An AMD family 19h CPU with AVX-512 (Zen 4), where NumPy's AVX-512 sort is slow."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+        features = umath.__cpu_features__
+        with open("/proc/cpuinfo") as f:
+            head = f.read(4096)
+    except (ImportError, AttributeError, OSError):
+        return False
+    fields = dict(line.split(":", 1) for line in head.splitlines() if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    return (fields.get("vendor_id") == "AuthenticAMD" and fields.get("cpu family") == "25"
+            and bool(features.get("AVX512_SKX")) and bool(features.get("AVX2")))
+
+
+def kernel() -> str:
+    """The sort this process's handler runs (one of `KERNELS`; chosen by `available`)."""
+    available()
+    return _state["kernel"]
+
+
 _HANDLER = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_CallFrame))(_handle)
-_state = {"available": None}
+_state = {"available": None, "kernel": "numpy"}
 _lock = threading.Lock()
 
 
@@ -212,8 +275,18 @@ def _primitive():
 
 
 def _self_test() -> bool:
-    """Register the handler and check it on a batch of int32 rows and on int64 keys."""
+    """Register the handler and check it on a batch of int32 rows and on int64 keys (with
+    NumPy's AVX2 sort on a Zen 4, and NumPy's own sort where that fails)."""
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(_HANDLER), platform="cpu")
+    if _zen4() and _avx2_sorts() is not None:
+        _state["kernel"] = "avx2"
+        if _checks_pass():
+            return True
+    _state["kernel"] = "numpy"
+    return _checks_pass()
+
+
+def _checks_pass() -> bool:
     rng = np.random.default_rng(0)
     rows = rng.integers(-(1 << 31), (1 << 31) - 1, (3, 1000)).astype(np.int32)
     cpu = jax.local_devices(backend="cpu")[0]     # this process's (with jax.distributed)
@@ -221,7 +294,7 @@ def _self_test() -> bool:
         got = np.asarray(jax.jit(jax.vmap(_ffi_sort))(jax.device_put(rows, cpu)))
         ok = np.array_equal(got, np.sort(rows, axis=-1))
         with jax.enable_x64(True):
-            wide = rng.integers(-(1 << 62), 1 << 62, 777)
+            wide = rng.integers(-(1 << 62), 1 << 62, 20_000)
             got = np.asarray(jax.jit(_ffi_sort)(jax.device_put(wide, cpu)))
             ok = ok and got.dtype == np.int64 and np.array_equal(got, np.sort(wide))
     return bool(ok)
