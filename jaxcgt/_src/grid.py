@@ -22,7 +22,7 @@ from jax import lax
 
 from . import hostsort
 from .mesh import triangle_valid
-from .triangle import canonical_triangles, world_normals
+from .triangle import canonical_with_normals
 
 __all__ = ["Grid", "build_grid_static", "grid_resolution", "count_references"]
 
@@ -387,9 +387,8 @@ def _build_one(tris, resolution, capacity, tighten, mode):
                                       tighten)
     cell_start, tri_ids = sort_into_csr(cell, tri, int(np.prod(resolution)),
                                         tri_bits(tris.shape[0]), mode)
-    canon, order = canonical_triangles(tris)
-    return (lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order,
-            world_normals(canon))
+    canon, order, normals = canonical_with_normals(tris)
+    return lo, hi, inv, cell_start, tri_ids, num_refs, valid, canon, order, normals
 
 
 def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
@@ -440,10 +439,10 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         pos = jnp.where(cell < ncells, pos, capacity)
         placed = jnp.zeros((capacity,), jnp.int32).at[pos].set(tri + 1, mode="drop")
         tri_ids = lax.psum(placed, axis) - 1
-        canon, order = canonical_triangles(t)
+        canon, order, normals = canonical_with_normals(t)
         whole_f = lambda x: lax.all_gather(x, axis, tiled=True)[:num_tris]   # noqa: E731
         return (lo, hi, inv, cell_start.astype(jnp.int32), tri_ids, total, whole_f(valid),
-                whole_f(canon), whole_f(order), whole_f(world_normals(canon)))
+                whole_f(canon), whole_f(order), whole_f(normals))
 
     spec, rep = jax.sharding.PartitionSpec(axis), jax.sharding.PartitionSpec()
     whole = tris if tighten else jnp.zeros((1, 3, 3), jnp.float32)    # tighten reads owners

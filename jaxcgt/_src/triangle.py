@@ -27,10 +27,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+from jax import lax
 
 __all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permute_xyz",
            "intersect_canonical",
-           "canonical_triangles", "original_barycentrics", "intersect_triangles",
+           "canonical_triangles", "canonical_with_normals", "original_barycentrics", "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
            "ray_dir", "pick_xyz", "dominant_axis", "EDGE_ON"]
 
@@ -230,6 +231,15 @@ def canonical_triangles(tris):
                               for c in range(3)], axis=-1))
         order.append(jnp.where(at0, 0, jnp.where(at1, 1, 2)).astype(jnp.int32))
     return jnp.stack(out, axis=-2), jnp.stack(order, axis=-1)
+
+
+def canonical_with_normals(tris):
+    """``(canonical tris, order, world normals)`` of ``tris (F, 3, 3)``, as a build stores
+    them. The canonical triangles are made once, behind a barrier: fused into the normals,
+    XLA:CPU recomputed the vertex ranks per output (1.09M triangles: 76 ms against 22 + 8
+    apart; a build 8-13% faster, bit for bit the same; BENCHMARKS.md)."""
+    canon, order = lax.optimization_barrier(canonical_triangles(tris))
+    return canon, order, world_normals(canon)
 
 
 def original_barycentrics(order, b1, b2):

@@ -26,7 +26,7 @@ import numpy as np
 from .grid import (CELL_EPS, Grid, cell_ranges, expand_boxes, padded_bounds, plane_overlaps,
                    sort_into_csr, sort_mode, tri_bits)
 from .mesh import triangle_valid
-from .triangle import canonical_triangles, world_normals
+from .triangle import canonical_with_normals
 
 __all__ = ["build_two_level_static", "two_level_sizes", "TOP_DENSITY",
            "LEAF_DENSITY", "MAX_SUB", "ray_cost", "unevenness", "prefers_two_levels"]
@@ -135,9 +135,9 @@ def build_two_level_static(tris, resolution, top_capacity, leaf_capacity, capaci
     leaf = jnp.where(keep2, leaf, leaf_capacity)
     cell_start, tri_ids = sort_into_csr(leaf, tri[owner], leaf_capacity, tri_bits(num_tris),
                                         sort_mode(leaf_capacity, num_tris))
-    canon, order = canonical_triangles(tris)
+    canon, order, normals = canonical_with_normals(tris)
     return Grid(lo=lo, hi=hi, inv_cell=inv, cell_start=cell_start, tri_ids=tri_ids,
-                num_refs=total.astype(jnp.int32), tris=canon, normals=world_normals(canon),
+                num_refs=total.astype(jnp.int32), tris=canon, normals=normals,
                 tri_order=order, tri_valid=valid, resolution=tuple(int(r) for r in resolution),
                 sub_res=m, sub_base=sub_base, sub_off=sub_off, sub_scale=sub_scale,
                 sub_need=jnp.stack([total_top, sub_base[-1]]).astype(jnp.int32),
