@@ -222,6 +222,19 @@ def test_buckets_are_a_quarter_octave_apart():
     assert next_bucket(2830972) == 3 << 20
 
 
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 1000, 300_001])
+def test_the_builds_prefix_scans_are_cumsum_and_cummax_bit_for_bit(n):
+    """The build's scans (`numerics.prefix_sum`, `prefix_max`), wrap-around included."""
+    from jax import lax
+    from jaxcgt._src.numerics import prefix_max, prefix_sum
+    rng = np.random.default_rng(n)
+    x = jnp.asarray(rng.integers(-(1 << 31), (1 << 31) - 1, n, dtype=np.int32))
+    np.testing.assert_array_equal(jax.jit(prefix_sum)(x), jnp.cumsum(x))
+    np.testing.assert_array_equal(jax.jit(prefix_max)(x), lax.cummax(x))
+    with pytest.raises(TypeError, match="integer"):
+        prefix_sum(jnp.ones(4, jnp.float32))
+
+
 def test_resolution_heuristic():
     assert jaxcgt.grid_resolution([0, 0, 0], [1, 1, 1], 8000, density=1.0) == (20, 20, 20)
     n = jaxcgt.grid_resolution([0, 0, 0], [4, 1, 1], 1000, density=4.0)

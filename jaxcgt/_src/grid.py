@@ -21,6 +21,7 @@ import numpy as np
 from jax import lax
 
 from . import hostsort
+from .numerics import prefix_max, prefix_sum
 from .mesh import triangle_valid
 from .triangle import canonical_with_normals
 
@@ -212,7 +213,7 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
     count_i)`` of a prefix sum. Returns, for the ``capacity`` slots from slot ``first`` on,
     ``owner (capacity,)``, the cell ``xyz (capacity, 3)``, ``keep`` (slot in use) and the
     slots needed in all (``> capacity``: overflow)."""
-    incl = jnp.cumsum(count)
+    incl = prefix_sum(count)
     excl = incl - count
     total = incl[-1]
     slot = first + jnp.arange(capacity, dtype=jnp.int32)
@@ -222,7 +223,7 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
     # the item whose run covers slot ``first`` (it may start before it)
     covering = jnp.minimum(jnp.searchsorted(incl, first, side="right"), count.shape[0] - 1)
     marker = marker.at[0].max(covering.astype(jnp.int32))
-    owner = lax.cummax(marker)                                   # owner item of each slot
+    owner = prefix_max(marker)                                   # owner item of each slot
     local = slot - excl[owner]
     ex, ey = ext[owner, 0], ext[owner, 1]
     q = local // ex                                              # two divisions, not four
@@ -297,7 +298,7 @@ def cell_counts(cell, ncells: int):
 
 def cell_starts(counts):
     """CSR offsets ``(ncells + 1,)`` from `cell_counts` (the unused slots' count dropped)."""
-    return jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts[:-1])])
+    return jnp.concatenate([jnp.zeros((1,), jnp.int32), prefix_sum(counts[:-1])])
 
 
 def sort_into_csr(cell, tri, ncells: int, bits: int, mode: str):
@@ -434,7 +435,7 @@ def _build_sharded(tris, resolution, capacity, tighten, mode, mesh):
         every = lax.all_gather(counts, axis)                             # (D, ncells + 1)
         cell_start = cell_starts(jnp.sum(every, axis=0))
         lower = jnp.sum(jnp.where(jnp.arange(ndev)[:, None] < d, every, 0), axis=0)
-        first = jnp.cumsum(counts) - counts                  # own first slot of each cell
+        first = prefix_sum(counts) - counts                  # own first slot of each cell
         pos = cell_start[cell] + lower[cell] + jnp.arange(slots, dtype=jnp.int32) - first[cell]
         pos = jnp.where(cell < ncells, pos, capacity)
         placed = jnp.zeros((capacity,), jnp.int32).at[pos].set(tri + 1, mode="drop")

@@ -52,6 +52,27 @@ def max_last(x):
     return functools.reduce(jnp.maximum, [x[..., k] for k in range(x.shape[-1])])
 
 
+def prefix_sum(x):
+    """Inclusive prefix sum of a 1-D integer array, bit for bit `jnp.cumsum` (integer adds
+    are associative, wrap-around included). As `lax.associative_scan` (shifted slices and
+    adds): XLA:CPU runs `cumsum` as a tree of windowed reductions, 1.8-2.6x slower on a
+    build's 1-4M entries (BENCHMARKS.md, 2026-12-22). Inside the traversal's step, on
+    tens of lanes, neither form paid (measured 2026-12-21)."""
+    return _scan(jnp.add, x)
+
+
+def prefix_max(x):
+    """Inclusive running maximum of a 1-D integer array, bit for bit `lax.cummax`, 3-4x
+    faster on XLA:CPU at a build's sizes (see `prefix_sum`)."""
+    return _scan(jnp.maximum, x)
+
+
+def _scan(op, x):
+    if x.ndim != 1 or not jnp.issubdtype(x.dtype, jnp.integer):
+        raise TypeError(f"a 1-D integer array expected, got {x.dtype}{list(x.shape)}")
+    return x if x.shape[0] <= 1 else jax.lax.associative_scan(op, x)
+
+
 def safe_norm(x, axis=-1, keepdims=False, eps=EPS):
     """Euclidean norm whose gradient is finite at zero."""
     if axis in (-1, x.ndim - 1):
