@@ -21,7 +21,7 @@ import numpy as np
 from jax import lax
 
 from . import hostsort
-from .numerics import prefix_max, prefix_sum
+from .numerics import divmod_exact, prefix_max, prefix_sum
 from .mesh import triangle_valid
 from .triangle import canonical_with_normals
 
@@ -225,11 +225,11 @@ def expand_boxes(cmin, ext, count, capacity, first=0):
     marker = marker.at[0].max(covering.astype(jnp.int32))
     owner = prefix_max(marker)                                   # owner item of each slot
     local = slot - excl[owner]
-    ex, ey = ext[owner, 0], ext[owner, 1]
-    q = local // ex                                              # two divisions, not four
-    iz = q // ey
-    xyz = jnp.stack([cmin[owner, 0] + (local - q * ex), cmin[owner, 1] + (q - iz * ey),
-                     cmin[owner, 2] + iz], axis=-1)
+    # exact, without integer divisions (XLA:CPU divides int32 lanes one by one: the two
+    # divisions were 20 of 48 ms of Buddha's 3.15M slots)
+    q, ix = divmod_exact(local, ext[owner, 0])
+    iz, iy = divmod_exact(q, ext[owner, 1])
+    xyz = jnp.stack([cmin[owner, 0] + ix, cmin[owner, 1] + iy, cmin[owner, 2] + iz], axis=-1)
     return owner, xyz, slot < total, total
 
 
