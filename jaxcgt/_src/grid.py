@@ -21,8 +21,8 @@ import numpy as np
 from jax import lax
 
 from . import hostsort
-from .numerics import divmod_exact, prefix_max, prefix_sum
 from .mesh import triangle_valid
+from .numerics import divmod_exact, prefix_max, prefix_sum
 from .triangle import canonical_with_normals
 
 __all__ = ["Grid", "build_grid_static", "grid_resolution", "count_references"]

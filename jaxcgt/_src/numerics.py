@@ -57,7 +57,7 @@ def prefix_sum(x):
     are associative, wrap-around included). As `lax.associative_scan` (shifted slices and
     adds): XLA:CPU runs `cumsum` as a tree of windowed reductions, 1.8-2.6x slower on a
     build's 1-4M entries (BENCHMARKS.md, 2026-12-22). Inside the traversal's step, on
-    tens of lanes, neither form paid (measured 2026-12-21)."""
+    tens of lanes, shifted adds did not pay (measured 2026-12-21): it keeps `cumsum`."""
     return _scan(jnp.add, x)
 
 

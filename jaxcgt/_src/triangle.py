@@ -31,7 +31,8 @@ from jax import lax
 
 __all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permute_xyz",
            "intersect_canonical",
-           "canonical_triangles", "canonical_with_normals", "original_barycentrics", "intersect_triangles",
+           "canonical_triangles", "canonical_with_normals", "original_barycentrics",
+           "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
            "ray_dir", "pick_xyz", "dominant_axis", "EDGE_ON"]
 
