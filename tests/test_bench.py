@@ -36,6 +36,17 @@ def test_scale_benchmark_checks_bit_identity_and_reports_imbalance():
     assert "steady frames/min" not in bench.markdown_scale(res)
 
 
+def test_animated_benchmark_times_the_frames_animate_renders():
+    """Beside the stage-timed frames, the submitted and encoded ones (`animate`'s path)."""
+    res = bench.bench_animated("marbles", 32, 32, frames=2)
+    for mode in ("raycast", "full"):
+        assert res[mode]["encoded_ms"] > 0 and res[mode]["ms"] > 0
+    assert res["mismatches"] == 0
+    table = bench.markdown_animated([res])
+    assert table.count("\n") == 2 and "(`animate`)" in table
+    assert table.splitlines()[-1].count("|") == table.splitlines()[0].count("|")
+
+
 def test_watertight_benchmark_counts_misses():
     rows = bench.bench_watertight(2048, runs=1, subdivisions=3)
     assert [r["method"] for r in rows] == ["cgt", "dda"]

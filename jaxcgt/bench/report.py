@@ -78,8 +78,8 @@ def markdown(result):
 def markdown_animated(rows):
     lines = ["| scene | paper scene | tris | grid | motion ms | build ms | raycast fps | full fps | "
              "full: primary / shade / shadows ms | paper raycast / full fps | ratio raycast / full | "
-             "build share of raycast frame |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "build share of raycast frame | encoded frame ms: raycast / full (`animate`) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         pr, pf = PAPER_FPS[r["paper_scene"]]
         rc, fu = r["raycast"], r["full"]
@@ -89,8 +89,13 @@ def markdown_animated(rows):
             f"{r['build_ms']:.1f} | {rc['fps']:.2f} | "
             f"{fu['fps']:.2f} | {fu['primary_ms']:.0f} / {fu['shade_ms']:.0f} / "
             f"{fu['shadows_ms']:.0f} | {pr} / {pf} | {rc['fps'] / pr:.2f} / {fu['fps'] / pf:.2f} | "
-            f"{r['build_ms'] * rc['fps'] / 1e3:.0%} |")
+            f"{r['build_ms'] * rc['fps'] / 1e3:.0%} | "
+            f"{_ms(rc.get('encoded_ms'))} / {_ms(fu.get('encoded_ms'))} |")
     return "\n".join(lines)
+
+
+def _ms(x):
+    return "-" if x is None else f"{x:.0f}"
 
 
 def markdown_peers(results):

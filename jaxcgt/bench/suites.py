@@ -166,7 +166,8 @@ def bench_build_scaling(names, runs, peers=False):
 
 def bench_animated(name, width, height, frames, packet=8):
     """Per-frame rebuild + raycast and full frames of one animation: build ms, fps by mode,
-    per-stage breakdown (medians over frames 2..N; frame 1 is reported as compile time)."""
+    per-stage breakdown (medians over frames 2..N; frame 1 is reported as compile time),
+    and the same frames submitted and encoded as `animate` renders them (``encoded_ms``)."""
     anim = load_animation_named(name)
     if anim is None:
         return None
@@ -184,6 +185,13 @@ def bench_animated(name, width, height, frames, packet=8):
             else:
                 stats.append(timing)
         med = lambda key: statistics.median(getattr(x, key) for x in stats)  # noqa: E731
+        # the same frames as `animate` renders them: submitted, encoded to sRGB bytes on
+        # the device, read back once (`PendingFrame.result`), the wall clock of each
+        encoded = []
+        for t in times[1:]:
+            t0 = time.perf_counter()
+            r.submit(t, encode=True).result()
+            encoded.append(time.perf_counter() - t0)
         out["resolution"] = list(r.resolution)
         out[mode] = {"ms": 1e3 * med("total"), "fps": 1.0 / med("total"),
                      "motion_ms": 1e3 * med("motion"),
@@ -191,7 +199,8 @@ def bench_animated(name, width, height, frames, packet=8):
                      "shade_ms": 1e3 * med("shade"), "shadows_ms": 1e3 * med("shadows"),
                      "refs": [x.refs for x in [first] + stats],
                      "first_frame_s": first.total,
-                     "compile_s": first.total - med("total")}
+                     "compile_s": first.total - med("total"),
+                     "encoded_ms": 1e3 * statistics.median(encoded) if encoded else None}
     out["build_ms"] = out["full"]["build_ms"]
     # validate the primary hits of the last frame against brute force
     frame = anim.frame(times[-1])
