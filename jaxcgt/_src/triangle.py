@@ -238,7 +238,7 @@ def canonical_with_normals(tris):
     """``(canonical tris, order, world normals)`` of ``tris (F, 3, 3)``, as a build stores
     them. The canonical triangles are made once, behind a barrier: fused into the normals,
     XLA:CPU recomputed the vertex ranks per output (1.09M triangles: 76 ms against 22 + 8
-    apart; a build 8-13% faster, bit for bit the same; BENCHMARKS.md)."""
+    apart; a build 8-14% faster, bit for bit the same; BENCHMARKS.md)."""
     canon, order = lax.optimization_barrier(canonical_triangles(tris))
     return canon, order, world_normals(canon)
 

@@ -186,7 +186,9 @@ def bench_animated(name, width, height, frames, packet=8):
                 stats.append(timing)
         med = lambda key: statistics.median(getattr(x, key) for x in stats)  # noqa: E731
         # the same frames as `animate` renders them: submitted, encoded to sRGB bytes on
-        # the device, read back once (`PendingFrame.result`), the wall clock of each
+        # the device, read back once (`PendingFrame.result`), the wall clock of each; frame
+        # 1 first, untimed: its encoding program is not `render`'s and compiles then
+        r.submit(times[0], encode=True).result()
         encoded = []
         for t in times[1:]:
             t0 = time.perf_counter()
