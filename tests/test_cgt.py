@@ -55,16 +55,57 @@ def test_slots_refilled_a_few_at_a_time_give_the_same_hits(teapot, batch, refill
     np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
 
 
-def test_the_last_walks_of_a_two_level_grid_drain_into_fewer_slots_unchanged():
+class _LoopTrips:
+    """Stands in for `jax.lax` in the traversal's module and counts, by the name of its
+    body, the trips each `lax.while_loop` runs (on the device, by a debug callback)."""
+
+    def __init__(self):
+        self.trips = {}
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+    def while_loop(self, cond, body, init):
+        name = body.__name__
+        self.trips.setdefault(name, 0)
+
+        def counted(c):
+            jax.debug.callback(lambda: self.trips.__setitem__(name, self.trips[name] + 1))
+            return body(c)
+        return jax.lax.while_loop(cond, counted, init)
+
+
+def _loop_trips(monkeypatch, *args):
+    """``(hits, stats, {loop body name: trips})`` of `trace_cgt` on ``args``."""
+    from jaxcgt._src import cgt
+    loops = _LoopTrips()
+    with monkeypatch.context() as m:
+        m.setattr(cgt, "lax", loops)
+        hits, stats = trace_cgt(*args)
+        jax.block_until_ready((hits, stats))
+        jax.effects_barrier()
+    return hits, stats, loops.trips
+
+
+@pytest.mark.parametrize("levels", [1, 2])
+def test_the_longest_walks_finish_in_a_drain_loop_of_few_slots(monkeypatch, levels):
+    """With ``drain`` below ``batch``, the slots' loop stops once at most ``drain`` walks
+    are in flight, and a loop over that many slots finishes them: both loops run, the
+    first for fewer trips than it runs alone, and every packet gets the walk (hits and
+    counters) it gets without the drain."""
     import jax.numpy as jnp
     from jaxcgt import CGTConfig
     from scenes_gen import clustered_scene
     v, f = clustered_scene(0, n_objects=12)
-    grid = jaxcgt.build_grid(v, f, levels=2)
+    grid = jaxcgt.build_grid(v, f, levels=levels)
     o, d = camera_rays((-2, -2, -2), (2, 2, 2), 48, P=8)          # framing the cluster
     t0, t1 = jnp.zeros(len(o)), jnp.full(len(o), jnp.inf)
-    a, sa = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, batch=16, refill=8))
-    b, sb = trace_cgt(grid, o, d, t0, t1, CGTConfig(stats=True, batch=16, refill=8, drain=3))
+    a, sa, alone = _loop_trips(monkeypatch, grid, o, d, t0, t1,
+                               CGTConfig(stats=True, batch=16, refill=8, drain=16))
+    b, sb, drained = _loop_trips(monkeypatch, grid, o, d, t0, t1,
+                                 CGTConfig(stats=True, batch=16, refill=8, drain=3))
+    assert "drain_step" not in alone and alone["body"] > 0
+    assert drained["drain_step"] > 0 and drained["body"] < alone["body"]
     np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
     np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
     np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))

@@ -837,8 +837,10 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
         keep = jnp.nonzero(pid >= 0, size=D, fill_value=0)[0]
         pid = jnp.where(jnp.arange(D) < jnp.sum((pid >= 0).astype(jnp.int32)), pid[keep], -1)
         s, st = jax.tree.map(lambda a: a[keep], (s, st))
-        _, _, outs = lax.while_loop(lambda c: jnp.any(c[0] >= 0),
-                                    lambda c: retire(c[0], s, c[1], c[2]), (pid, st, outs))
+
+        def drain_step(c):
+            return retire(c[0], s, c[1], c[2])
+        _, _, outs = lax.while_loop(lambda c: jnp.any(c[0] >= 0), drain_step, (pid, st, outs))
     out_t, out_p, out_st = outs
     return (out_t, out_p), out_fb, out_st
 
