@@ -16,7 +16,7 @@ from jaxcgt._src.devices import TILES, device_loads, device_mesh, tile_order
 
 def test_two_host_devices_are_configured():
     # conftest asks for one CPU device per core (jaxcgt.configure_host_devices)
-    if (os.cpu_count() or 1) < 2 or os.environ.get("JAXCGT_HOST_DEVICES") == "0":
+    if jaxcgt.usable_cores() < 2 or os.environ.get("JAXCGT_HOST_DEVICES") == "0":
         pytest.skip("single core")
     assert jax.local_device_count() >= 2
 
@@ -51,6 +51,63 @@ def test_host_devices_are_an_explicit_call_and_late_calls_say_so():
     r = _python("import jax, jaxcgt; print(jaxcgt.configure_host_devices(), "
                 "jax.local_device_count())", JAX_NUM_CPU_DEVICES="2")
     assert r.stdout.split() == ["None", "2"]        # a count in the environment wins
+
+
+def _cgroups(tmp_path, proc, files):
+    """A fake ``/proc/self/cgroup`` (lines ``proc``) and cgroup tree (``{path: text}``)."""
+    root = tmp_path / "cgroup"
+    for rel, text in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+    (tmp_path / "self").write_text("".join(line + "\n" for line in proc))
+    return dict(root=str(root), proc=str(tmp_path / "self"))
+
+
+def test_a_cgroup_cpu_quota_is_read_from_the_cgroup_and_its_ancestors(tmp_path):
+    from jaxcgt._src.runtime import cgroup_cpu_quota
+    # v2: the tightest of the process's cgroup and its ancestors; "max" is no limit
+    at = _cgroups(tmp_path / "v2", ["0::/user/app"],
+                  {"user/cpu.max": "150000 100000", "user/app/cpu.max": "max 100000"})
+    assert cgroup_cpu_quota(**at) == 1.5
+    # in a cgroup namespace (a container) the process's path is "/": the root's file
+    at = _cgroups(tmp_path / "ns", ["0::/"], {"cpu.max": "200000 100000"})
+    assert cgroup_cpu_quota(**at) == 2.0
+    # v1: the cpu controller's mount; a quota of -1 is no limit
+    at = _cgroups(tmp_path / "v1", ["5:memory:/d", "4:cpu,cpuacct:/d"],
+                  {"cpu,cpuacct/d/cpu.cfs_quota_us": "300000",
+                   "cpu,cpuacct/d/cpu.cfs_period_us": "100000"})
+    assert cgroup_cpu_quota(**at) == 3.0
+    at = _cgroups(tmp_path / "none", ["4:cpu,cpuacct:/d", "0::/"],
+                  {"cpu,cpuacct/d/cpu.cfs_quota_us": "-1",
+                   "cpu,cpuacct/d/cpu.cfs_period_us": "100000", "cpu.max": "max 100000"})
+    assert cgroup_cpu_quota(**at) is None
+    # nothing to read (not Linux, no cgroup file system): no quota
+    assert cgroup_cpu_quota(root=str(tmp_path / "no"), proc=str(tmp_path / "no")) is None
+
+
+def test_usable_cores_are_the_affinity_capped_by_the_quota(monkeypatch):
+    from jaxcgt._src import runtime
+    monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: set(range(64)))
+    monkeypatch.setattr(runtime, "cgroup_cpu_quota", lambda: 1.5)
+    assert jaxcgt.usable_cores() == 2          # a container's --cpus=1.5 on 64 cores
+    monkeypatch.setattr(runtime, "cgroup_cpu_quota", lambda: None)
+    assert jaxcgt.usable_cores() == 64
+    monkeypatch.setattr(runtime, "cgroup_cpu_quota", lambda: 0.2)
+    assert jaxcgt.usable_cores() == 1
+    monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: {3})
+    monkeypatch.setattr(runtime, "cgroup_cpu_quota", lambda: 8.0)
+    assert jaxcgt.usable_cores() == 1          # pinned to one core
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity here")
+def test_host_devices_follow_the_cores_the_process_may_use():
+    """Started on one core (``taskset``, a container's cpuset), a process asks for one XLA
+    device, not one per core of the host."""
+    r = _python("import os, jax, jaxcgt; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+                "print(jaxcgt.usable_cores(), jaxcgt.configure_host_devices(), "
+                "jax.local_device_count())")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["1", "1", "1"]
 
 
 @pytest.mark.parametrize("method, levels", [("cgt", 1), ("dda", 1), ("cgt", 2), ("dda", 2)])

@@ -145,11 +145,12 @@ def test_the_top_scan_width_never_changes_a_hit():
     runs = [jaxcgt.intersect(grid, o, d, stats=True, config=jaxcgt.TraceConfig(
         cgt=jaxcgt.CGTConfig(top_window=w, top_lookahead=k))) for w, k in
         ((1, 1), (8, 8), (32, 16))]
-    for hits, st in runs[1:]:
+    for hits, counts in runs[1:]:
         assert_same_hits(hits, runs[0][0], np.asarray(v[f]), o, d, label="top scan")
         for name in ("cells", "refs", "tested"):
-            np.testing.assert_array_equal(np.asarray(st[name]), np.asarray(runs[0][1][name]))
-    iters = [int(np.sum(np.asarray(st["iterations"]))) for _, st in runs]
+            np.testing.assert_array_equal(np.asarray(counts[name]),
+                                          np.asarray(runs[0][1][name]))
+    iters = [int(np.sum(np.asarray(counts["iterations"]))) for _, counts in runs]
     assert iters[0] > iters[1] >= iters[2]
 
 

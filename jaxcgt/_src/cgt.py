@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from typing import NamedTuple
 
 import jax
@@ -46,6 +45,7 @@ from .grid import CELL_EPS
 from .hits import closest, merge
 from .numerics import divmod_exact, scale_rays
 from .record import finish_hits, raw_hits
+from .runtime import usable_cores
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
                        pick_xyz, ray_dir, split_tris)
 
@@ -860,7 +860,7 @@ def slot_widths(cfg: CGTConfig, cores_per_device: int | None = None):
     """``(batch, refill, drain)`` of ``cfg``, its None fields chosen by the host cores each
     XLA CPU device has to itself (`SLOTS_ONE_CORE`, `SLOTS_SEVERAL_CORES`)."""
     if cores_per_device is None:
-        cores_per_device = (os.cpu_count() or 1) // max(1, len(jax.devices("cpu")))
+        cores_per_device = usable_cores() // max(1, len(jax.devices("cpu")))
     if cfg.batch is None:
         batch, refill, drain = SLOTS_SEVERAL_CORES if cores_per_device >= 2 else SLOTS_ONE_CORE
     else:

@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 from .animate import AnimationRenderer
 from .animation import Animation
 from .config import RenderConfig, resolve
-from .runtime import DEVICE_COUNT_ENV, cache_environment
+from .runtime import DEVICE_COUNT_ENV, cache_environment, usable_cores
 from .image import PNG_LEVEL, check_video_path, write_video
 from .scenes import animation_by_name
 
@@ -234,7 +234,7 @@ def farm(scene, frames_dir, *, frames: int | None = None, width: int = 256,
                 if scheduler is None:
                     cluster = local_cluster(workers, devices_per_worker)
                 client = Client(cluster if cluster is not None else scheduler)
-                fits = devices_per_worker == 1 and workers <= len(os.sched_getaffinity(0))
+                fits = devices_per_worker == 1 and workers <= usable_cores()
                 if cluster is not None and (pin if pin is not None else fits):
                     client.run(_pin_worker)
             nworkers = len(client.scheduler_info().get("workers", {})) or nworkers

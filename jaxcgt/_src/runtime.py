@@ -16,6 +16,7 @@ session from crashing in XLA compilation once it has loaded too many executables
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 
@@ -23,14 +24,94 @@ import jax
 import numpy as np
 
 __all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
-           "cache_dir", "cache_environment", "relieve_memory_maps", "memory_maps", "max_map_count"]
+           "usable_cores", "cache_dir", "cache_environment", "relieve_memory_maps", "memory_maps", "max_map_count"]
 
 #: the environment variable JAX reads its CPU device count from (children inherit it)
 DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"
 
 
+def usable_cores() -> int:
+    """The cores this process can keep busy: its CPU affinity, capped by the CPU quota of
+    its cgroup (a container's ``--cpus``, a Kubernetes CPU limit), at least 1.
+
+    `os.cpu_count` counts the host's cores: in a container limited to 2 CPUs on a 64-core
+    host it would ask for 64 XLA devices, each with its own traversal loop, on 2 CPUs'
+    worth of time."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):            # no affinity on this platform
+        n = os.cpu_count() or 1
+    quota = cgroup_cpu_quota()
+    if quota is not None:
+        n = min(n, math.ceil(quota))
+    return max(1, n)
+
+
+def cgroup_cpu_quota(root: str = "/sys/fs/cgroup", proc: str = "/proc/self/cgroup"):
+    """The tightest CPU quota, in CPUs, of this process's cgroup and its ancestors (cgroup
+    v2 ``cpu.max``, or v1 ``cpu.cfs_quota_us / cpu.cfs_period_us``); None where there is
+    none or it cannot be read (not Linux, no cgroup file system)."""
+    try:
+        with open(proc) as f:
+            entries = [line.strip().split(":", 2) for line in f]
+    except OSError:
+        return None
+    quotas = []
+    for entry in entries:
+        if len(entry) != 3:
+            continue
+        _, controllers, path = entry
+        if controllers == "":                    # v2: one hierarchy
+            bases, read = [root], _cpu_max
+        elif "cpu" in controllers.split(","):    # v1: the cpu controller's own mount
+            bases, read = [os.path.join(root, controllers), os.path.join(root, "cpu")], _cfs
+        else:
+            continue
+        parts = [p for p in path.split("/") if p]
+        for base in bases:
+            # the cgroup and each ancestor (in a cgroup namespace the path is "/")
+            for k in range(len(parts), -1, -1):
+                q = read(os.path.join(base, *parts[:k]))
+                if q is not None:
+                    quotas.append(q)
+    return min(quotas) if quotas else None
+
+
+def _read(path: str):
+    try:
+        with open(path) as f:
+            return f.read().split()
+    except OSError:
+        return None
+
+
+def _cpu_max(folder: str):
+    """A v2 ``cpu.max`` (``"max 100000"`` or ``"<quota> <period>"``) in CPUs, or None."""
+    words = _read(os.path.join(folder, "cpu.max"))
+    if not words or words[0] == "max":
+        return None
+    return _ratio(words[0], words[1] if len(words) > 1 else "100000")
+
+
+def _cfs(folder: str):
+    """A v1 CFS quota in CPUs (a quota of -1: none), or None."""
+    quota = _read(os.path.join(folder, "cpu.cfs_quota_us"))
+    period = _read(os.path.join(folder, "cpu.cfs_period_us"))
+    if not quota or not period:
+        return None
+    return _ratio(quota[0], period[0])
+
+
+def _ratio(quota: str, period: str):
+    try:
+        q, p = int(quota), int(period)
+    except ValueError:
+        return None
+    return q / p if q > 0 and p > 0 else None
+
+
 def configure_host_devices(count: int | None = None) -> int | None:
-    """Ask XLA for ``count`` CPU devices: one per core by default (or
+    """Ask XLA for ``count`` CPU devices: one per core by default (`usable_cores`; or
     ``$JAXCGT_HOST_DEVICES``; ``0`` there opts out, and so does a count already given in
     ``$JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS``). Returns the count asked for, or None when
     left to the environment.
@@ -45,7 +126,7 @@ def configure_host_devices(count: int | None = None) -> int | None:
         if (want == "0" or os.environ.get(DEVICE_COUNT_ENV)
                 or "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")):
             return None
-        count = int(want) if want.isdigit() else (os.cpu_count() or 1)
+        count = int(want) if want.isdigit() else usable_cores()
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"count must be a positive int, got {count!r}")
     count = int(count)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import jax
@@ -81,7 +80,7 @@ def main(argv=None):
         return save_and_check(result, a.json, [])
     if a.watertight:
         rows = bench_watertight(a.watertight, a.runs or 2)
-        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+        print(f"Machine: {machine()['cpu']}, {machine()['cores']} cores; "
               f"{len(jax.local_devices())} XLA devices\n")
         print(markdown_watertight(rows))
         return save_and_check({"machine": machine(), "watertight": rows}, a.json, rows)
@@ -91,7 +90,7 @@ def main(argv=None):
         res = bench_incoherent((a.scenes or "bunny").split(",")[0], a.incoherent, a.runs or 3)
         if res is None:
             raise SystemExit("jaxcgt bench: --incoherent needs the shared scenes")
-        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+        print(f"Machine: {machine()['cpu']}, {machine()['cores']} cores; "
               f"{len(jax.local_devices())} XLA devices\n")
         print(markdown_incoherent(res))
         return save_and_check({"machine": machine(), "incoherent": res}, a.json,
@@ -101,7 +100,7 @@ def main(argv=None):
     if a.gradients:
         rows = bench_gradients(a.gradients.split(","), a.width or 256, a.height or 256,
                                a.runs or 3)
-        print(f"Machine: {machine()['cpu']}, {os.cpu_count()} cores; "
+        print(f"Machine: {machine()['cpu']}, {machine()['cores']} cores; "
               f"{len(jax.local_devices())} XLA devices\n")
         print(markdown_gradients(rows))
         return save_and_check({"machine": machine(), "gradients": rows}, a.json, rows)

@@ -15,6 +15,7 @@ import numpy as np
 
 from .._src.mesh import Mesh, load_mesh
 from .._src.query import intersect
+from .._src.runtime import usable_cores
 from .._src.scenes import (BUILTIN_ANIMATIONS, builtin_scene, icosphere, shared_animation,
                            shared_root)
 
@@ -68,7 +69,9 @@ def machine():
                     break
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    # cores: what this process can use (`usable_cores`); host_cores: the host's
+    return {"cpu": cpu, "cores": usable_cores(), "host_cores": os.cpu_count(),
+            "python": platform.python_version(),
             "jax": jax.__version__, "numpy": np.__version__, "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
