@@ -41,7 +41,10 @@ from ._src.scenes import (BUILTIN_ANIMATIONS, BUILTIN_SCENES, SHARED_ANIMATIONS,
                           animation_by_name, builtin_animation, builtin_scene, checker_texture,
                           default_camera, icosphere, scene_camera, shared_animation,
                           shared_root)
-from ._src.shading import Surface, shade, shadow_rays, surface, texture_lookup
+from ._src.shading import Surface
+from ._src.shading import public_shade as shade, public_shadow_rays as shadow_rays
+from ._src.shading import public_surface as surface
+from ._src.shading import public_texture_lookup as texture_lookup
 from ._src.triangle import intersect_triangles
 
 __version__ = "0.1.0"

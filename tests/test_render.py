@@ -6,9 +6,11 @@ import sys
 import numpy as np
 import jax
 import jax.numpy as jnp
+import pytest
 from PIL import Image
 
 import jaxcgt
+from conftest import count_compiles
 from jaxcgt._src import devices as devs
 
 
@@ -54,6 +56,34 @@ def test_render_sphere_shape_and_content(tmp_path):
     jaxcgt.save_image(path, img)
     with Image.open(path) as im:
         assert im.size == (40, 30)
+
+
+@pytest.mark.parametrize("P, size", [(8, (48, 40)), (4, (37, 29)), (16, (64, 64))])
+def test_eye_light_image_is_its_formula_on_any_number_of_devices(P, size):
+    """``render(mesh_or_grid, camera)``: 0.8 grey times ``0.15 + 0.85 |cos|`` of the hit
+    triangle's normal with the view ray, the background at a miss; the same bits on one
+    device as over all of them (the image is shaded on each device's rows in fixed
+    chunks), and made by one program."""
+    mesh = jaxcgt.builtin_scene("marbles")
+    cam = jaxcgt.default_camera(mesh)
+    grid = jaxcgt.build_grid(mesh)
+    W, H = size
+    img = np.asarray(jaxcgt.render(grid, cam, W, H, packet_size=P))
+    one = np.asarray(jaxcgt.render(grid, cam, W, H, packet_size=P, devices=1))
+    np.testing.assert_array_equal(img, one)
+    o, d = cam.rays(W, H, P)
+    prim = np.asarray(jaxcgt.untile(jaxcgt.intersect(grid, o, d, packet_size=P).prim, W, H, P))
+    dirs = np.asarray(jaxcgt.untile(d, W, H, P), np.float64)
+    tri = np.asarray(grid.tris, np.float64)[np.maximum(prim, 0)]
+    n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    cos = np.abs(np.sum(n * dirs, -1)) / (np.linalg.norm(n, axis=-1) * np.linalg.norm(dirs, axis=-1))
+    want = np.where((prim >= 0)[..., None], 0.8 * (0.15 + 0.85 * cos)[..., None],
+                    np.array([0.1, 0.1, 0.12]))
+    assert (prim >= 0).any() and (prim < 0).any()
+    np.testing.assert_allclose(img, want, atol=2e-6)
+    with count_compiles() as n_compiled:
+        jaxcgt.render(grid, cam, W, H, packet_size=P)
+    assert n_compiled[0] == 0
 
 
 def test_methods_render_identically():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import jaxcgt
-from conftest import shared_scene
+from conftest import count_compiles, shared_scene
 from reference import pair_test
 
 W = H = 32
@@ -327,3 +327,33 @@ def test_a_surface_refuses_a_face_table_of_the_wrong_kind():
     a = jaxcgt.surface(scene, verts, o, d, prim, table=full)
     b = jaxcgt.surface(scene, verts, o, d, prim)
     np.testing.assert_array_equal(np.asarray(a.uv), np.asarray(b.uv))
+
+
+def test_the_public_shading_functions_are_compiled_programs():
+    """`jaxcgt.surface`, `shade`, `shadow_rays` and `texture_lookup` run as compiled
+    programs (op by op, the three of a 1024x1024 frame took 711 ms against 180): the
+    values of the plain functions, and nothing compiled again for the same shapes."""
+    import jax
+    from jaxcgt._src import shading
+    anim = jaxcgt.builtin_animation("marbles")
+    scene, frame = anim.scene, anim.frame(0.0)
+    grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+    o, d = frame.camera.rays(32, 24, 8)
+    prim = jaxcgt.intersect(grid, o, d).prim
+    assert int(np.sum(np.asarray(prim) >= 0)) > 100
+
+    def both(public, plain, *args, **kw):
+        a, b = public(*args, **kw), plain(*args, **kw)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
+        with count_compiles() as n:
+            public(*args, **kw)
+        assert n[0] == 0
+        return a
+    surf = both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim)
+    both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim,
+         geometric_only=True)
+    both(jaxcgt.shade, shading.shade, scene, surf, d, frame.lights)
+    both(jaxcgt.shadow_rays, shading.shadow_rays, surf, frame.lights, 1.0, packet=64)
+    both(jaxcgt.texture_lookup, shading.texture_lookup, scene.materials, surf.material,
+         surf.uv)

@@ -37,7 +37,7 @@ from .runtime import relieve_memory_maps
 from .query import run_query, trace
 from .scene import (Frame, Lights, Material, Scene, check_lights, check_scene, headlight,
                     make_scene)
-from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
+from .shading import (combine, eye_light_prim, face_table, shade_eye_light_scene,
                       shade_terms, shadow_directions, shadow_ends, surface)
 from .visibility import attach
 
@@ -444,6 +444,17 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("width", "height", "packet", "chunk",
+                                             "devmesh"))
+def _eye_light_image(grid, d, prim, width, height, packet, chunk=None, devmesh=None):
+    """A bare grid's eye-light image from its hits (tile order) in one program: shaded a
+    chunk of rows at a time on the rows each device holds (`by_pixel`, as a frame's pixel
+    pass), then untiled. Run eagerly, op by op on whole arrays, the shading took 87-99 ms
+    of a 1024x1024 Marbles image whose traversal took 32-35 ms."""
+    rgb = by_pixel(eye_light_prim, chunk, devmesh, (grid,), (d, prim), miss=1)
+    return untile(rgb, width, height, packet)
+
+
 def _alongside(tree, like):
     """``tree`` with its committed arrays copied onto the devices ``like`` (a traversal's
     or a frame's result) is split over, when several (see `on_mesh`)."""
@@ -506,5 +517,7 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     # the checks and traversal of `intersect`, without the winners' record (the eye light
     # needs only which triangle each ray hit)
     hits = run_query(grid, o, d, 0.0, jnp.inf, "raise", config, False, record=False)[0]
-    rgb = shade_eye_light(_alongside(grid, hits.prim), d, hits)
-    return untile(rgb, width, height, config.packet_size)
+    P = config.packet_size
+    chunk, devmesh = _frame_pixel_plan(o.shape[0], grid, (o, camera), config.devices, P * P)
+    grid = _alongside(grid, hits.prim) if devmesh is None else on_mesh(grid, devmesh)
+    return _eye_light_image(grid, d, hits.prim, width, height, P, chunk, devmesh)

@@ -336,6 +336,28 @@ def shade_eye_light_scene(scene, surf: Surface, directions):
 def shade_eye_light(grid, directions, hits, color=(0.8, 0.8, 0.8),
                     background=(0.1, 0.1, 0.12)):
     """The same eye light for a bare grid's hits (no scene: one grey ``color``)."""
-    tri = grid.tris[jnp.maximum(hits.prim, 0)]
+    return eye_light_prim(grid, directions, hits.prim, color, background)
+
+
+def eye_light_prim(grid, directions, prim, color=(0.8, 0.8, 0.8),
+                   background=(0.1, 0.1, 0.12)):
+    """`shade_eye_light` from the hits' triangle ids ``prim`` alone (-1: a miss)."""
+    tri = grid.tris[jnp.maximum(prim, 0)]
     n = safe_normalize(jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-    return _eye_light(jnp.asarray(color, jnp.float32), n, directions, hits.hit, background)
+    return _eye_light(jnp.asarray(color, jnp.float32), n, directions, prim >= 0, background)
+
+
+# ---- the public entry points -----------------------------------------------------------
+# A notebook calls these eagerly, where JAX runs them op by op on whole arrays: the surface
+# record, shading and shadow rays of a 1024x1024 Marbles frame took 711 ms that way and 14
+# ms as one program. The library's own stages call the plain functions above inside their
+# programs.
+
+#: `surface`, compiled (once per shape and ``geometric_only``)
+public_surface = jax.jit(surface, static_argnames=("geometric_only",))
+#: `shade`, compiled
+public_shade = jax.jit(shade)
+#: `shadow_rays`, compiled (once per shape and ``packet``)
+public_shadow_rays = jax.jit(shadow_rays, static_argnames=("packet",))
+#: `texture_lookup`, compiled
+public_texture_lookup = jax.jit(texture_lookup)
