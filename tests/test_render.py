@@ -76,7 +76,8 @@ def test_eye_light_image_is_its_formula_on_any_number_of_devices(P, size):
     dirs = np.asarray(jaxcgt.untile(d, W, H, P), np.float64)
     tri = np.asarray(grid.tris, np.float64)[np.maximum(prim, 0)]
     n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
-    cos = np.abs(np.sum(n * dirs, -1)) / (np.linalg.norm(n, axis=-1) * np.linalg.norm(dirs, axis=-1))
+    norms = np.linalg.norm(n, axis=-1) * np.linalg.norm(dirs, axis=-1)
+    cos = np.abs(np.sum(n * dirs, -1)) / norms
     want = np.where((prim >= 0)[..., None], 0.8 * (0.15 + 0.85 * cos)[..., None],
                     np.array([0.1, 0.1, 0.12]))
     assert (prim >= 0).any() and (prim < 0).any()

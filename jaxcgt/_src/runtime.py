@@ -24,7 +24,8 @@ import jax
 import numpy as np
 
 __all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
-           "usable_cores", "cache_dir", "cache_environment", "relieve_memory_maps", "memory_maps", "max_map_count"]
+           "usable_cores", "cgroup_cpu_quota", "cache_dir", "cache_environment",
+           "relieve_memory_maps", "memory_maps", "max_map_count"]
 
 #: the environment variable JAX reads its CPU device count from (children inherit it)
 DEVICE_COUNT_ENV = "JAX_NUM_CPU_DEVICES"

@@ -349,9 +349,9 @@ def eye_light_prim(grid, directions, prim, color=(0.8, 0.8, 0.8),
 
 # ---- the public entry points -----------------------------------------------------------
 # A notebook calls these eagerly, where JAX runs them op by op on whole arrays: the surface
-# record, shading and shadow rays of a 1024x1024 Marbles frame took 711 ms that way and 14
-# ms as one program. The library's own stages call the plain functions above inside their
-# programs.
+# record, shading and shadow rays of a 1024x1024 Marbles frame took 740-786 ms that way and
+# 187-199 ms as these three programs (BENCHMARKS.md, 2026-12-24). The library's own stages
+# call the plain functions above inside their programs.
 
 #: `surface`, compiled (once per shape and ``geometric_only``)
 public_surface = jax.jit(surface, static_argnames=("geometric_only",))
