@@ -58,6 +58,23 @@ def test_render_sphere_shape_and_content(tmp_path):
         assert im.size == (40, 30)
 
 
+def test_camera_rays_are_the_rays_a_frame_traces():
+    """`Camera.rays` is one compiled program per image size, the one a frame runs: a
+    user's rays are the frame's bit for bit (made op by op they differed in the last bit
+    of some directions), and a second call compiles nothing."""
+    from jaxcgt._src.render import _primary
+    mesh = jaxcgt.builtin_scene("marbles")
+    cam = jaxcgt.default_camera(mesh)
+    for W, H, P in ((48, 40, 8), (37, 29, 4), (64, 48, 16)):
+        o, d = cam.rays(W, H, P)
+        po, pd = _primary(cam, W, H, P)
+        np.testing.assert_array_equal(np.asarray(o), np.asarray(po))
+        np.testing.assert_array_equal(np.asarray(d), np.asarray(pd))
+        with count_compiles() as n:
+            cam.rays(W, H, P)
+        assert n[0] == 0
+
+
 @pytest.mark.parametrize("P, size", [(8, (48, 40)), (4, (37, 29)), (16, (64, 64))])
 def test_eye_light_image_is_its_formula_on_any_number_of_devices(P, size):
     """``render(mesh_or_grid, camera)``: 0.8 grey times ``0.15 + 0.85 |cos|`` of the hit

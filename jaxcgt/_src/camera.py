@@ -61,10 +61,7 @@ class Camera:
         """
         if width < 1 or height < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
-        P = packet_size
-        hp, wp = padded_size(width, height, P)
-        yy, xx = pixel_order(hp, wp, P)
-        return self.rays_at(xx + 0.5, yy + 0.5, width, height)
+        return _rays(self, int(width), int(height), int(packet_size))
 
     def image_plane(self, width: int, height: int):
         """``(tan(fov / 2), aspect)``: the image plane's half height at unit distance, and
@@ -128,6 +125,17 @@ def bad_camera(camera):
               & jnp.all(jnp.isfinite(up)) & jnp.isfinite(camera.fov))
     no_view = (norm(fwd) == 0) | (norm(jnp.cross(fwd, up)) <= 1e-6 * norm(fwd) * norm(up))
     return ~(finite & (camera.fov > 0) & (camera.fov < 180)) | no_view
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "packet_size"))
+def _rays(camera, width, height, packet_size):
+    """`Camera.rays` as one program (one per image size), the one a frame's primary rays
+    run in (`render._primary`), so a user's rays are the frame's bit for bit: run eagerly,
+    op by op, a 1024x1024 image's rays took 29-38 ms against 1.4-8.4 compiled, and their
+    directions differed from the frame's in the last bit."""
+    hp, wp = padded_size(width, height, packet_size)
+    yy, xx = pixel_order(hp, wp, packet_size)
+    return camera.rays_at(xx + 0.5, yy + 0.5, width, height)
 
 
 def pixel_order(hp: int, wp: int, P: int):
