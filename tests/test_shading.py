@@ -331,8 +331,9 @@ def test_a_surface_refuses_a_face_table_of_the_wrong_kind():
 
 def test_the_public_shading_functions_are_compiled_programs():
     """`jaxcgt.surface`, `shade`, `shadow_rays` and `texture_lookup` run as compiled
-    programs (op by op, the three of a 1024x1024 frame took 711 ms against 180): the
-    values of the plain functions, and nothing compiled again for the same shapes."""
+    programs (op by op, the first three took 740-786 ms for a 1024x1024 frame, compiled
+    187-199): the values of the plain functions, and nothing compiled again for the same
+    shapes."""
     import jax
     from jaxcgt._src import shading
     anim = jaxcgt.builtin_animation("marbles")
