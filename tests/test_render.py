@@ -62,14 +62,21 @@ def test_camera_rays_are_the_rays_a_frame_traces():
     """`Camera.rays` is one compiled program per image size, the one a frame runs: a
     user's rays are the frame's bit for bit (made op by op they differed in the last bit
     of some directions), and a second call compiles nothing."""
-    from jaxcgt._src.render import _primary
+    from jaxcgt._src.render import _primary, _primary_split
+    from jax.sharding import NamedSharding, PartitionSpec
     mesh = jaxcgt.builtin_scene("marbles")
     cam = jaxcgt.default_camera(mesh)
+    # frames over several devices make their rays split over them
+    devmesh = devs.device_mesh("all")
     for W, H, P in ((48, 40, 8), (37, 29, 4), (64, 48, 16)):
         o, d = cam.rays(W, H, P)
-        po, pd = _primary(cam, W, H, P)
-        np.testing.assert_array_equal(np.asarray(o), np.asarray(po))
-        np.testing.assert_array_equal(np.asarray(d), np.asarray(pd))
+        made = [_primary(cam, W, H, P)]
+        if devmesh is not None and len(o) % devmesh.size == 0:
+            split = _primary_split(NamedSharding(devmesh, PartitionSpec("rays")))
+            made.append(split(cam, W, H, P))
+        for po, pd in made:
+            np.testing.assert_array_equal(np.asarray(o), np.asarray(po))
+            np.testing.assert_array_equal(np.asarray(d), np.asarray(pd))
         with count_compiles() as n:
             cam.rays(W, H, P)
         assert n[0] == 0

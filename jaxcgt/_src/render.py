@@ -37,7 +37,7 @@ from .runtime import relieve_memory_maps
 from .query import run_query, trace
 from .scene import (Frame, Lights, Material, Scene, check_lights, check_scene, headlight,
                     make_scene)
-from .shading import (combine, eye_light_prim, face_table, shade_eye_light_scene,
+from .shading import (combine, face_table, shade_eye_light, shade_eye_light_scene,
                       shade_terms, shadow_directions, shadow_ends, surface)
 from .visibility import attach
 
@@ -451,7 +451,7 @@ def _eye_light_image(grid, d, prim, width, height, packet, chunk=None, devmesh=N
     chunk of rows at a time on the rows each device holds (`by_pixel`, as a frame's pixel
     pass), then untiled. Run eagerly, op by op on whole arrays, the shading took 87-99 ms
     of a 1024x1024 Marbles image whose traversal took 32-35 ms."""
-    rgb = by_pixel(eye_light_prim, chunk, devmesh, (grid,), (d, prim), miss=1)
+    rgb = by_pixel(shade_eye_light, chunk, devmesh, (grid,), (d, prim), miss=1)
     return untile(rgb, width, height, packet)
 
 

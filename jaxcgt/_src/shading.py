@@ -333,15 +333,10 @@ def shade_eye_light_scene(scene, surf: Surface, directions):
                       surf.hit, scene.background)
 
 
-def shade_eye_light(grid, directions, hits, color=(0.8, 0.8, 0.8),
+def shade_eye_light(grid, directions, prim, color=(0.8, 0.8, 0.8),
                     background=(0.1, 0.1, 0.12)):
-    """The same eye light for a bare grid's hits (no scene: one grey ``color``)."""
-    return eye_light_prim(grid, directions, hits.prim, color, background)
-
-
-def eye_light_prim(grid, directions, prim, color=(0.8, 0.8, 0.8),
-                   background=(0.1, 0.1, 0.12)):
-    """`shade_eye_light` from the hits' triangle ids ``prim`` alone (-1: a miss)."""
+    """The same eye light for a bare grid's hits, triangle ids ``prim`` (-1: a miss; no
+    scene: one grey ``color``)."""
     tri = grid.tris[jnp.maximum(prim, 0)]
     n = safe_normalize(jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     return _eye_light(jnp.asarray(color, jnp.float32), n, directions, prim >= 0, background)
