@@ -138,6 +138,37 @@ def test_hit_points_and_normals_match_the_reference(kind):
         assert np.all(out[name][~hit] == 0)
 
 
+def test_a_large_batch_gets_the_surface_small_batches_get(sphere):
+    """From `query.REFINE_ROWS` rays on, the surface is computed a chunk of rows at a time
+    on every device, chunks without a hit at a fraction of the cost; it is the surface of
+    the same rays queried in small batches (whole arrays), on any number of devices, and
+    a second batch in the same bucket compiles nothing."""
+    _, grid = sphere
+    n = 70_000                                        # padded to 98,304: 24 chunks
+    o, d = _rays(n, seed=5)
+    o[:20_000] *= 4 / np.linalg.norm(o[:20_000], axis=1, keepdims=True)
+    d[:20_000] = o[:20_000]                           # away: the first chunks all miss
+    big = jaxcgt.intersect(grid, o, d, surface=True).numpy()
+    small = [jaxcgt.intersect(grid, o[i:i + 17_500], d[i:i + 17_500], surface=True).numpy()
+             for i in range(0, n, 17_500)]
+    hit = big["hit"]
+    assert 0 < hit[20_000:].mean() < 1 and not hit[:20_000].any()
+    for name, a in big.items():
+        b = np.concatenate([s[name] for s in small])
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    for name in ("point", "normal", "geometric_normal"):
+        assert np.all(big[name][~hit] == 0) and np.all(np.isfinite(big[name]))
+    one = jaxcgt.intersect(grid, o, d, surface=True, devices=1).numpy()
+    for name, a in big.items():
+        np.testing.assert_array_equal(a, one[name], err_msg=name)
+    with count_compiles() as compiles:
+        jaxcgt.intersect(grid, *_rays(90_000, seed=6), surface=True)
+    assert compiles[0] == 0
+
+
 def _per_ray(h):
     """A value per ray from every differentiable output (0 at a miss)."""
     t = jnp.where(h.hit, h.t, 0.0)

@@ -154,7 +154,8 @@ def moller_trumbore(tri, o, d, reciprocal=None):
     return _dot(e2, qvec) * inv, _dot(tvec, pvec) * inv, _dot(d, qvec) * inv, e1, e2
 
 
-def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = False) -> Hits:
+def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = False,
+                        normals=None) -> Hits:
     """``hits`` (found by a traversal on non-differentiated inputs) with ``t, u, v``
     differentiable with respect to ``origins``, ``directions`` and the grid's vertices, by
     re-intersecting each winner (Moller-Trumbore): the values stay the traversal's
@@ -162,7 +163,8 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
     ``point`` (``o + t d``), the unit ``geometric_normal`` (``e1 x e2`` of the face's own
     vertex order) and the ``normal`` interpolated from area-weighted vertex normals (when
     the grid knows its mesh's faces; else the geometric one), all ``0`` at a miss, where
-    every derivative is ``0``."""
+    every derivative is ``0``. ``normals``: the mesh's `mesh.vertex_normals`, when computed
+    already (for rays a chunk at a time)."""
     hit = hits.hit
     h3 = hit[:, None]
     tri, o, d = stand_in(hit, winner_triangles(grid, hits.prim), origins, directions)
@@ -182,7 +184,7 @@ def differentiable_hits(grid, origins, directions, hits: Hits, surface: bool = F
     point = jnp.where(h3, o + tt * d, 0.0)
     ng = safe_normalize(jnp.cross(e1, e2))
     if grid.faces is not None and grid.vertices is not None:
-        vn = vertex_normals(grid.vertices, grid.faces)
+        vn = vertex_normals(grid.vertices, grid.faces) if normals is None else normals
         corner = vn[grid.faces[jnp.maximum(hits.prim, 0)]]            # (N, 3, 3)
         corner = jnp.where(hit[:, None, None], corner, ng[:, None, :])
         w = jnp.stack([1.0 - u - v, u, v], axis=-1)[..., None]
