@@ -1,7 +1,8 @@
 """The watertight ray/triangle test."""
 
-import numpy as np
+import jax
 import jax.numpy as jnp
+import numpy as np
 import trimesh
 
 import jaxcgt
@@ -22,6 +23,20 @@ def test_miss_is_inf_and_respects_interval():
     assert jnp.isinf(jaxcgt.intersect_triangles(o, d, tri, tmax=1.9)[0])
     assert jnp.isinf(jaxcgt.intersect_triangles(o, d, tri, tmin=2.1)[0])
     assert jaxcgt.intersect_triangles(o, d, tri, tmin=2.0, tmax=2.0)[0] == 2.0
+
+
+def test_is_one_program_per_shape_and_differentiable():
+    """Compiled: a second batch of the same shapes (and other intervals) compiles nothing,
+    and ``t`` has the derivative of a plane's distance."""
+    from conftest import count_compiles
+    tri = jnp.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    d = jnp.array([0, 0, -1.0])
+    jaxcgt.intersect_triangles(jnp.array([0.25, 0.25, 2.0]), d, tri)
+    with count_compiles() as n:
+        t, _, _ = jaxcgt.intersect_triangles(jnp.array([0.5, 0.25, 3.0]), d, tri, 0.5, 9.0)
+    assert n[0] == 0 and t == 3.0
+    dt = jax.grad(lambda z: jaxcgt.intersect_triangles(jnp.array([0.2, 0.2, z]), d, tri)[0])
+    np.testing.assert_allclose(dt(2.0), 1.0, rtol=1e-6)
 
 
 def test_degenerate_triangle_never_hit():

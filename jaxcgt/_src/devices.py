@@ -100,6 +100,13 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     hashable keyword arguments) returns a pytree of per-ray ``(N, ...)`` arrays or
     per-packet ``(ceil(N / multiple), ...)`` arrays.
 
+    Results come back split over the devices in ray order (when their rows divide
+    evenly), not copied to each: what a user computes from them then runs on each
+    device's rows once. Copied (XLA's choice after the packets' regrouping), every op of
+    a notebook's `surface`, `shade` and `shadow_rays` on 1M Marbles hits ran on both
+    devices, the whole batch each: 109-118, 69-78 and 8-12 ms against 53-58, 35-39 and
+    4-5 split.
+
     Inside a caller's trace (jit, vmap, grad) the default is one device: a multi-device
     program inside someone else's computation would make its devices wait on each other,
     and a failing result-code check on one of them would leave the others waiting forever.
@@ -180,6 +187,8 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
         a = a[:n] if per_ray else a[:npk]
         if replicate:
             a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec()))
+        elif a.shape[0] % ndev == 0:   # split, not copied to every device (see below)
+            a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, spec))
         return a
     return jax.tree.map(trim, out)
 
