@@ -126,6 +126,27 @@ def test_sharded_equals_single_device_bit_for_bit(method, levels):
     np.testing.assert_array_equal(np.asarray(occ1), np.asarray(occ))
 
 
+def test_hits_come_back_split_over_the_devices_in_ray_order():
+    """Not copied to every device: what a user computes from them then runs on each
+    device's rows once (copied, a notebook's `surface` of 1M hits took twice as long)."""
+    if jax.local_device_count() < 2:
+        pytest.skip("one device")
+    anim = jaxcgt.builtin_animation("marbles")
+    scene, frame = anim.scene, anim.frame(0.5)
+    grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+    o, d = frame.camera.rays(64, 64, 8)                     # 4,096 rays: a bucket, no padding
+    hits = jaxcgt.intersect(grid, o, d)
+    for a in (hits.t, hits.prim, hits.u, hits.v):
+        assert a.sharding.spec == jax.sharding.PartitionSpec("rays")
+        assert len(a.sharding.device_set) == jax.local_device_count()
+    surf = jaxcgt.surface(scene, frame.vertices, o, d, hits.prim)
+    assert len(surf.position.sharding.device_set) == jax.local_device_count()
+    here = jaxcgt.surface(scene, frame.vertices, o, d, np.asarray(hits.prim))
+    assert np.asarray(surf.hit).any()
+    for a, b in zip(jax.tree.leaves(surf), jax.tree.leaves(here)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
 def test_per_packet_stats_follow_their_packets():
     anim = jaxcgt.builtin_animation("hand")
     frame = anim.frame(0.0)
