@@ -207,6 +207,30 @@ def test_intersect_reverse_mode_equals_forward_mode_and_finite_differences(spher
         np.testing.assert_allclose(fwd[keep], fd[keep], rtol=2e-2, atol=2e-2, err_msg=name)
 
 
+def test_intersect_of_traced_rays_is_one_program(sphere, monkeypatch):
+    """Under ``jax.grad`` without ``jax.jit`` a query runs as one compiled program
+    (`query._intersect_program`), with a user's ``jax.jit``'s derivatives, and a second
+    call compiles nothing."""
+    from jaxcgt._src import query
+    _, grid = sphere
+    calls = []
+    program = query._intersect_program
+    monkeypatch.setattr(query, "_intersect_program",
+                        lambda *a, **k: (calls.append(1), program(*a, **k))[1])
+    o, d = (jnp.asarray(x) for x in _rays(300, seed=7))
+    f = jax.grad(lambda o: jnp.sum(_per_ray(jaxcgt.intersect(grid, o, d, surface=True))))
+    g = f(o)
+    assert calls == [1] and np.any(np.asarray(g) != 0)
+    jaxcgt.intersect(grid, o, d)                                  # concrete: not traced
+    assert calls == [1]
+    np.testing.assert_allclose(np.asarray(g), np.asarray(jax.jit(f)(o)), rtol=1e-5,
+                               atol=1e-5)
+    moved = np.asarray(o) + 0.01
+    with count_compiles() as compiles:
+        f(moved)
+    assert compiles[0] == 0
+
+
 def test_intersect_gradients_under_jit_and_vmap(sphere):
     tm, grid = sphere
     F = jnp.asarray(tm.faces, jnp.int32)

@@ -421,9 +421,25 @@ def intersect(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),
     relieve_memory_maps()
     config = resolve(TraceConfig, config, method=method, packet_size=packet_size,
                      devices=devices, tiles=tiles, mailbox=mailbox, cull=cull)
+    if traced(grid, origins, directions, tmin, tmax):
+        return _intersect_program(grid, origins, directions, tmin, tmax, errors, config,
+                                  stats, surface)
+    return _intersect(grid, origins, directions, tmin, tmax, errors, config, stats, surface)
+
+
+def _intersect(grid, origins, directions, tmin, tmax, errors, config, stats, surface):
+    """`intersect` once its options are resolved."""
     hits, st, code = run_query(grid, origins, directions, tmin, tmax, errors, config,
                                False, stats, surface)
     return _finish(code, errors, *((hits, st) if stats else (hits,)))
+
+
+#: `intersect` of traced inputs (``jax.grad``, ``jvp``, ``vmap`` without ``jax.jit``) as
+#: one program: run as the traversal's and the refine's programs with the glue between
+#: them op by op (its derivatives too), ``jax.grad`` of 16K Marbles camera rays'
+#: distances and normals took 17-19 ms, now 11 (262K rays: 72-94 ms either way)
+_intersect_program = jax.jit(_intersect, static_argnames=("errors", "config", "stats",
+                                                          "surface"))
 
 
 def occluded(grid: Grid, origins, directions, *, tmin=0.0, tmax=float("inf"),

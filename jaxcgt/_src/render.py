@@ -393,6 +393,25 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     relieve_memory_maps()
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
+    if _as_program(scene, frame, grid, timings):
+        return _frame_program(scene, frame, int(width), int(height), config, grid,
+                              errors=errors)
+    return _frame(scene, frame, width, height, config, grid, timings, grid_kwargs, errors)
+
+
+def _as_program(scene, frame, grid, timings=None) -> bool:
+    """Whether a frame is rendered as one compiled program (`_frame_program`): when its
+    inputs are traced (``jax.grad``, ``jvp``, ``vmap`` called without ``jax.jit``) and its
+    grid is given. Else the stages' own programs run with the glue between them op by op,
+    the derivatives' as well: ``jax.grad`` of a 128x128 Toys frame's mean took 462-490 ms
+    that way and takes 58-61 as one program (512x512: 650-707 against 220-336), and its
+    first call compiled for 30-32 s against 14-15."""
+    return timings is None and grid is not None and traced(scene, frame, grid)
+
+
+def _frame(scene, frame, width, height, config, grid, timings=None, grid_kwargs=None,
+           errors="raise"):
+    """`render_frame` once its options are resolved."""
     width, height = check_frame(scene, frame, width, height, config.mode, errors)
     # the hit distance is needed only by the edges' derivatives (`attach`), of a call whose
     # inputs are traced
@@ -403,6 +422,9 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     if edges:
         img = attach(img, scene, frame, grid, t, config)
     return (img, code) if errors == "return" else img
+
+
+_frame_program = jax.jit(_frame, static_argnames=("width", "height", "config", "errors"))
 
 
 def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
@@ -425,6 +447,13 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     relieve_memory_maps()
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
+    if _as_program(scene, frame, grid):
+        return _buffers_program(scene, frame, int(width), int(height), config, grid)
+    return _buffers(scene, frame, width, height, config, grid, grid_kwargs)
+
+
+def _buffers(scene, frame, width, height, config, grid, grid_kwargs=None):
+    """`render_buffers` once its options are resolved."""
     width, height = check_frame(scene, frame, width, height, config.mode)
     rgb, surf, o, d, occ, _, grid = render_tiled(scene, frame, width, height, config, grid,
                                                  grid_kwargs=grid_kwargs)
@@ -442,6 +471,9 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
         rgba = attach(rgba, scene, frame, grid, surf.t, config, alpha=True)
     out["rgb"], out["alpha"] = rgba[..., :3], rgba[..., 3]
     return out
+
+
+_buffers_program = jax.jit(_buffers, static_argnames=("width", "height", "config"))
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "packet", "chunk",
