@@ -164,9 +164,9 @@ def test_render_composes_with_jit_vmap_and_grad(marbles):
 def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeypatch):
     """``jax.grad`` / ``jvp`` of a render with its grid given, called without ``jax.jit``,
     run the frame as one compiled program (`render._frame_program`, `_buffers_program`;
-    op by op between the stages it took 8x longer at 128x128): the derivatives are those
-    of the stages run one by one (a grid built in the call) and of a user's ``jax.jit``,
-    and a second call compiles nothing."""
+    op by op between the stages it took 8x longer at 128x128), with the derivatives of
+    the stages run one by one (a grid built in the call), and a second call compiles
+    nothing. (A user's ``jax.jit`` of the same: `test_render_composes_with_jit_vmap_and_grad`.)"""
     from conftest import count_compiles
     from jaxcgt._src import render
     scene, frame = marbles
@@ -180,34 +180,30 @@ def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeyp
     def loss(v, light, grid):
         fr = dataclasses.replace(frame, vertices=v, lights=dataclasses.replace(
             frame.lights, position=light))
-        return jnp.sum(jaxcgt.render(scene, fr, 16, 16, grid=grid) ** 2)
+        return jnp.sum(jaxcgt.render(scene, fr, 16, 16, grid=grid, silhouettes=False) ** 2)
     args = (frame.vertices, frame.lights.position)
     g = jax.grad(loss, argnums=(0, 1))(*args, grid)
     assert calls == ["_frame_program"]
     jaxcgt.render(scene, frame, 16, 16, grid=grid)                 # concrete: the stages
     assert calls == ["_frame_program"]
     staged = jax.grad(loss, argnums=(0, 1))(*args, None)          # grid built: the stages
-    jitted = jax.jit(jax.grad(loss, argnums=(0, 1)))(*args, grid)
     assert np.any(np.asarray(g[0]) != 0) and np.any(np.asarray(g[1]) != 0)
-    # float32 sums fused differently: equal in norm (a user's jit and the stages differed
-    # by 1.1e-4 before this program existed)
-    for other in (staged, jitted):
-        for a, b in zip(g, other):
-            a, b = np.asarray(a), np.asarray(b)
-            assert np.linalg.norm(a - b) <= 1e-3 * np.linalg.norm(b)
+    for a, b in zip(g, staged):       # float32 sums fused differently: equal in norm
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.linalg.norm(a - b) <= 1e-4 * np.linalg.norm(b)
     moved = np.asarray(frame.vertices) * 1.001
     with count_compiles() as compiles:
         jax.grad(loss, argnums=(0, 1))(moved, args[1], grid)
     assert compiles[0] == 0
 
-    def depth(light, grid):
+    def rgb(light, grid):
         fr = dataclasses.replace(frame, lights=dataclasses.replace(frame.lights,
                                                                   position=light))
-        return jaxcgt.render_buffers(scene, fr, 16, 16, grid=grid)["rgb"]
+        return jaxcgt.render_buffers(scene, fr, 16, 16, grid=grid, silhouettes=False)["rgb"]
     tangent = jnp.ones_like(args[1])
-    one = jax.jvp(lambda x: depth(x, grid), (args[1],), (tangent,))[1]
+    one = jax.jvp(lambda x: rgb(x, grid), (args[1],), (tangent,))[1]
     assert calls[-1] == "_buffers_program"
-    two = jax.jvp(lambda x: depth(x, None), (args[1],), (tangent,))[1]
+    two = jax.jvp(lambda x: rgb(x, None), (args[1],), (tangent,))[1]
     np.testing.assert_allclose(np.asarray(one), np.asarray(two), rtol=1e-4, atol=1e-6)
 
 

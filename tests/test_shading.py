@@ -332,18 +332,17 @@ def test_a_surface_refuses_a_face_table_of_the_wrong_kind():
 def test_the_public_shading_functions_are_compiled_programs():
     """`jaxcgt.surface`, `shade`, `shadow_rays` and `texture_lookup` run as compiled
     programs (op by op, the first three took 740-786 ms for a 1024x1024 frame, compiled
-    187-199): the values of the plain functions, and nothing compiled again for the same
-    shapes."""
+    187-199; surface and shade in chunks on every device, from 65,536 rays on, 47-50):
+    the values of the plain functions, and nothing compiled again for the same shapes."""
     import jax
     from jaxcgt._src import shading
     anim = jaxcgt.builtin_animation("marbles")
     scene, frame = anim.scene, anim.frame(0.0)
     grid = jaxcgt.build_grid(frame.vertices, scene.faces)
-    o, d = frame.camera.rays(32, 24, 8)
-    prim = jaxcgt.intersect(grid, o, d).prim
-    assert int(np.sum(np.asarray(prim) >= 0)) > 100
 
     def both(public, plain, *args, **kw):
+        if w > 32:       # the chunks against one whole-array program (eager rounds apart)
+            plain = jax.jit(plain, static_argnames=tuple(kw))
         a, b = public(*args, **kw), plain(*args, **kw)
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
@@ -351,10 +350,18 @@ def test_the_public_shading_functions_are_compiled_programs():
             public(*args, **kw)
         assert n[0] == 0
         return a
-    surf = both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim)
-    both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim,
-         geometric_only=True)
-    both(jaxcgt.shade, shading.shade, scene, surf, d, frame.lights)
-    both(jaxcgt.shadow_rays, shading.shadow_rays, surf, frame.lights, 1.0, packet=64)
-    both(jaxcgt.texture_lookup, shading.texture_lookup, scene.materials, surf.material,
-         surf.uv)
+    # 256x256: `shading.PUBLIC_ROWS` rays, a chunk of rows at a time on every device
+    for w, h in ((32, 24), (256, 256)):
+        o, d = frame.camera.rays(w, h, 8)
+        prim = jaxcgt.intersect(grid, o, d).prim
+        assert int(np.sum(np.asarray(prim) >= 0)) > 100
+        surf = both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim)
+        both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim,
+             geometric_only=True)
+        both(jaxcgt.shade, shading.shade, scene, surf, d, frame.lights)
+        vis = np.random.default_rng(0).random((frame.lights.count, o.shape[0]))
+        both(jaxcgt.shade, shading.shade, scene, surf, d, frame.lights,
+             vis.astype(np.float32))
+        both(jaxcgt.shadow_rays, shading.shadow_rays, surf, frame.lights, 1.0, packet=64)
+        both(jaxcgt.texture_lookup, shading.texture_lookup, scene.materials, surf.material,
+             surf.uv)

@@ -187,7 +187,7 @@ def _sharded(fn, static, mesh, multiple, tiles, replicate, grid, *rays):
         a = a[:n] if per_ray else a[:npk]
         if replicate:
             a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec()))
-        elif a.shape[0] % ndev == 0:   # split, not copied to every device (see below)
+        elif a.shape[0] % ndev == 0:   # split, not copied to every device (`shard_rays`)
             a = jax.lax.with_sharding_constraint(a, NamedSharding(mesh, spec))
         return a
     return jax.tree.map(trim, out)

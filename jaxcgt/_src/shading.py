@@ -19,10 +19,13 @@ specular term only where ``n.l > 0``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 
+from .config import traced
+from .devices import by_pixel, device_mesh, on_mesh, pixel_plan
 from .mesh import vertex_normals
 from .numerics import (divmod_exact, fence, max_last, safe_div, safe_norm, safe_normalize,
                        sum_last)
@@ -344,14 +347,77 @@ def shade_eye_light(grid, directions, prim, color=(0.8, 0.8, 0.8),
 
 # ---- the public entry points -----------------------------------------------------------
 # A notebook calls these eagerly, where JAX runs them op by op on whole arrays: the surface
-# record, shading and shadow rays of a 1024x1024 Marbles frame took 740-786 ms that way and
-# 187-199 ms as these three programs (BENCHMARKS.md, 2026-12-24). The library's own stages
-# call the plain functions above inside their programs.
+# record, shading and shadow rays of a 1024x1024 Marbles frame took 740-786 ms that way,
+# 187-199 ms as three whole-array programs, and about 50 with `surface` and `shade` in
+# chunks on every device (BENCHMARKS.md, 2026-12-24). The library's own stages call the
+# plain functions above inside their programs.
 
-#: `surface`, compiled (once per shape and ``geometric_only``)
-public_surface = jax.jit(surface, static_argnames=("geometric_only",))
-#: `shade`, compiled
-public_shade = jax.jit(shade)
+#: rays from which a public call runs a chunk of rows at a time on every device (fewer:
+#: one whole-array program)
+PUBLIC_ROWS = 65536
+
+
+def _row_plan(n, *trees):
+    """`devices.pixel_plan` of a public call on ``n`` concrete rows, ``(None, None)``
+    (whole arrays) under a trace, below `PUBLIC_ROWS` or where no chunk divides ``n``."""
+    if n < PUBLIC_ROWS or traced(*trees):
+        return None, None
+    return pixel_plan(n, device_mesh() if jax.process_count() == 1 else None)
+
+
+def public_surface(scene, vertices, origins, directions, prim, normals=None,
+                   geometric_only: bool = False, table=None) -> Surface:
+    """`surface`, compiled once per shape and ``geometric_only``. From `PUBLIC_ROWS`
+    concrete rays on it runs as a frame's pixel pass does, a chunk of rows at a time on
+    every device (`devices.by_pixel`), chunks without a hit on a few rows."""
+    chunk, mesh = _row_plan(prim.shape[0], scene, vertices, origins, directions, prim,
+                            normals, table)
+    if mesh is not None:                  # arrays committed elsewhere: copied to the mesh
+        scene, vertices, origins, directions, prim, normals, table = on_mesh(
+            (scene, vertices, origins, directions, prim, normals, table), mesh)
+    return _surface_program(scene, vertices, origins, directions, prim, normals,
+                            geometric_only, table, chunk, mesh)
+
+
+@functools.partial(jax.jit, static_argnames=("geometric_only", "chunk", "mesh"))
+def _surface_program(scene, vertices, origins, directions, prim, normals, geometric_only,
+                     table, chunk, mesh):
+    if chunk is None:
+        return surface(scene, vertices, origins, directions, prim, normals, geometric_only,
+                       table)
+    if table is None:
+        table = face_table(scene, vertices, normals, geometric_only)
+
+    def rows(sc, tb, o, d, p):
+        return surface(sc, None, o, d, p, geometric_only=geometric_only, table=tb)
+    return by_pixel(rows, chunk, mesh, (scene, table), (origins, directions, prim), miss=2)
+
+
+def public_shade(scene, surf: Surface, directions, lights, visibility=None):
+    """`shade`, compiled once per shape; from `PUBLIC_ROWS` concrete rays on a chunk of
+    rows at a time on every device, as `public_surface`."""
+    chunk, mesh = _row_plan(surf.hit.shape[0], scene, surf, directions, lights, visibility)
+    if mesh is not None:
+        scene, surf, directions, lights, visibility = on_mesh(
+            (scene, surf, directions, lights, visibility), mesh)
+    return _shade_program(scene, surf, directions, lights, visibility, chunk, mesh)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk", "mesh"))
+def _shade_program(scene, surf, directions, lights, visibility, chunk, mesh):
+    if chunk is None:
+        return shade(scene, surf, directions, lights, visibility)
+    leaves, tree = jax.tree.flatten(surf)
+    vis = () if visibility is None else (visibility.T,)          # (N, L): rows first
+
+    def rows(sc, lt, prim, *xs):
+        sf = jax.tree.unflatten(tree, xs[:len(leaves)])
+        d, v = xs[len(leaves)], xs[len(leaves) + 1:]
+        return shade(sc, sf, d, lt, v[0].T if v else None)
+    return by_pixel(rows, chunk, mesh, (scene, lights), (surf.prim, *leaves, directions, *vis),
+                    miss=0)
+
+
 #: `shadow_rays`, compiled (once per shape and ``packet``)
 public_shadow_rays = jax.jit(shadow_rays, static_argnames=("packet",))
 #: `texture_lookup`, compiled
