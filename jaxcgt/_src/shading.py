@@ -23,6 +23,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .config import traced
 from .devices import by_pixel, device_mesh, on_mesh, pixel_plan
@@ -370,8 +371,8 @@ def public_surface(scene, vertices, origins, directions, prim, normals=None,
     """`surface`, compiled once per shape and ``geometric_only``. From `PUBLIC_ROWS`
     concrete rays on it runs as a frame's pixel pass does, a chunk of rows at a time on
     every device (`devices.by_pixel`), chunks without a hit on a few rows."""
-    chunk, mesh = _row_plan(prim.shape[0], scene, vertices, origins, directions, prim,
-                            normals, table)
+    chunk, mesh = _row_plan(np.shape(prim)[0] if np.ndim(prim) else 0, scene, vertices,
+                            origins, directions, prim, normals, table)
     if mesh is not None:                  # arrays committed elsewhere: copied to the mesh
         scene, vertices, origins, directions, prim, normals, table = on_mesh(
             (scene, vertices, origins, directions, prim, normals, table), mesh)
@@ -396,7 +397,8 @@ def _surface_program(scene, vertices, origins, directions, prim, normals, geomet
 def public_shade(scene, surf: Surface, directions, lights, visibility=None):
     """`shade`, compiled once per shape; from `PUBLIC_ROWS` concrete rays on a chunk of
     rows at a time on every device, as `public_surface`."""
-    chunk, mesh = _row_plan(surf.hit.shape[0], scene, surf, directions, lights, visibility)
+    chunk, mesh = _row_plan(np.shape(surf.hit)[0] if np.ndim(surf.hit) else 0, scene, surf,
+                            directions, lights, visibility)
     if mesh is not None:
         scene, surf, directions, lights, visibility = on_mesh(
             (scene, surf, directions, lights, visibility), mesh)
