@@ -332,7 +332,7 @@ def test_a_surface_refuses_a_face_table_of_the_wrong_kind():
 def test_the_public_shading_functions_are_compiled_programs():
     """`jaxcgt.surface`, `shade`, `shadow_rays` and `texture_lookup` run as compiled
     programs (op by op, the first three took 740-786 ms for a 1024x1024 frame, compiled
-    187-199; surface and shade in chunks on every device, from 65,536 rays on, 47-50):
+    187-199; surface and shade in chunks on every device, from 65,536 rays on, about 50):
     the values of the plain functions, and nothing compiled again for the same shapes."""
     import jax
     from jaxcgt._src import shading
