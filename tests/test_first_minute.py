@@ -139,7 +139,7 @@ def test_hit_points_and_normals_match_the_reference(kind):
 
 
 def test_a_large_batch_gets_the_surface_small_batches_get(sphere):
-    """From `query.REFINE_ROWS` rays on, the surface is computed a chunk of rows at a time
+    """From `devices.CHUNKED_ROWS` rays on, the surface is computed a chunk of rows at a time
     on every device, chunks without a hit at a fraction of the cost; it is the surface of
     the same rays queried in small batches (whole arrays), on any number of devices, and
     a second batch in the same bucket compiles nothing."""

@@ -350,11 +350,12 @@ def test_the_public_shading_functions_are_compiled_programs():
             public(*args, **kw)
         assert n[0] == 0
         return a
-    # 256x256: `shading.PUBLIC_ROWS` rays, a chunk of rows at a time on every device
+    # 256x256: `devices.CHUNKED_ROWS` rays, a chunk of rows at a time on every device
     for w, h in ((32, 24), (256, 256)):
         o, d = frame.camera.rays(w, h, 8)
         prim = jaxcgt.intersect(grid, o, d).prim
         assert int(np.sum(np.asarray(prim) >= 0)) > 100
+        assert (shading._row_plan(prim, o)[0] is not None) == (w > 32)   # chunked or whole
         surf = both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim)
         both(jaxcgt.surface, shading.surface, scene, frame.vertices, o, d, prim,
              geometric_only=True)

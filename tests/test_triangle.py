@@ -26,16 +26,21 @@ def test_miss_is_inf_and_respects_interval():
 
 
 def test_is_one_program_per_shape_and_differentiable():
-    """Compiled: a second batch of the same shapes (and other intervals) compiles nothing,
-    and ``t`` has the derivative of a plane's distance."""
+    """Compiled: one program for a new shape (op by op it compiled one per operation), none
+    for a second batch of the same shapes (and other intervals), and ``t`` has the
+    derivative of a plane's distance."""
     from conftest import count_compiles
     tri = jnp.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
-    d = jnp.array([0, 0, -1.0])
-    jaxcgt.intersect_triangles(jnp.array([0.25, 0.25, 2.0]), d, tri)
+    d = jnp.array([[0, 0, -1.0]] * 7)
     with count_compiles() as n:
-        t, _, _ = jaxcgt.intersect_triangles(jnp.array([0.5, 0.25, 3.0]), d, tri, 0.5, 9.0)
-    assert n[0] == 0 and t == 3.0
-    dt = jax.grad(lambda z: jaxcgt.intersect_triangles(jnp.array([0.2, 0.2, z]), d, tri)[0])
+        jaxcgt.intersect_triangles(jnp.array([[0.25, 0.25, 2.0]] * 7), d, tri)
+    assert n[0] == 1
+    with count_compiles() as n:
+        t, _, _ = jaxcgt.intersect_triangles(jnp.array([[0.5, 0.25, 3.0]] * 7), d, tri, 0.5,
+                                             9.0)
+    assert n[0] == 0 and np.all(np.asarray(t) == 3.0)
+    dt = jax.grad(lambda z: jaxcgt.intersect_triangles(jnp.array([0.2, 0.2, z]), d[0],
+                                                       tri)[0])
     np.testing.assert_allclose(dt(2.0), 1.0, rtol=1e-6)
 
 

@@ -216,6 +216,22 @@ def pixel_plan(n: int, mesh, multiple: int = 1):
     return chunk, (mesh if ok else None)
 
 
+#: rows from which a user's own call (`intersect`'s surface, `jaxcgt.surface`, `shade`)
+#: runs a chunk at a time (fewer: one whole-array program)
+CHUNKED_ROWS = 65536
+
+
+def row_plan(n: int, trees, devices=None, multiple: int = 1, min_rows: int = 1):
+    """`pixel_plan` of a stage on ``n`` rows over the ``devices`` (as in `device_mesh`),
+    or ``(None, None)`` (whole arrays on one device) when ``trees`` (any pytree) hold a
+    tracer or ``n < min_rows``. With several processes every process runs all the rows,
+    chunked, on one device."""
+    if n < min_rows or traced(trees):
+        return None, None
+    return pixel_plan(n, device_mesh(devices) if jax.process_count() == 1 else None,
+                      multiple)
+
+
 #: rows a chunk without a hit is computed on (`by_pixel`'s ``miss``): a multiple of every
 #: packet's ray count, since a frame's shadow rays are made a packet at a time
 MISS_ROWS = 256

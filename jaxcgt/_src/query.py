@@ -20,7 +20,7 @@ from .brute import trace_brute
 from .cgt import STAT_NAMES, trace_cgt
 from .config import METHODS, PACKET_SIZES, TraceConfig, resolve, traced
 from .dda import trace_dda
-from .devices import by_pixel, device_mesh, on_mesh, pixel_plan, shard_rays
+from .devices import CHUNKED_ROWS, by_pixel, on_mesh, row_plan, shard_rays
 from .errors import (COORD_MAX, ERRORS, MemoryBudgetError, ResultCode, any_code,
                      memory_budget, raise_in_jit, ray_codes, result_code)
 from .grid import Grid
@@ -343,16 +343,9 @@ def _refine(grid, o, d, hits, surface, devices):
     Marbles camera rays with ``surface`` took 236-251 ms, now 74-75 (the traversal alone
     40-49), with the same values bit for bit. Rays under a caller's trace (the
     differentiated path) stay whole arrays."""
-    chunk = mesh = None
-    if not traced(grid, o, d) and o.shape[0] >= REFINE_ROWS:
-        mesh = device_mesh(devices) if jax.process_count() == 1 else None
-        chunk, mesh = pixel_plan(o.shape[0], mesh)
-        grid = grid if mesh is None else on_mesh(grid, mesh)
+    chunk, mesh = row_plan(o.shape[0], (grid, o, d), devices, min_rows=CHUNKED_ROWS)
+    grid = grid if mesh is None else on_mesh(grid, mesh)
     return _refine_fn(grid, o, d, hits.t, hits.prim, hits.u, hits.v, surface, chunk, mesh)
-
-
-#: rays from which `_refine` goes a chunk at a time (fewer: one whole-array program)
-REFINE_ROWS = 65536
 
 
 @functools.partial(jax.jit, static_argnames=("surface", "chunk", "mesh"))

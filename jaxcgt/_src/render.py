@@ -24,7 +24,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .camera import Camera, bad_camera, check_camera, padded_size, untile
 from .config import MODES, RenderConfig, one_of, resolve, traced
-from .devices import (by_pixel, device_mesh, on_mesh, pixel_plan, reorder_packets,
+from .devices import (by_pixel, device_mesh, on_mesh, reorder_packets, row_plan,
                       tile_order)
 from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
                      result_code)
@@ -264,16 +264,6 @@ def _frame_code(grid, frame):
     return code | jnp.where(bad_cam | bad_lights, ResultCode.BAD_FRAME, 0)
 
 
-def _frame_pixel_plan(n, grid, tree, devices, packet):
-    """`pixel_plan` for a frame of ``n`` rays, or ``(None, None)`` (whole-array stages on
-    one device) under an outer trace (``tree``: any pytree whose tracers rule it out).
-    With several processes each shades the whole frame."""
-    if traced(grid, tree):
-        return None, None
-    devmesh = device_mesh(devices) if jax.process_count() == 1 else None
-    return pixel_plan(n, devmesh, packet)
-
-
 def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: RenderConfig,
                  grid: Grid | None = None, timings: dict | None = None,
                  grid_kwargs=None, errors: str = "raise", records: bool = True,
@@ -311,8 +301,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     P = config.packet_size
     n = int(np.prod(padded_size(int(width), int(height), P)))
     packet = P * P
-    chunk, devmesh = _frame_pixel_plan(n, grid, (scene, frame), config.devices,
-                                       packet)
+    chunk, devmesh = row_plan(n, (grid, scene, frame), config.devices, packet)
     deal = _dealing(n, packet, devmesh, config.tiles)
     make = (_primary if devmesh is None else
             _primary_split(NamedSharding(devmesh, PartitionSpec("rays"))))
@@ -550,6 +539,6 @@ def render(subject, camera, width: int, height: int, *, config: RenderConfig | N
     # needs only which triangle each ray hit)
     hits = run_query(grid, o, d, 0.0, jnp.inf, "raise", config, False, record=False)[0]
     P = config.packet_size
-    chunk, devmesh = _frame_pixel_plan(o.shape[0], grid, (o, camera), config.devices, P * P)
+    chunk, devmesh = row_plan(o.shape[0], (grid, o, camera), config.devices, P * P)
     grid = _alongside(grid, hits.prim) if devmesh is None else on_mesh(grid, devmesh)
     return _eye_light_image(grid, d, hits.prim, width, height, P, chunk, devmesh)

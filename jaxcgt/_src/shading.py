@@ -25,8 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import traced
-from .devices import by_pixel, device_mesh, on_mesh, pixel_plan
+from .devices import CHUNKED_ROWS, by_pixel, on_mesh, row_plan
 from .mesh import vertex_normals
 from .numerics import (divmod_exact, fence, max_last, safe_div, safe_norm, safe_normalize,
                        sum_last)
@@ -353,26 +352,20 @@ def shade_eye_light(grid, directions, prim, color=(0.8, 0.8, 0.8),
 # chunks on every device (BENCHMARKS.md, 2026-12-24). The library's own stages call the
 # plain functions above inside their programs.
 
-#: rays from which a public call runs a chunk of rows at a time on every device (fewer:
-#: one whole-array program)
-PUBLIC_ROWS = 65536
-
-
-def _row_plan(n, *trees):
-    """`devices.pixel_plan` of a public call on ``n`` concrete rows, ``(None, None)``
-    (whole arrays) under a trace, below `PUBLIC_ROWS` or where no chunk divides ``n``."""
-    if n < PUBLIC_ROWS or traced(*trees):
-        return None, None
-    return pixel_plan(n, device_mesh() if jax.process_count() == 1 else None)
+def _row_plan(rows, *trees):
+    """`devices.row_plan` of a public call on the rows of ``rows``, from
+    `devices.CHUNKED_ROWS` concrete rows on over every device."""
+    n = np.shape(rows)[0] if np.ndim(rows) else 0
+    return row_plan(n, trees, min_rows=CHUNKED_ROWS)
 
 
 def public_surface(scene, vertices, origins, directions, prim, normals=None,
                    geometric_only: bool = False, table=None) -> Surface:
-    """`surface`, compiled once per shape and ``geometric_only``. From `PUBLIC_ROWS`
-    concrete rays on it runs as a frame's pixel pass does, a chunk of rows at a time on
+    """`surface`, compiled once per shape and ``geometric_only``. From
+    `devices.CHUNKED_ROWS` concrete rays on it runs as a frame's pixel pass does, a chunk of rows at a time on
     every device (`devices.by_pixel`), chunks without a hit on a few rows."""
-    chunk, mesh = _row_plan(np.shape(prim)[0] if np.ndim(prim) else 0, scene, vertices,
-                            origins, directions, prim, normals, table)
+    chunk, mesh = _row_plan(prim, scene, vertices, origins, directions, prim, normals,
+                            table)
     if mesh is not None:                  # arrays committed elsewhere: copied to the mesh
         scene, vertices, origins, directions, prim, normals, table = on_mesh(
             (scene, vertices, origins, directions, prim, normals, table), mesh)
@@ -395,10 +388,9 @@ def _surface_program(scene, vertices, origins, directions, prim, normals, geomet
 
 
 def public_shade(scene, surf: Surface, directions, lights, visibility=None):
-    """`shade`, compiled once per shape; from `PUBLIC_ROWS` concrete rays on a chunk of
-    rows at a time on every device, as `public_surface`."""
-    chunk, mesh = _row_plan(np.shape(surf.hit)[0] if np.ndim(surf.hit) else 0, scene, surf,
-                            directions, lights, visibility)
+    """`shade`, compiled once per shape; from `devices.CHUNKED_ROWS` concrete rays on a
+    chunk of rows at a time on every device, as `public_surface`."""
+    chunk, mesh = _row_plan(surf.hit, scene, surf, directions, lights, visibility)
     if mesh is not None:
         scene, surf, directions, lights, visibility = on_mesh(
             (scene, surf, directions, lights, visibility), mesh)
