@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -14,6 +17,21 @@ import jaxcgt
 from jaxcgt._src import runtime
 from jaxcgt._src.runtime import max_map_count, memory_maps
 
+
+def _run_cache_dir() -> None:
+    """A test run compiles into a persistent cache of its own, made here by the first
+    process (pytest itself, or the controller of xdist's workers, which inherit it) and
+    removed when that process ends: the workers, modules and subprocesses of one run share
+    it, but nothing carries over from earlier runs of other code, possibly compiled on
+    another machine. A ``$JAXCGT_CACHE_DIR`` given by the caller is used as given."""
+    if os.environ.get("JAXCGT_CACHE_DIR") or os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    path = tempfile.mkdtemp(prefix="jaxcgt-tests-xla-")
+    os.environ["JAXCGT_CACHE_DIR"] = path
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+
+
+_run_cache_dir()
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
 jaxcgt.configure_compilation_cache()    # as the CLI does: modules and subprocesses share it
 
