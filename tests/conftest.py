@@ -230,9 +230,11 @@ def _memory_map_guard():
     holds about 19 memory mappings (measured: 300 small jitted functions took 425 -> 5959
     maps, 527 after `jax.clear_caches`), and Linux refuses mmap past ``vm.max_map_count``
     (65530 by default), which LLVM's JIT answers with an abort. Within a module, clear the
-    caches whenever half the limit is in use, so no module can reach it. jaxcgt's own guard
+    caches whenever a third of the limit is in use after a test: one test added up to 30K
+    (38.7K at its end, measured in a full run), so a test that starts near half of it
+    could reach it. jaxcgt's own guard
     (`runtime.relieve_memory_maps`) waits here until 70%: it clears in the middle of a
     test, which a test that counts its compilations would not survive."""
     yield
-    if MAX_MAPS and memory_maps() > MAX_MAPS // 2:
+    if MAX_MAPS and memory_maps() > MAX_MAPS // 3:
         jax.clear_caches()
