@@ -162,12 +162,11 @@ def test_render_composes_with_jit_vmap_and_grad(marbles):
 
 
 def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeypatch):
-    """``jax.grad`` / ``jvp`` of a render called without ``jax.jit`` run the frame as one
-    compiled program (`render._frame_program`, `_buffers_program`; op by op between the
-    stages it took 8x longer at 128x128), its grid given or built first from the
-    vertices' values, with the derivatives of the stages run one by one (what a call
-    that asks for stage timings runs), and a second call compiles nothing. (A user's
-    ``jax.jit`` of the same: `test_render_composes_with_jit_vmap_and_grad`.)"""
+    """``jax.grad`` / ``jvp`` of a render with its grid given, called without ``jax.jit``,
+    run the frame as one compiled program (`render._frame_program`, `_buffers_program`;
+    op by op between the stages it took 8x longer at 128x128), with the derivatives of
+    the stages run one by one (a grid built in the call), and a second call compiles
+    nothing. (A user's ``jax.jit`` of the same: `test_render_composes_with_jit_vmap_and_grad`.)"""
     from conftest import count_compiles
     from jaxcgt._src import render
     scene, frame = marbles
@@ -178,30 +177,24 @@ def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeyp
         monkeypatch.setattr(render, name, lambda *a, _p=program, _n=name, **k: (
             calls.append(_n), _p(*a, **k))[1])
 
-    def loss(v, light, grid, **kw):
+    def loss(v, light, grid):
         fr = dataclasses.replace(frame, vertices=v, lights=dataclasses.replace(
             frame.lights, position=light))
-        return jnp.sum(jaxcgt.render(scene, fr, 16, 16, grid=grid, silhouettes=False,
-                                     **kw) ** 2)
+        return jnp.sum(jaxcgt.render(scene, fr, 16, 16, grid=grid, silhouettes=False) ** 2)
     args = (frame.vertices, frame.lights.position)
     g = jax.grad(loss, argnums=(0, 1))(*args, grid)
     assert calls == ["_frame_program"]
     jaxcgt.render(scene, frame, 16, 16, grid=grid)                 # concrete: the stages
     assert calls == ["_frame_program"]
-    built = jax.grad(loss, argnums=(0, 1))(*args, None)           # grid built, then one program
-    assert calls == ["_frame_program"] * 2
-    staged = jax.grad(lambda *a: loss(*a, timings={}), argnums=(0, 1))(*args, None)
-    assert calls == ["_frame_program"] * 2                         # timed: the stages
+    staged = jax.grad(loss, argnums=(0, 1))(*args, None)          # grid built: the stages
     assert np.any(np.asarray(g[0]) != 0) and np.any(np.asarray(g[1]) != 0)
-    for a, b, c in zip(g, built, staged):   # float32 sums fused differently: equal in norm
-        a, b, c = np.asarray(a), np.asarray(b), np.asarray(c)
-        np.testing.assert_array_equal(a, b)
-        assert np.linalg.norm(a - c) <= 1e-4 * np.linalg.norm(c)
+    for a, b in zip(g, staged):       # float32 sums fused differently: equal in norm
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.linalg.norm(a - b) <= 1e-4 * np.linalg.norm(b)
     moved = np.asarray(frame.vertices) * 1.001
-    for given in (grid, None):
-        with count_compiles() as compiles:
-            jax.grad(loss, argnums=(0, 1))(moved, args[1], given)
-        assert compiles[0] == 0
+    with count_compiles() as compiles:
+        jax.grad(loss, argnums=(0, 1))(moved, args[1], grid)
+    assert compiles[0] == 0
 
     def rgb(light, grid):
         fr = dataclasses.replace(frame, lights=dataclasses.replace(frame.lights,
@@ -210,15 +203,8 @@ def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeyp
     tangent = jnp.ones_like(args[1])
     one = jax.jvp(lambda x: rgb(x, grid), (args[1],), (tangent,))[1]
     assert calls[-1] == "_buffers_program"
-    calls.clear()
     two = jax.jvp(lambda x: rgb(x, None), (args[1],), (tangent,))[1]
-    assert calls == ["_buffers_program"]
-    np.testing.assert_array_equal(np.asarray(one), np.asarray(two))
-    three = jax.jvp(lambda x: jaxcgt.render(scene, dataclasses.replace(
-        frame, lights=dataclasses.replace(frame.lights, position=x)), 16, 16,
-        silhouettes=False, timings={}), (args[1],), (tangent,))[1]
-    assert calls == ["_buffers_program"]
-    np.testing.assert_allclose(np.asarray(one), np.asarray(three), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(one), np.asarray(two), rtol=1e-4, atol=1e-6)
 
 
 def test_a_grid_built_inside_jit_from_static_buckets_renders_as_a_given_one(marbles):

@@ -383,7 +383,6 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid, timings):
-        grid = _program_grid(scene, frame, width, height, config, grid, grid_kwargs, errors)
         return _frame_program(scene, frame, int(width), int(height), config, grid,
                               errors=errors)
     return _frame(scene, frame, width, height, config, grid, timings, grid_kwargs, errors)
@@ -391,25 +390,12 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
 
 def _as_program(scene, frame, grid, timings=None) -> bool:
     """Whether a frame is rendered as one compiled program (`_frame_program`): when its
-    inputs are traced (``jax.grad``, ``jvp``, ``vmap`` called without ``jax.jit``) and no
-    stage timings are asked for; a grid not given is built first (`_program_grid`). Else
-    the stages' own programs run with the glue between them op by op, the derivatives' as
-    well: ``jax.grad`` of a 128x128 Toys frame's mean took 462-490 ms that way and takes
-    58-61 as one program (512x512: 650-707 against 220-336), and its first call compiled
-    for 30-32 s against 14-15."""
-    return timings is None and traced(scene, frame, grid)
-
-
-def _program_grid(scene, frame, width, height, config, grid, grid_kwargs, errors):
-    """The grid a traced call's program is given: ``grid``, or when None the one the
-    stages would build (`render_tiled`'s call, on the vertices' values where an eager
-    ``jax.grad`` knows them), after the frame's types and shapes are checked as the stages
-    check them first."""
-    if grid is not None:
-        return grid
-    check_frame(scene, frame, width, height, config.mode, errors, values=False)
-    return build_checked(jax.lax.stop_gradient(frame.vertices), scene.faces,
-                         **(grid_kwargs or {}))
+    inputs are traced (``jax.grad``, ``jvp``, ``vmap`` called without ``jax.jit``) and its
+    grid is given. Else the stages' own programs run with the glue between them op by op,
+    the derivatives' as well: ``jax.grad`` of a 128x128 Toys frame's mean took 462-490 ms
+    that way and takes 58-61 as one program (512x512: 650-707 against 220-336), and its
+    first call compiled for 30-32 s against 14-15."""
+    return timings is None and grid is not None and traced(scene, frame, grid)
 
 
 def _frame(scene, frame, width, height, config, grid, timings=None, grid_kwargs=None,
@@ -451,7 +437,6 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid):
-        grid = _program_grid(scene, frame, width, height, config, grid, grid_kwargs, "raise")
         return _buffers_program(scene, frame, int(width), int(height), config, grid)
     return _buffers(scene, frame, width, height, config, grid, grid_kwargs)
 
