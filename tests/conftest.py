@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import os
-import shutil
-import tempfile
 
 import numpy as np
 import pytest
@@ -17,21 +14,6 @@ import jaxcgt
 from jaxcgt._src import runtime
 from jaxcgt._src.runtime import max_map_count, memory_maps
 
-
-def _run_cache_dir() -> None:
-    """A test run compiles into a persistent cache of its own, made here by the first
-    process (pytest itself, or the controller of xdist's workers, which inherit it) and
-    removed when that process ends: the workers, modules and subprocesses of one run share
-    it, but nothing carries over from earlier runs of other code, possibly compiled on
-    another machine. A ``$JAXCGT_CACHE_DIR`` given by the caller is used as given."""
-    if os.environ.get("JAXCGT_CACHE_DIR") or os.environ.get("PYTEST_XDIST_WORKER"):
-        return
-    path = tempfile.mkdtemp(prefix="jaxcgt-tests-xla-")
-    os.environ["JAXCGT_CACHE_DIR"] = path
-    atexit.register(shutil.rmtree, path, ignore_errors=True)
-
-
-_run_cache_dir()
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
 jaxcgt.configure_compilation_cache()    # as the CLI does: modules and subprocesses share it
 
@@ -230,11 +212,11 @@ def _memory_map_guard():
     holds about 19 memory mappings (measured: 300 small jitted functions took 425 -> 5959
     maps, 527 after `jax.clear_caches`), and Linux refuses mmap past ``vm.max_map_count``
     (65530 by default), which LLVM's JIT answers with an abort. Within a module, clear the
-    caches whenever a third of the limit is in use after a test: one test added up to 30K
-    (38.7K at its end, measured in a full run), so a test that starts near half of it
-    could reach it. jaxcgt's own guard
-    (`runtime.relieve_memory_maps`) waits here until 70%: it clears in the middle of a
-    test, which a test that counts its compilations would not survive."""
+    caches whenever a third of the limit is in use after a test: one test added up to 22.5K
+    (measured in a full run, whose peak was 38.8K), so one that started just under half
+    would have ended near 55K. jaxcgt's own guard (`runtime.relieve_memory_maps`) waits
+    here until 70%: it clears in the middle of a test, which a test that counts its
+    compilations would not survive."""
     yield
     if MAX_MAPS and memory_maps() > MAX_MAPS // 3:
         jax.clear_caches()
