@@ -23,7 +23,8 @@ from ._src.cgt import STAT_NAMES, packet_frustum
 from ._src.config import CGTConfig, RenderConfig, TraceConfig
 from ._src import distributed, visibility
 from ._src.devices import TILES, device_loads, tile_order
-from ._src.runtime import configure_compilation_cache, configure_host_devices, usable_cores
+from ._src.runtime import (configure_compilation_cache, configure_fast_compile,
+                           configure_host_devices, usable_cores)
 from ._src.errors import MemoryBudgetError, ResultCode, check, describe
 from ._src.farm import FarmReport, farm, local_cluster
 from ._src.build import LEVELS, build_grid, grid_buckets
@@ -69,7 +70,8 @@ __all__ = [
     "AnimationRenderer", "FrameTiming", "PendingFrame", "animate",
     "read_gltf", "GltfFile", "GltfMotion", "Pose", "axis_angle_quaternion", "quaternion_multiply",
     # scale-out
-    "configure_host_devices", "configure_compilation_cache", "usable_cores", "TILES", "tile_order",
+    "configure_host_devices", "configure_compilation_cache", "configure_fast_compile",
+    "usable_cores", "TILES", "tile_order",
     "device_loads", "distributed", "farm", "FarmReport",
     "local_cluster", "animation_by_name",
     # built-in scenes

@@ -14,6 +14,8 @@ import jaxcgt
 from jaxcgt._src import runtime
 from jaxcgt._src.runtime import max_map_count, memory_maps
 
+jaxcgt.configure_fast_compile()        # the suite compiles more than it runs: see
+                                        # test_the_default_compiler_gives_the_suites_hits
 jaxcgt.configure_host_devices()        # one XLA device per core, as the CLI does
 jaxcgt.configure_compilation_cache()    # as the CLI does: modules and subprocesses share it
 

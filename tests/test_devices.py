@@ -10,7 +10,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import jaxcgt
+from conftest import assert_hits_match, assert_same_hits
 from jaxcgt._src import render
+from jaxcgt._src.runtime import FAST_COMPILE_FLAG
 from jaxcgt._src.devices import TILES, device_loads, device_mesh, tile_order
 
 
@@ -51,6 +53,65 @@ def test_host_devices_are_an_explicit_call_and_late_calls_say_so():
     r = _python("import jax, jaxcgt; print(jaxcgt.configure_host_devices(), "
                 "jax.local_device_count())", JAX_NUM_CPU_DEVICES="2")
     assert r.stdout.split() == ["None", "2"]        # a count in the environment wins
+
+
+def test_fast_compile_is_an_explicit_early_call_and_late_calls_say_so():
+    r = _python("import os, jax, jaxcgt; print(jaxcgt.configure_fast_compile(), "
+                "os.environ['XLA_FLAGS'], jaxcgt.configure_fast_compile())\n"
+                "jax.numpy.ones(1)\nos.environ['XLA_FLAGS'] = ''\n"
+                "try:\n    jaxcgt.configure_fast_compile()\n"
+                "except RuntimeError as e:\n    print(e)")
+    assert r.returncode == 0, r.stderr
+    first, late = r.stdout.splitlines()
+    assert first.split() == ["True", FAST_COMPILE_FLAG, "True"]   # set once, then kept
+    assert "already started its backend" in late and "before any JAX" in late
+
+
+#: a frame and its primary rays' hits, computed by a process with XLA's default flags
+_DEFAULT_COMPILER_RUN = """
+import sys, numpy as np, jax, jaxcgt
+jaxcgt.configure_host_devices()
+jaxcgt.configure_compilation_cache()
+anim = jaxcgt.builtin_animation("hand")
+frame = anim.frame(0.3)
+grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+o, d = frame.camera.rays(64, 48, 8)
+out = {"img": np.asarray(jaxcgt.render_frame(anim.scene, frame, 64, 48))}
+for method in ("cgt", "dda"):
+    h = jaxcgt.intersect(grid, o, d, method=method)
+    out[method + "_t"], out[method + "_prim"] = np.asarray(h.t), np.asarray(h.prim)
+np.savez(sys.argv[1], **out)
+"""
+
+
+def test_the_default_compiler_gives_the_suites_hits(tmp_path):
+    """The suite runs with `jaxcgt.configure_fast_compile` (conftest: XLA:CPU's older
+    emitters, its compiles about a third shorter), where users run XLA's defaults. Both
+    give the reference's hits (their floats may differ in the last bits), and the same
+    frame up to a few pixels a shadow or an edge decides differently."""
+    assert FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", "").split()
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    path = tmp_path / "default.npz"
+    r = subprocess.run([sys.executable, "-c", _DEFAULT_COMPILER_RUN, str(path)], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    theirs = np.load(path)
+    anim = jaxcgt.builtin_animation("hand")
+    frame = anim.frame(0.3)
+    grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+    o, d = frame.camera.rays(64, 48, 8)
+    tris = np.asarray(frame.vertices)[np.asarray(anim.scene.faces)]
+    for method in ("cgt", "dda"):
+        ours = jaxcgt.intersect(grid, o, d, method=method)
+        default = jaxcgt.Hits(t=theirs[method + "_t"], prim=theirs[method + "_prim"],
+                              u=ours.u, v=ours.v)
+        assert np.asarray(ours.hit).mean() > 0.1
+        assert_hits_match(ours, tris, o, d, label=f"{method}, the suite's compiler")
+        assert_hits_match(default, tris, o, d, label=f"{method}, XLA's defaults")
+        assert_same_hits(ours, default, tris, o, d, label=method)
+    img = np.asarray(jaxcgt.render_frame(anim.scene, frame, 64, 48))
+    err = np.abs(img - theirs["img"]).max(axis=-1)
+    assert np.mean(err > 1e-4) < 0.005 and err.mean() < 1e-3
 
 
 def _cgroups(tmp_path, proc, files):

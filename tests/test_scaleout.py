@@ -17,6 +17,7 @@ import jaxcgt
 from jaxcgt._src.devices import pixel_plan
 from jaxcgt._src.farm import JOURNAL, farm, frame_path, local_cluster
 from jaxcgt._src.image import to_uint8
+from jaxcgt._src.runtime import FAST_COMPILE_FLAG
 from conftest import shared_scene
 
 
@@ -27,8 +28,14 @@ def _free_port():
 
 
 def _env():
-    return {k: v for k, v in os.environ.items()
-            if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXCGT_HOST_DEVICES")}
+    """This process's environment without its device count: a child asks for its own. It
+    keeps the suite's compiler flag (`configure_fast_compile`): the children's images are
+    compared bit for bit with this process's."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXCGT_HOST_DEVICES")}
+    if FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", "").split():
+        env["XLA_FLAGS"] = FAST_COMPILE_FLAG
+    return env
 
 
 def _reap(procs):

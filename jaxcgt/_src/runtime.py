@@ -9,6 +9,9 @@ benchmark, a notebook's first cell) calls these once, before its first JAX compu
 - `configure_compilation_cache`: JAX's persistent compilation cache in the user's cache
   directory, so a second run of the same program loads its executables instead of compiling
   them again (a CGT query: 26 s to first hit, then 5 s).
+- `configure_fast_compile` (optional): XLA:CPU's older emitters, which compile a frame's
+  programs in about two thirds of the time and run them 15-30% slower: for a process that
+  compiles more than it runs, such as the test suite.
 
 One thing is automatic, from jaxcgt's first call on: `relieve_memory_maps` keeps a long
 session from crashing in XLA compilation once it has loaded too many executables.
@@ -23,7 +26,8 @@ import warnings
 import jax
 import numpy as np
 
-__all__ = ["configure_host_devices", "configure_compilation_cache", "DEVICE_COUNT_ENV",
+__all__ = ["configure_host_devices", "configure_compilation_cache", "configure_fast_compile",
+           "FAST_COMPILE_FLAG", "DEVICE_COUNT_ENV",
            "usable_cores", "cgroup_cpu_quota", "cache_dir", "cache_environment",
            "relieve_memory_maps", "memory_maps", "max_map_count"]
 
@@ -142,6 +146,39 @@ def configure_host_devices(count: int | None = None) -> int | None:
                 "computation (in a notebook: restart the kernel and make it the first cell), "
                 f"or set {DEVICE_COUNT_ENV}={count} in the environment") from None
     return count
+
+
+#: the XLA flag `configure_fast_compile` adds: XLA:CPU's per-op LLVM emitters instead of its
+#: fusion emitters
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def configure_fast_compile() -> bool:
+    """Make XLA:CPU compile with its older emitters, for a process that compiles more than
+    it runs (a test suite, a notebook trying many scenes). Returns True when the flag is set.
+
+    Measured on Marbles, the first build, traversal and 512x512 frame compiled in 25-28 s
+    instead of 39-40 s. The programs then ran 15-30% slower: build 8-9 -> 10-11 ms,
+    traversal 25-28 -> 32-34 ms, frame 102-104 -> 116-134 ms. Their floats differ in the
+    last bits: 311 of 106K hit distances, by at most 4 ulps. No other flag of XLA:CPU
+    that was tried shortened its compiles (BENCHMARKS.md).
+
+    Like `configure_host_devices`, call it before any JAX computation. It sets the flag in
+    ``XLA_FLAGS``, which XLA reads when its backend starts and child processes inherit.
+    Called later it raises RuntimeError, unless the flag is already set.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FAST_COMPILE_FLAG in flags.split():
+        return True
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "jaxcgt.configure_fast_compile(): JAX has already started its backend, so XLA "
+            "has read its flags. Call it right after importing jaxcgt, before any JAX "
+            "computation (in a notebook: restart the kernel and make it the first cell), "
+            f"or put {FAST_COMPILE_FLAG} in XLA_FLAGS")
+    os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
+    return True
 
 
 #: programs that compile faster than this are not worth a file (JAX's default is 1 s, which
