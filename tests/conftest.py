@@ -195,6 +195,24 @@ def assert_same_hits(a, b, tris, o, d, label=""):
     return len(diff)
 
 
+#: test modules, the longest first (measured: a warm full run's times per module plus a cold
+#: run's compile seconds per module). pytest-xdist hands a worker its next module when its
+#: current one is almost done, in collection order (pyproject.toml: --no-loadscope-reorder);
+#: by its default order, the most tests first, the six notebooks came last and one worker
+#: ran them alone. Simulated on the warm run's durations: 1,935 -> 1,785 s. Modules not
+#: listed go first, where a long new one costs least.
+LONGEST_FIRST = (
+    "differentiable", "visibility", "twolevel", "devices", "cgt", "first_minute", "notebooks",
+    "reliability", "animation", "scaleout", "traversal", "gltf", "validation", "grid",
+    "readme", "render", "shading", "incoherent", "bench", "triangle", "hostsort", "config",
+    "determinism", "mesh", "layout")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {f"test_{name}.py": i + 1 for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, 0))    # stable: a module's own order
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _fresh_compile_caches():
     """Each test module starts with empty JAX caches: a long session otherwise keeps every

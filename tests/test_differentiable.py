@@ -150,8 +150,11 @@ def test_render_composes_with_jit_vmap_and_grad(marbles):
     eyes = frame.camera.eye + jnp.array([[0.0, 0.0, 0.0], [0.05, -0.03, 0.02]])
     batch = jax.vmap(img, in_axes=(None, 0))(frame.vertices, eyes)
     for k in range(2):
+        # the same pixels; the batched program is compiled apart and rounds its shading
+        # in another order (measured under the suite's compiler: 1.9e-6 relative, 1 pixel)
         np.testing.assert_allclose(np.asarray(batch[k]),
-                                   np.asarray(img(frame.vertices, eyes[k])), atol=1e-6)
+                                   np.asarray(img(frame.vertices, eyes[k])),
+                                   rtol=1e-5, atol=1e-6)
     g = jax.jit(jax.grad(lambda v: jnp.sum(img(v, frame.camera.eye))))(frame.vertices)
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
     vs = jnp.stack([frame.vertices, frame.vertices * 1.001])
