@@ -198,9 +198,10 @@ def assert_same_hits(a, b, tris, o, d, label=""):
 #: test modules, the longest first (measured: a warm full run's times per module plus a cold
 #: run's compile seconds per module). pytest-xdist hands a worker its next module when its
 #: current one is almost done, in collection order (pyproject.toml: --no-loadscope-reorder);
-#: by its default order, the most tests first, the six notebooks came last and one worker
-#: ran them alone. Simulated on the warm run's durations: 1,935 -> 1,785 s. Modules not
-#: listed go first, where a long new one costs least.
+#: by its default order, the most tests first, the notebooks, the README's blocks and the
+#: scale-out tests came among the last, and a run ended with one worker idle (a warm run
+#: took 1.044x half its summed test time; in this order 1.004x). Modules not listed go
+#: first, where a long new one costs least.
 LONGEST_FIRST = (
     "differentiable", "visibility", "twolevel", "devices", "cgt", "first_minute", "notebooks",
     "reliability", "animation", "scaleout", "traversal", "gltf", "validation", "grid",
