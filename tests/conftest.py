@@ -195,8 +195,9 @@ def assert_same_hits(a, b, tris, o, d, label=""):
     return len(diff)
 
 
-#: test modules, the longest first (measured: a warm full run's times per module plus a cold
-#: run's compile seconds per module). pytest-xdist hands a worker its next module when its
+#: test modules, the longest first (a warm full run's times per module plus a cold run's
+#: compile seconds per module; guessed for notebooks, readme and scaleout, which compile in
+#: child processes the cold run did not log). pytest-xdist hands a worker its next module when its
 #: current one is almost done, in collection order (pyproject.toml: --no-loadscope-reorder);
 #: by its default order, the most tests first, the notebooks, the README's blocks and the
 #: scale-out tests came among the last, and a run ended with one worker idle (a warm run
