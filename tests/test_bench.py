@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+import jaxcgt
 import jaxcgt.bench as bench
 from jaxcgt.bench.common import page_faults
 
@@ -121,3 +122,20 @@ def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():
     row = next(line for line in bench.markdown(result).split("Work per packet")[1].splitlines()
                if line.startswith("| marbles |"))
     assert row.strip().endswith(f"| {w['test_occupancy']:.1%} |")
+
+
+def test_the_interior_scene_is_benchmarked_from_inside():
+    """``sibenik`` is traced from its nave (`scenes.VIEWS`: a view that fills the frame, as
+    a room's does), not from the bounding-box view, which sees the cathedral from outside."""
+    from jaxcgt.bench.common import load_mesh_named
+    from reference import reference_intersect
+    mesh = load_mesh_named("sibenik")
+    if mesh is None:
+        pytest.skip("the shared scenes are not here")
+    cam = jaxcgt.scene_camera("sibenik", mesh)
+    v = np.asarray(mesh.vertices)
+    assert np.all((v.min(0) < cam.eye) & (cam.eye < v.max(0)))
+    o, d = (np.asarray(a) for a in cam.rays(8, 8))
+    t, prim = reference_intersect(v[np.asarray(mesh.faces)], o, d)
+    assert np.all(prim >= 0)                         # walls, floor and vaults all round
+    assert np.all(t < np.linalg.norm(v.max(0) - v.min(0)))

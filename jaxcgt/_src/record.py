@@ -87,12 +87,13 @@ def _finish(grid, origins, directions, t, prim) -> Hits:
     tri = split_tris(grid.tris[p])
     tri_p = [[pick_xyz(v, k) for k in perm] for v in tri]
     n_p = [pick_xyz(split_xyz(grid.normals[p]), k) for k in perm]
-    # barycentrics of the winner only; the edge-on rule does not apply (it already hit)
+    # barycentrics of the winner only; the edge-on and resolution rules do not apply
+    # (it already hit)
     dd = ray_dir(d_p)
     dd[3] = jnp.zeros_like(dd[3])
     o_p, shear, tri_p, n_p, dd = fence((o_p, shear, tri_p, n_p, dd), grid.tris)
     t_own, b1, b2 = intersect_canonical(o_p, shear, -jnp.inf, jnp.inf, tri_p, dd, n_p,
-                                        precise=True)
+                                        precise=True, resolved=False)
     u, v = original_barycentrics(grid.tri_order[p], b1, b2)
     t = jnp.where(jnp.isfinite(t_own), t_own, t)
     return Hits(t=jnp.where(hit, t, jnp.inf), prim=jnp.where(hit, prim, -1),

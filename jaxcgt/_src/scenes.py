@@ -94,8 +94,11 @@ def _cluster(n: int = 40, seed: int = 0):
     return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.int32)
 
 
-#: (eye, target) of the built-in scenes whose bounds are mostly empty space
-VIEWS = {"cluster": ((4.5, 3.0, 5.5), (0.0, 1.0, 0.0))}
+#: (eye, target[, fov]) of the scenes a bounding-box view would misrepresent: the built-in
+#: scene whose bounds are mostly empty space, and a shared interior seen from inside (the
+#: Sibenik cathedral's nave, as the ``fairy`` animation's camera sees it)
+VIEWS = {"cluster": ((4.5, 3.0, 5.5), (0.0, 1.0, 0.0)),
+         "sibenik": ((-17.5, -9.0, 0.0), (0.0, -11.5, 0.0), 60.0)}
 
 
 BUILTIN_SCENES = {
@@ -114,11 +117,13 @@ def builtin_scene(name: str) -> Mesh:
 
 
 def scene_camera(name: str, mesh: Mesh, fov: float = 40.0) -> Camera:
-    """The camera a built-in scene is seen with: its view in `VIEWS` (framing what is there
-    rather than the bounds), else `default_camera`."""
+    """The camera a scene is seen with, by name: its view in `VIEWS` (framing what is there
+    rather than the bounds; with the view's own ``fov`` where it has one), else
+    `default_camera`."""
     if name not in VIEWS:
         return default_camera(mesh, fov)
-    eye, target = (np.asarray(x, np.float32) for x in VIEWS[name])
+    eye, target = (np.asarray(x, np.float32) for x in VIEWS[name][:2])
+    fov = VIEWS[name][2] if len(VIEWS[name]) > 2 else fov
     return Camera(eye=eye, target=target, up=np.array([0, 1, 0], np.float32),
                   fov=np.float32(fov))
 

@@ -35,12 +35,21 @@ __all__ = ["STAND_IN_TRIANGLE", "STAND_IN_RAY", "RayFrame", "ray_frame", "permut
            "canonical_triangles", "canonical_with_normals", "original_barycentrics",
            "intersect_triangles",
            "split_xyz", "split_tris", "unit_normals", "world_normals", "frame_normals",
-           "ray_dir", "pick_xyz", "dominant_axis", "EDGE_ON"]
+           "ray_dir", "pick_xyz", "dominant_axis", "EDGE_ON", "UNRESOLVED"]
 
 
 #: |cos| between a ray and a triangle's plane normal below which the triangle is seen
 #: edge-on and not hit: there the edge functions are pure rounding noise and t is garbage
 EDGE_ON = 3e-7
+
+
+#: a triangle whose edge functions sum (twice its area in the ray's frame) to at most this
+#: times ``(sum |x_i|) (sum |y_i|)`` of its vertices there is not resolved in float32: that
+#: bounds the edge functions' own rounding, so their signs say nothing. It happens when a
+#: small triangle is seen from far away: relative to the ray's origin its vertices round onto
+#: (nearly) one point or line. Found by a fuzz: a 7e-5 triangle 3,000 units away, hit by a
+#: ray that passed 0.63 units (2,600 ulps of the origin) from it. No ray hits such a triangle
+UNRESOLVED = 2.0 ** -22
 
 
 #: what a ray that hit nothing is re-intersected with (`record.differentiable_hits`,
@@ -88,7 +97,8 @@ def permute_xyz(x, perm):
     return jnp.where(perm == 0, x0, jnp.where(perm == 1, x1, x2))
 
 
-def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False):
+def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False,
+                        resolved=True):
     """Core test in ray-frame coordinates, structure of arrays.
 
     Args:
@@ -100,6 +110,8 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False):
         normals in the same frame (`ray_dir`, `frame_normals`), for the edge-on test and
         the plane's ``t``.
       precise: refine ``t`` with the barycentrics (see below; for one pair per ray).
+      resolved: refuse triangles that float32 does not resolve in the ray's frame
+        (`UNRESOLVED`); False for a winner's record, which hit already.
       Everything broadcasts (e.g. rays ``(R, 1)`` against triangles ``(1, T)``); keeping the
       big dimension innermost and coordinates apart lets XLA:CPU vectorise (about 2x faster
       than ``(..., 3)`` layouts).
@@ -124,6 +136,12 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False):
     # rounding noise, so the (well-conditioned) world-space n.d decides
     ndot = n_p[0] * d_p[0] + n_p[1] * d_p[1] + n_p[2] * d_p[2]
     ok = ~(neg & pos) & (det != 0) & (jnp.abs(ndot) > EDGE_ON * d_p[3])
+    if resolved:
+        # with FMA contraction e(A, B) and e(B, A) round differently, so vertices that
+        # rounded onto one point give residues that can all share a sign (a false hit)
+        spread = ((jnp.abs(x[0]) + jnp.abs(x[1]) + jnp.abs(x[2]))
+                  * (jnp.abs(y[0]) + jnp.abs(y[1]) + jnp.abs(y[2])))
+        ok = ok & (jnp.abs(det) > UNRESOLVED * spread)
     # t = n.(p - o) / n.d, measured along the normal. The traversals take p = v0; with
     # ``precise`` (the winner's record, `intersect_triangles`) p = v0 + b1 e1 + b2 e2, whose
     # n.e1 and n.e2 vanish in exact arithmetic but cancel the rounding of n along the

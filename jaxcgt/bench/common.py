@@ -40,7 +40,8 @@ ICOSPHERES = {"ico5": 5, "ico6": 6, "ico7": 7}
 
 
 EXTRA_MESHES = {"horse": ("cyberware_horse", "horse.ply"),
-                "buddha": ("stanford_happy_buddha", "happy_buddha_quantized.ply")}
+                "buddha": ("stanford_happy_buddha", "happy_buddha_quantized.ply"),
+                "sibenik": ("mcguire_sibenik", "sibenik.ply")}   # seen from inside (VIEWS)
 
 
 #: animated scene -> paper scene it stands for (built-in ones need no files)
