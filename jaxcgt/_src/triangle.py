@@ -139,9 +139,9 @@ def intersect_canonical(o_p, s, tmin, tmax, tri_p, d_p, n_p, precise=False,
     if resolved:
         # with FMA contraction e(A, B) and e(B, A) round differently, so vertices that
         # rounded onto one point give residues that can all share a sign (a false hit)
-        spread = ((jnp.abs(x[0]) + jnp.abs(x[1]) + jnp.abs(x[2]))
-                  * (jnp.abs(y[0]) + jnp.abs(y[1]) + jnp.abs(y[2])))
-        ok = ok & (jnp.abs(det) > UNRESOLVED * spread)
+        # (the small factor first: coordinates near COORD_MAX must not overflow to inf)
+        sx = UNRESOLVED * (jnp.abs(x[0]) + jnp.abs(x[1]) + jnp.abs(x[2]))
+        ok = ok & (jnp.abs(det) > sx * (jnp.abs(y[0]) + jnp.abs(y[1]) + jnp.abs(y[2])))
     # t = n.(p - o) / n.d, measured along the normal. The traversals take p = v0; with
     # ``precise`` (the winner's record, `intersect_triangles`) p = v0 + b1 e1 + b2 e2, whose
     # n.e1 and n.e2 vanish in exact arithmetic but cancel the rounding of n along the
