@@ -54,8 +54,8 @@ def test_degenerate_triangle_never_hit():
 #: away that passes 0.63 units from the speck. Relative to the origin its vertices round onto
 #: two float32 points, in a line with the ray's axis to 1e-4, and the edge functions were
 #: rounding residues of one sign: the speck was hit, 2,600 ulps of the origin from the ray
-SPECK = [[7.2762411e-04, 1.3521314e-04, 5.0042659e-01], [7.2985160e-04, 6.3915344e-05,
-                                                        5.0044364e-01],
+SPECK = [[7.2762411e-04, 1.3521314e-04, 5.0042659e-01],
+         [7.2985160e-04, 6.3915344e-05, 5.0044364e-01],
          [7.1851292e-04, 8.1050639e-05, 5.0043851e-01]]
 SPECK_RAY = ([1450.9777, -2267.3816, 1547.7578], [-1449.645, 2266.4656, -1546.4197])
 
@@ -63,7 +63,7 @@ SPECK_RAY = ([1450.9777, -2267.3816, 1547.7578], [-1449.645, 2266.4656, -1546.41
 def test_a_triangle_below_float32_resolution_is_not_hit_by_rays_far_from_it():
     o, d = (np.array(x, np.float32) for x in SPECK_RAY)
     speck = np.array(SPECK, np.float32)
-    t64, bmin = pair_test(speck[None].astype(np.float64), o[None], d[None])
+    _, bmin = pair_test(speck[None].astype(np.float64), o[None], d[None])
     assert bmin[0] < -1e4                              # far outside, in its own sizes
     assert jnp.isinf(jaxcgt.intersect_triangles(o, d, speck)[0])
     floor = np.array([[-1e3, -1e3, 0.0], [1e3, -1e3, 0.0], [0.0, 1e3, 0.0]], np.float32)
