@@ -8,7 +8,8 @@ import pytest
 
 import jaxcgt
 import jaxcgt.bench as bench
-from jaxcgt.bench.common import page_faults
+from jaxcgt.bench.common import load_mesh_named, page_faults
+from reference import reference_intersect
 
 
 def test_peers_agree_on_the_same_rays_or_are_skipped():
@@ -127,8 +128,6 @@ def test_the_work_table_reports_test_buffer_occupancy_and_retired_packets():
 def test_the_interior_scene_is_benchmarked_from_inside():
     """``sibenik`` is traced from its nave (`scenes.VIEWS`: a view that fills the frame, as
     a room's does), not from the bounding-box view, which sees the cathedral from outside."""
-    from jaxcgt.bench.common import load_mesh_named
-    from reference import reference_intersect
     mesh = load_mesh_named("sibenik")
     if mesh is None:
         pytest.skip("the shared scenes are not here")

@@ -96,7 +96,7 @@ def _cluster(n: int = 40, seed: int = 0):
 
 #: (eye, target[, fov]) of the scenes a bounding-box view would misrepresent: the built-in
 #: scene whose bounds are mostly empty space, and a shared interior seen from inside (the
-#: Sibenik cathedral's nave, as the ``fairy`` animation's camera sees it)
+#: Sibenik cathedral's nave, also the ``fairy`` animation's camera)
 VIEWS = {"cluster": ((4.5, 3.0, 5.5), (0.0, 1.0, 0.0)),
          "sibenik": ((-17.5, -9.0, 0.0), (0.0, -11.5, 0.0), 60.0)}
 
@@ -449,9 +449,7 @@ def shared_animation(name: str, root=None):
                   np.asarray(fox.scene.uvs)),
                  (Mesh(vertices=horse_motion(0.0), faces=horse.scene.faces),
                   Material(diffuse=(0.55, 0.35, 0.2), specular=(0.2, 0.2, 0.2)), horse_motion)]
-        cam = Camera(eye=np.array([-17.5, -9.0, 0.0], np.float32),
-                     target=np.array([0.0, -11.5, 0.0], np.float32),
-                     up=np.array([0, 1, 0], np.float32), fov=np.float32(60.0))
+        cam = scene_camera("sibenik", env)                 # its nave (`VIEWS`)
         lights = point_lights([[-8.0, 2.0, 0.0], [8.0, 2.0, 0.0]], [[90.0] * 3, [90.0] * 3])
         return compose(parts, camera=cam, lights=lights, duration=duration, fps=24.0,
                        name=name, ambient=(0.12, 0.12, 0.12))
