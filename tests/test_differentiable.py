@@ -7,6 +7,9 @@ pixel's derivative at fixed visibility; the edges' term is checked in test_visib
 """
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -124,8 +127,8 @@ def test_gradients_are_finite_on_every_builtin_scene(name):
         mats = dataclasses.replace(scene.materials, diffuse=kd, texture=tex)
         fr = jaxcgt.Frame(vertices=v, camera=dataclasses.replace(frame.camera, eye=eye),
                           lights=jaxcgt.Lights(position=lp, intensity=li))
-        img = jaxcgt.render(dataclasses.replace(scene, materials=mats), fr, 32, 32,
-                            mode="full")
+        img = jaxcgt.render(dataclasses.replace(scene, materials=mats), fr, W, H,
+                            mode="full")     # the fixture's size: Marbles reuses its programs
         return jnp.sum(img ** 2)
     args = (frame.vertices, frame.camera.eye, frame.lights.position, frame.lights.intensity,
             scene.materials.diffuse, scene.materials.texture)
@@ -208,6 +211,65 @@ def test_a_frame_differentiated_without_jit_runs_as_one_program(marbles, monkeyp
     assert calls[-1] == "_buffers_program"
     two = jax.jvp(lambda x: rgb(x, None), (args[1],), (tangent,))[1]
     np.testing.assert_allclose(np.asarray(one), np.asarray(two), rtol=1e-4, atol=1e-6)
+
+
+#: an eager ``jax.grad`` through a Marbles frame with its grid given; prints whether its
+#: frame programs came from the persistent compilation cache (argv: width, height)
+_EAGER_GRAD_RUN = """
+import dataclasses, sys, jax, jax.numpy as jnp, jaxcgt
+jaxcgt.configure_host_devices()
+w, h = int(sys.argv[1]), int(sys.argv[2])
+anim = jaxcgt.builtin_animation("marbles")
+scene, frame = anim.scene, anim.frame(0.3)
+grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+
+def loss(v):
+    fr = dataclasses.replace(frame, vertices=v)
+    return jnp.sum(jaxcgt.render(scene, fr, w, h, grid=grid, silhouettes=False))
+
+loaded, saved = [], [False]
+
+def listener(event, duration, **kw):
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        saved[0] = True
+    elif event == "/jax/core/compile/backend_compile_duration":
+        loaded.append((kw.get("fun_name"), saved[0]))
+        saved[0] = False
+
+jax.monitoring.register_event_duration_secs_listener(listener)
+jax.grad(loss)(frame.vertices)
+print([hit for name, hit in loaded if name == "jit(_frame)"])
+"""
+
+
+def test_an_eager_gradient_of_a_frame_is_kept_by_the_persistent_cache(marbles):
+    """The frame program of an eager ``jax.grad`` checks its result code on the host, not
+    through a host callback inside it, whose address in the program kept the persistent
+    compilation cache from finding it in any other process (it compiled afresh in every
+    one). A second process loads it. Bad values still raise, with the check's message."""
+    from jaxcgt._src.runtime import cache_environment
+    env = cache_environment()
+    if not env:
+        pytest.skip("no persistent compilation cache (JAXCGT_CACHE_DIR=0)")
+    scene, frame = marbles
+    grid = jaxcgt.build_grid(frame.vertices, scene.faces)
+
+    def loss(v):
+        fr = dataclasses.replace(frame, vertices=v)
+        return jnp.sum(jaxcgt.render(scene, fr, W, H, grid=grid, silhouettes=False))
+    run = [sys.executable, "-c", _EAGER_GRAD_RUN, str(W), str(H)]
+    first = subprocess.run(run, env={**os.environ, **env}, capture_output=True, text=True,
+                           timeout=900)
+    assert first.returncode == 0, first.stderr
+    second = subprocess.run(run, env={**os.environ, **env}, capture_output=True, text=True,
+                            timeout=900)
+    assert second.returncode == 0, second.stderr
+    # a flag per frame program: its forward pass and, under jax.grad, its transpose
+    loaded = second.stdout.strip().splitlines()[-1]
+    assert loaded in ("[True]", "[True, True]"), (first.stdout, loaded)
+    bad = frame.vertices.at[5, 1].set(jnp.nan)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        jax.grad(loss)(bad)
 
 
 def test_a_grid_built_inside_jit_from_static_buckets_renders_as_a_given_one(marbles):

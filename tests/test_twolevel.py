@@ -127,13 +127,15 @@ def test_clustered_scenes_match_reference(seed, n_objects, spread, floor):
         cgt = jaxcgt.intersect(grid, o, d, method="cgt", packet_size=P)
         assert_hits_match(sub(cgt), tris, o[idx], d[idx], ref=ref, label=f"cgt{P}")
         assert_same_hits(cgt, dda, tris, o, d, label=f"cgt{P} vs dda2")
-    # incoherent rays from anywhere
+    # incoherent rays from anywhere, as many as the camera's (the same compiled traversals)
     rng = np.random.default_rng(seed + 7)
-    o2 = rng.uniform(-50, 50, (512, 3)).astype(np.float32)
-    d2 = (rng.uniform(-spread, spread, (512, 3)) - o2).astype(np.float32)
+    o2 = rng.uniform(-50, 50, (len(o), 3)).astype(np.float32)
+    d2 = (rng.uniform(-spread, spread, (len(o), 3)) - o2).astype(np.float32)
+    ref2 = reference_intersect(tris, o2[idx], d2[idx])
     for method in ("cgt", "dda"):
         h = jaxcgt.intersect(grid, o2, d2, method=method)
-        assert_hits_match(h, tris, o2, d2, label=f"{method}2 incoherent")
+        assert_hits_match(sub(h), tris, o2[idx], d2[idx], ref=ref2,
+                          label=f"{method}2 incoherent")
 
 
 def test_the_top_scan_width_never_changes_a_hit():

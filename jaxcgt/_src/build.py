@@ -170,7 +170,7 @@ def build_checked(vertices, faces, *, levels=None, resolution=None,
     in_trace = traced(vertices, faces)
     mesh = build_mesh(devices, in_trace)
     if in_trace and (resolution is None or capacity is None):
-        primal = _primal(vertices), _primal(faces)
+        primal = known_value(vertices), known_value(faces)
         if all(x is not None for x in primal):
             # under an eager grad / jacfwd the values are known: size the buckets from
             # them (the grid the primal builds), then build with the derivatives
@@ -243,13 +243,18 @@ def build_mesh(devices, traced: bool):
     return device_mesh(n)
 
 
-def _primal(x):
+def known_value(x):
     """The value of ``x`` where it is known on the host (an array, or a tracer of an eager
     grad / jacfwd, whose primal is concrete); None under jit / vmap."""
     if not isinstance(x, jax.core.Tracer):
         return x
     p = jax.lax.stop_gradient(x)
     return None if isinstance(p, jax.core.Tracer) else p
+
+
+def values_known(*trees) -> bool:
+    """Whether every array of ``trees`` is known on the host (see `known_value`)."""
+    return all(known_value(x) is not None for x in jax.tree.leaves(trees))
 
 
 def _build(tris, traced, levels, resolution, cells_per_triangle,

@@ -26,9 +26,9 @@ from .camera import Camera, bad_camera, check_camera, padded_size, untile
 from .config import MODES, RenderConfig, one_of, resolve, traced
 from .devices import (by_pixel, device_mesh, on_mesh, reorder_packets, row_plan,
                       tile_order)
-from .errors import (ERRORS, MemoryBudgetError, ResultCode, memory_budget, raise_in_jit,
-                     result_code)
-from .build import build_checked, build_grid
+from .errors import (ERRORS, MemoryBudgetError, ResultCode, check, memory_budget,
+                     raise_in_jit, result_code)
+from .build import build_checked, build_grid, known_value, values_known
 from .grid import Grid
 from .mesh import Mesh, check_vertices, is_trimesh
 from .image import srgb_bytes
@@ -113,6 +113,20 @@ def _primary_split(rows):
     device making its own: Marbles at 1024x1024 on two devices, 7.4 / 9.9 ms (min /
     median) against 8.8 / 16.8 made on one device and then split."""
     return jax.jit(_primary_rays, static_argnames=_PRIMARY_STATIC, out_shardings=(rows, rows))
+
+
+def _traversal_mesh(config, scene, frame, grid):
+    """The devices the traversals of a frame under an eager ``jax.grad`` / ``jvp`` shard
+    over, or None. Its per-pixel stages run on one device (traced values), but the rays'
+    values are known (the traversals take them through `lax.stop_gradient`), so `trace`
+    splits them over all local devices. The frame then makes and splits its rays as the
+    same frame of concrete values does (`_dealing`), and its traversals are the programs
+    that frame compiled: dealt one way and the other, the finite-difference and
+    visibility tests compiled 20 of their 106 traversal programs twice."""
+    if (jax.process_count() > 1 or not traced(scene, frame)
+            or not values_known(grid, frame.camera)):
+        return None           # several processes, concrete values, or under jit / vmap
+    return device_mesh(config.devices, False)
 
 
 def _dealing(n: int, packet: int, devmesh, tiles: str):
@@ -302,13 +316,19 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
     n = int(np.prod(padded_size(int(width), int(height), P)))
     packet = P * P
     chunk, devmesh = row_plan(n, (grid, scene, frame), config.devices, packet)
-    deal = _dealing(n, packet, devmesh, config.tiles)
+    tmesh = devmesh if devmesh is not None else _traversal_mesh(config, scene, frame,
+                                                                    grid)
+    deal = _dealing(n, packet, tmesh, config.tiles)
     make = (_primary if devmesh is None else
             _primary_split(NamedSharding(devmesh, PartitionSpec("rays"))))
     o, d = make(frame.camera, int(width), int(height), P, None if deal is None else deal[0])
+    rows = f32
     if deal is not None:             # rays made in the traversal's device order
         config = dataclasses.replace(config, tiles="contiguous")
-    hits, _, _ = trace(grid, f32(o), f32(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
+        if devmesh is None:          # split as a frame's own are (`_traversal_mesh`)
+            split = NamedSharding(tmesh, PartitionSpec("rays"))
+            rows = lambda x: jax.device_put(f32(x), split)            # noqa: E731
+    hits, _, _ = trace(grid, rows(o), rows(d), jnp.zeros(n), jnp.full(n, jnp.inf), config,
                        record=False)
     prim = lap("primary", hits.prim)
     terms = occ = None
@@ -322,7 +342,7 @@ def render_tiled(scene: Scene, frame: Frame, width: int, height: int, config: Re
                                                shadows, records, chunk, devmesh, distance)
         if shadows:
             lap("shade", srays)
-            so, sd, t0, t1 = (f32(x) for x in srays)
+            so, sd, t0, t1 = (rows(x) for x in srays)
             occ = trace(grid, so, sd, t0, t1, config, any_hit=True)[0].prim >= 0
             occ = lap("shadows", occ)
     code = None
@@ -383,6 +403,10 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid, timings):
+        if errors == "raise" and values_known(scene, frame, grid):   # eager grad / jvp:
+            img, code = _frame_program(scene, frame, int(width), int(height), config, grid,
+                                       errors="return")          # checked here (`_checked`)
+            return _checked(img, code)
         return _frame_program(scene, frame, int(width), int(height), config, grid,
                               errors=errors)
     return _frame(scene, frame, width, height, config, grid, timings, grid_kwargs, errors)
@@ -396,6 +420,19 @@ def _as_program(scene, frame, grid, timings=None) -> bool:
     that way and takes 58-61 as one program (512x512: 650-707 against 220-336), and its
     first call compiled for 30-32 s against 14-15."""
     return timings is None and grid is not None and traced(scene, frame, grid)
+
+
+def _checked(out, code):
+    """``out`` once the frame program's result ``code`` passed `check` here, on the host.
+
+    Under an eager ``jax.grad`` / ``jvp`` the code's value is known, so the program
+    returns it instead of raising from inside (`errors.raise_in_jit`): a program with that
+    check's host callback has the callback's address in its key, and the persistent
+    compilation cache never finds it in another process. Such a frame compiled its
+    program afresh in every process (a 32x32 full frame's ``jax.grad``: 81.6 s in a new
+    process, 18-26 s with the program loaded)."""
+    check(known_value(code))
+    return out
 
 
 def _frame(scene, frame, width, height, config, grid, timings=None, grid_kwargs=None,
@@ -437,15 +474,19 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid):
+        if values_known(scene, frame, grid):
+            return _checked(*_buffers_program(scene, frame, int(width), int(height), config,
+                                              grid, errors="return"))
         return _buffers_program(scene, frame, int(width), int(height), config, grid)
     return _buffers(scene, frame, width, height, config, grid, grid_kwargs)
 
 
-def _buffers(scene, frame, width, height, config, grid, grid_kwargs=None):
-    """`render_buffers` once its options are resolved."""
-    width, height = check_frame(scene, frame, width, height, config.mode)
-    rgb, surf, o, d, occ, _, grid = render_tiled(scene, frame, width, height, config, grid,
-                                                 grid_kwargs=grid_kwargs)
+def _buffers(scene, frame, width, height, config, grid, grid_kwargs=None, errors="raise"):
+    """`render_buffers` once its options are resolved (``errors="return"``: ``(buffers,
+    code)``, as in `render_frame`)."""
+    width, height = check_frame(scene, frame, width, height, config.mode, errors)
+    rgb, surf, o, d, occ, code, grid = render_tiled(scene, frame, width, height, config, grid,
+                                                    grid_kwargs=grid_kwargs, errors=errors)
     _, _, fwd = _alongside(frame.camera, surf.t).basis()
     depth = jnp.where(surf.hit, jnp.sum((surf.position - o) * fwd, axis=-1), jnp.inf)
     out = {"rgb": rgb, "depth": depth, "t": surf.t, "position": surf.position,
@@ -459,10 +500,10 @@ def _buffers(scene, frame, width, height, config, grid, grid_kwargs=None):
     if config.silhouettes:
         rgba = attach(rgba, scene, frame, grid, surf.t, config, alpha=True)
     out["rgb"], out["alpha"] = rgba[..., :3], rgba[..., 3]
-    return out
+    return (out, code) if errors == "return" else out
 
 
-_buffers_program = jax.jit(_buffers, static_argnames=("width", "height", "config"))
+_buffers_program = jax.jit(_buffers, static_argnames=("width", "height", "config", "errors"))
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "packet", "chunk",
