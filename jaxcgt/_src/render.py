@@ -121,8 +121,8 @@ def _traversal_mesh(config, scene, frame, grid):
     values are known (the traversals take them through `lax.stop_gradient`), so `trace`
     splits them over all local devices. The frame then makes and splits its rays as the
     same frame of concrete values does (`_dealing`), and its traversals are the programs
-    that frame compiled: dealt one way and the other, the finite-difference and
-    visibility tests compiled 20 of their 106 traversal programs twice."""
+    that frame compiled: dealt one way and the other, a full frame and its gradient
+    compiled 4 traversal programs, now 2."""
     if (jax.process_count() > 1 or not traced(scene, frame)
             or not values_known(grid, frame.camera)):
         return None           # several processes, concrete values, or under jit / vmap
