@@ -403,12 +403,8 @@ def render_frame(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid, timings):
-        if errors == "raise" and values_known(scene, frame, grid):   # eager grad / jvp:
-            img, code = _frame_program(scene, frame, int(width), int(height), config, grid,
-                                       errors="return")          # checked here (`_checked`)
-            return _checked(img, code)
-        return _frame_program(scene, frame, int(width), int(height), config, grid,
-                              errors=errors)
+        return _run_program(_frame_program, scene, frame, width, height, config, grid,
+                            errors)
     return _frame(scene, frame, width, height, config, grid, timings, grid_kwargs, errors)
 
 
@@ -422,17 +418,21 @@ def _as_program(scene, frame, grid, timings=None) -> bool:
     return timings is None and grid is not None and traced(scene, frame, grid)
 
 
-def _checked(out, code):
-    """``out`` once the frame program's result ``code`` passed `check` here, on the host.
+def _run_program(program, scene, frame, width, height, config, grid, errors="raise"):
+    """A frame as one program (`_frame_program`, `_buffers_program`; see `_as_program`).
 
-    Under an eager ``jax.grad`` / ``jvp`` the code's value is known, so the program
-    returns it instead of raising from inside (`errors.raise_in_jit`): a program with that
-    check's host callback has the callback's address in its key, and the persistent
-    compilation cache never finds it in another process. Such a frame compiled its
-    program afresh in every process (a 32x32 full frame's ``jax.grad``: 81.6 s in a new
-    process, 18-26 s with the program loaded)."""
-    check(known_value(code))
-    return out
+    Under an eager ``jax.grad`` / ``jvp`` the result code's value is known, so the program
+    returns it and `check` raises here, on the host, instead of from inside the program
+    (`errors.raise_in_jit`): a program with that check's host callback has the callback's
+    address in its key, and the persistent compilation cache never finds it in another
+    process. Such a frame compiled its program afresh in every process (a 32x32 full
+    frame's ``jax.grad``: 81.6 s in a new process, 18-26 s with the program loaded)."""
+    args = (scene, frame, int(width), int(height), config, grid)
+    if errors == "raise" and values_known(scene, frame, grid):
+        out, code = program(*args, errors="return")
+        check(known_value(code))
+        return out
+    return program(*args, errors=errors)
 
 
 def _frame(scene, frame, width, height, config, grid, timings=None, grid_kwargs=None,
@@ -474,10 +474,7 @@ def render_buffers(scene: Scene, frame: Frame, width: int, height: int, *,
     config = resolve(RenderConfig, config, mode=mode, method=method, packet_size=packet_size,
                      shadows=shadows, devices=devices, tiles=tiles, silhouettes=silhouettes)
     if _as_program(scene, frame, grid):
-        if values_known(scene, frame, grid):
-            return _checked(*_buffers_program(scene, frame, int(width), int(height), config,
-                                              grid, errors="return"))
-        return _buffers_program(scene, frame, int(width), int(height), config, grid)
+        return _run_program(_buffers_program, scene, frame, width, height, config, grid)
     return _buffers(scene, frame, width, height, config, grid, grid_kwargs)
 
 
