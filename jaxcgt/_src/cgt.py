@@ -775,12 +775,14 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
         return jnp.where(e < 2 * Np, e % Np, Np)                  # Np: dropped
 
     queue2, n2 = jnp.zeros((Np,), jnp.int32), jnp.int32(0)
-    s0, fb0, st0, e0, again0 = load(jnp.int32(0), S, queue2, n2)
-    queue2, n2 = queue_again(queue2, n2, e0, again0)
-    pid0 = jnp.where(e0 < 2 * Np, e0, -1)
+    # the loop starts with every slot free and fills them by its refills: a load before
+    # the loop would be a second copy of the set-up's code (a fifth of the traversal's
+    # compile time), for one trip
+    blank = jax.eval_shape(lambda *a: load(a[0], S, *a[1:])[0:3:2], jnp.int32(0), queue2, n2)
+    s0, st0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), blank)
     out_t = jnp.full((Np, R), jnp.inf)
     out_p = jnp.full((Np, R), -1, jnp.int32)
-    out_fb = jnp.zeros((Np, R), bool).at[packet(e0)].max(fb0, mode="drop")
+    out_fb = jnp.zeros((Np, R), bool)
     out_st = jnp.zeros((Np, nstat), jnp.int32)
 
     def retire(pid, s, st, outs):
@@ -820,16 +822,16 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
 
     def body(c):
         pid, nxt, s, st, outs, out_fb, queue2, n2 = c
-        pid, st, outs = retire(pid, s, st, outs)
         pid, nxt, s, st, out_fb, queue2, n2 = refill(pid, nxt, s, st, out_fb, queue2, n2)
+        pid, st, outs = retire(pid, s, st, outs)
         return pid, nxt, s, st, outs, out_fb, queue2, n2
 
     def cond(c):
         # the walks still in flight once the queues are empty go on in D slots (below)
         return queued(c) | (jnp.sum((c[0] >= 0).astype(jnp.int32)) > (D if D < S else 0))
 
-    c = (pid0, jnp.minimum(jnp.int32(S), nq), s0, st0, (out_t, out_p, out_st), out_fb,
-         queue2, n2)
+    c = (jnp.full((S,), -1, jnp.int32), jnp.int32(0), s0, st0, (out_t, out_p, out_st),
+         out_fb, queue2, n2)
     pid, _, s, st, outs, out_fb, _, _ = lax.while_loop(cond, body, c)
     if D < S:
         # the last walks (at most D) gathered into D slots: a trip costs about its slots,

@@ -243,7 +243,7 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
         return jax.tree.map(lambda a, b: jnp.where(s[_DONE], a, b), s, new)
 
     def cond(c):
-        return jnp.any(c[1] < count)
+        return jnp.any(c[1] < count) | (c[2] < count)
 
     def body(c):
         s, idx, nxt, out = c
@@ -271,11 +271,13 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
         s, idx, nxt = lax.cond(want & (nxt < count), refill, lambda a: a, (s, idx, nxt))
         return s, idx, nxt, out
 
-    idx0 = jnp.arange(lanes, dtype=jnp.int32)
     out0 = (jnp.full((n,), jnp.inf, jnp.float32), jnp.full((n,), -1, jnp.int32),
             jnp.zeros((n,), jnp.int32))
-    idx0 = jnp.where(idx0 < count, idx0, n)
-    c = (start(idx0), idx0, jnp.minimum(jnp.int32(lanes), count), out0)
+    # every lane starts free (finished, no ray) and the first trip's refill fills them: a
+    # start before the loop would be a second copy of the rays' set-up code
+    idx0 = jnp.full((lanes,), n, jnp.int32)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(start, idx0))
+    c = (_with_done(blank, jnp.ones((lanes,), bool)), idx0, jnp.int32(0), out0)
     _, _, _, (t, p, iters) = lax.while_loop(cond, body, c)
     return (t, p), iters
 
