@@ -59,6 +59,22 @@ def count_compiles():
         jax.monitoring.unregister_event_duration_listener(listener)
 
 
+@contextlib.contextmanager
+def compiled_programs():
+    """``with compiled_programs() as names: ...``: the names of the programs lowered inside
+    (as `count_compiles` counts them: ``jit(_sharded)`` for a traversal over the devices)."""
+    names = []
+
+    def listener(event, duration, fun_name=None, **kw):
+        if event == LOWERING_EVENT:
+            names.append(str(fun_name))
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 def shared_scene(*parts):
     path = os.path.join(SHARED, *parts)
     if not os.path.exists(path):

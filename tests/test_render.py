@@ -1,5 +1,6 @@
 """Camera, tile order, first render, image output and the command line."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import pytest
 from PIL import Image
 
 import jaxcgt
-from conftest import count_compiles
+from conftest import compiled_programs, count_compiles
 from jaxcgt._src import devices as devs
 
 
@@ -177,6 +178,35 @@ def test_a_full_frame_traces_the_shadow_rays_of_its_surface_record():
         got = np.asarray(buf["occluded"]).reshape(w * h, 2).T.reshape(-1)
         assert occ.any() and not occ[on].all()
         np.testing.assert_array_equal(got, occ, f"{devices} device(s)")
+
+
+def test_a_full_frame_traces_primary_and_shadow_rays_with_one_compiled_traversal():
+    """A frame's primary rays (first hits) and its one light's shadow rays (any hit) are
+    as many rays through the same grid: the any-hit flag is traced and the rays are
+    placed alike on the devices, so they run one compiled traversal (CGT and DDA, one
+    device and two, rays split over the devices as made or not); CGT and the DDA find
+    the same shadows."""
+    anim = jaxcgt.builtin_animation("marbles")
+    frame = anim.frame(0.2)
+    one = jaxcgt.point_lights(frame.lights.position[:1], frame.lights.intensity[:1])
+    frame = dataclasses.replace(frame, lights=one)
+    grid = jaxcgt.build_grid(frame.vertices, anim.scene.faces)
+    shadows = {}
+    # sizes no other test renders: 72 x 40 is traced as one batch, 80 x 48 in rows made
+    # split over the devices (`render._dealing`)
+    for method, devices, size in [("cgt", 1, (72, 40)), ("cgt", 2, (72, 40)),
+                                  ("dda", 1, (72, 40)), ("dda", 2, (72, 40)),
+                                  ("cgt", 2, (80, 48))]:
+        with compiled_programs() as names:
+            buf = jaxcgt.render_buffers(anim.scene, frame, *size, mode="full",
+                                        devices=devices, grid=grid, method=method)
+        traversals = [n for n in names if n in ("jit(_sharded)", "jit(_cgt_fn)",
+                                                "jit(_dda_fn)")]
+        assert len(traversals) == 1, (method, devices, size, names)
+        shadows[method, devices, size] = occ = np.asarray(buf["occluded"])
+        assert occ.any() and not occ.all()
+    for key in [k for k in shadows if k[2] == (72, 40)]:
+        np.testing.assert_array_equal(shadows[key], shadows["cgt", 1, (72, 40)], str(key))
 
 
 def test_chunks_without_a_hit_give_the_buffers_the_whole_stage_gives(monkeypatch):

@@ -89,6 +89,7 @@ class _Setup(NamedTuple):
     stride: jax.Array   # (3,) int32 cell strides
     og: list            # 3 x (R,) origins in grid coordinates
     dg: list            # 3 x (R,) directions in grid coordinates
+    any_hit: jax.Array  # () bool: a ray is done at any hit (shadow rays), not its nearest
 
 
 def _grid_rays(grid, o, d, tmin, tmax, active):
@@ -118,7 +119,8 @@ def _ranked_bin(bin_, reach):
     return first, second, jnp.max(votes2, axis=-1)
 
 
-def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False):
+def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False,
+           any_hit=False):
     """A packet's frustum and rays for a walk (`_Setup`), its fallback rays, and whether
     a second walk must follow.
 
@@ -131,11 +133,12 @@ def _setup(grid, o, d, tmin, tmax, active, rank=0, two_pass=False, split=False):
     frustum spans the gap (Toys: 2% of its shadow packets took 53% of the iterations).
     Only a ``wide`` packet can be halved (its middle slice's box at least 4x the least
     one): the persistent loop runs the parts (`_walk_frame`, `_halves`, `_finish_setup`)
-    itself and makes the halves only in a trip that loads a wide packet."""
+    itself and makes the halves only in a trip that loads a wide packet. ``any_hit`` (may
+    be traced): see `trace_cgt`."""
     w = _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split)
     if two_pass and split:
         w = _halves(grid, w, rank)
-    return _finish_setup(grid, w, tmin, tmax, rank, two_pass)
+    return _finish_setup(grid, w, tmin, tmax, rank, two_pass, any_hit)
 
 
 def _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split):
@@ -174,7 +177,7 @@ def _walk_frame(grid, o, d, tmin, tmax, active, rank, two_pass, split):
                 wide=wide, halve=jnp.bool_(False))
 
 
-def _finish_setup(grid, w, tmin, tmax, rank, two_pass):
+def _finish_setup(grid, w, tmin, tmax, rank, two_pass, any_hit=False):
     """`_setup`'s last part, on the dict of `_walk_frame` (or `_halves`)."""
     n = jnp.asarray(grid.resolution, jnp.int32)
     stride = jnp.asarray([1, grid.resolution[0], grid.resolution[0] * grid.resolution[1]],
@@ -208,7 +211,7 @@ def _finish_setup(grid, w, tmin, tmax, rank, two_pass):
                    live=live, tin=f["tin"], tout=f["tout"], kin=kin, inv_dk=f["inv_dk"],
                    K=K, U=w["U"], V=w["V"], sgn=w["sgn"], j_first=j_first.astype(jnp.int32),
                    j_last=j_last.astype(jnp.int32), box=box, foot=foot, n=n, stride=stride,
-                   og=w["og"], dg=w["dg"])
+                   og=w["og"], dg=w["dg"], any_hit=jnp.asarray(any_hit, bool))
     return setup, fallback, again
 
 
@@ -327,10 +330,11 @@ class _State(NamedTuple):
     stats: jax.Array    # (len(STAT_NAMES),) int32 (shape (0,) when stats are off)
 
 
-def _packet_finished(s: _Setup, best, j, any_hit):
-    """Packet done: cursor past the last slice, or every live ray hit before slice ``j``."""
+def _packet_finished(s: _Setup, best, j):
+    """Packet done: cursor past the last slice, or every live ray hit before slice ``j``
+    (any hit at all with ``s.any_hit``)."""
     t_enter = s.tin + ((j.astype(jnp.float32) - CELL_EPS) - s.kin) * s.inv_dk
-    ray_done = (best[0] < jnp.inf) if any_hit else (best[0] <= t_enter)
+    ray_done = jnp.where(s.any_hit, best[0] < jnp.inf, best[0] <= t_enter)
     return (j > s.j_last) | jnp.all(ray_done | ~s.live)
 
 
@@ -416,7 +420,7 @@ def _cull(grid, cfg: CGTConfig, s: _Setup, best, tri, fetched, off=0.0, scale=1.
     uv, vv = gt[..., s.U], gt[..., s.V]
     dk = kv - s.j_first.astype(jnp.float32)
     b, f, e = s.box, s.foot, CELL_EPS
-    t_far = jnp.minimum(best[0], s.tout) if not cfg.any_hit else s.tout
+    t_far = jnp.where(s.any_hit, s.tout, jnp.minimum(best[0], s.tout))
     (k_near,), (k_far,) = _extremes(s.live, [s.kin], [s.kin + (t_far - s.tin) / s.inv_dk])
     outside = [uv < b[0] + dk * b[2] - e, uv > b[1] + dk * b[3] + e,
                vv < b[4] + dk * b[6] - e, vv > b[5] + dk * b[7] + e,
@@ -466,7 +470,7 @@ def _test(grid, cfg: CGTConfig, s: _Setup, best, buf):
     """The packet-wide ray/triangle test of the buffer, merged into ``best``."""
     bvalid = buf >= 0
     bid = jnp.maximum(buf, 0)
-    t_hi = s.tmax if cfg.any_hit else jnp.minimum(s.tmax, best[0])
+    t_hi = jnp.where(s.any_hit, s.tmax, jnp.minimum(s.tmax, best[0]))
     tri_p = split_tris(permute_xyz(grid.tris[bid], s.perm)[:, None])   # [vertex][coord] (T, 1)
     n_p = frame_normals(grid.normals[bid], s.perm)
     t, _, _ = intersect_canonical(s.o_p, s.sh, s.tmin[None], t_hi[None], tri_p, s.d_p,
@@ -529,7 +533,7 @@ def _count(cfg: CGTConfig, stats, slices, counts):
 def _step(grid, cfg: CGTConfig, s: _Setup, st: _State) -> _State:
     """One loop iteration of a packet: one window of its walk (`_walk`)."""
     best, mail, (j, g, r), counts = _walk(grid, cfg, s, s, st.mail, st.best, st.j, st.g, st.r)
-    done = _packet_finished(s, best, j, cfg.any_hit)
+    done = _packet_finished(s, best, j)
     return _State(j=j, g=g, r=r, mail=mail, best=best, done=done,
                   stats=_count(cfg, st.stats, j - st.j, counts))
 
@@ -573,14 +577,14 @@ class _State2(NamedTuple):
     stats: jax.Array
 
 
-def _sub_frustum(grid, s: _Setup, top, best, any_hit) -> _Sub:
+def _sub_frustum(grid, s: _Setup, top, best) -> _Sub:
     m = grid.sub_res[top]
     mf = m.astype(jnp.float32)
     off, scale = grid.sub_off[top], grid.sub_scale[top]
     og = [(s.og[i] - off[i]) * scale[i] for i in range(3)]   # as the build computes leaves
     dg = [s.dg[i] * scale[i] for i in range(3)]
     tin, tout, inside = clip_axes(og, dg, s.tmin, s.tmax, [mf[i] for i in range(3)])
-    open_ = (best[0] == jnp.inf) if any_hit else (best[0] > tin)   # may still get closer
+    open_ = jnp.where(s.any_hit, best[0] == jnp.inf, best[0] > tin)   # may still get closer
     live = s.live & inside & open_ & (m[0] > 0)
     f = _frustum(og, dg, tin, tout, live, s.K, s.U, s.V, s.sgn, mf)
     return _Sub(tin=f["tin"], tout=f["tout"], kin=f["kin"], inv_dk=f["inv_dk"], live=live,
@@ -640,15 +644,15 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
     best, mail, (sj, sg, sr), counts = _walk(grid, cfg, ss, s, st.mail, st.best, st.sj,
                                              st.sg, st.sr, st.sub.base, st.sub.off,
                                              st.sub.scale)
-    sub_done = _packet_finished(ss, best, sj, cfg.any_hit)
+    sub_done = _packet_finished(ss, best, sj)
     scan = ~st.in_sub | sub_done
     tj, tg, found, top = _top_scan(grid, cfg, s, st.j,
                                    st.g + (st.in_sub & sub_done).astype(jnp.int32))
-    nsub = _sub_frustum(grid, s, top, best, cfg.any_hit)
+    nsub = _sub_frustum(grid, s, top, best)
     keep = lambda a, b: jnp.where(scan, a, b)                    # noqa: E731
     sub = jax.tree.map(keep, nsub, st.sub)
     j, g = keep(tj, st.j), keep(tg, st.g)
-    done = _packet_finished(s, best, j, cfg.any_hit)
+    done = _packet_finished(s, best, j)
     return _State2(j=j, g=g, in_sub=keep(found, st.in_sub), sub=sub, sj=keep(sub.j_first, sj),
                    sg=keep(0, sg), sr=keep(0, sr), mail=mail, best=best, done=done,
                    stats=_count(cfg, st.stats, j - st.j, counts))
@@ -657,7 +661,7 @@ def _step2(grid, cfg: CGTConfig, s: _Setup, st: _State2) -> _State2:
 def _init_state2(grid, cfg: CGTConfig, s: _Setup, R: int) -> _State2:
     st = _init_state(cfg, s, R)
     empty = _sub_frustum(grid, s._replace(live=jnp.zeros_like(s.live)), jnp.int32(0),
-                         st.best, cfg.any_hit)
+                         st.best)
     return _State2(j=st.j, g=st.g, in_sub=jnp.bool_(False), sub=empty, sj=jnp.int32(0),
                    sg=jnp.int32(0), sr=jnp.int32(0), mail=st.mail, best=st.best,
                    done=st.done, stats=st.stats)
@@ -685,12 +689,12 @@ def _init_state(cfg: CGTConfig, s: _Setup, R: int) -> _State:
     best = (jnp.full((R,), jnp.inf), jnp.full((R,), -1, jnp.int32))
     return _State(j=s.j_first, g=jnp.int32(0), r=jnp.int32(0),
                   mail=jnp.full((cfg.mailbox_size,), -1, jnp.int32), best=best,
-                  done=_packet_finished(s, best, s.j_first, cfg.any_hit),
+                  done=_packet_finished(s, best, s.j_first),
                   stats=jnp.zeros((nstat,), jnp.int32))
 
 
-def _trace_packet(grid, cfg: CGTConfig, o, d, tmin, tmax, active):
-    s, fallback, _ = _setup(grid, o, d, tmin, tmax, active)
+def _trace_packet(grid, cfg: CGTConfig, any_hit, o, d, tmin, tmax, active):
+    s, fallback, _ = _setup(grid, o, d, tmin, tmax, active, any_hit=any_hit)
     init, step, _ = _loop(grid, cfg)
     st = lax.while_loop(lambda st: ~st.done, lambda st: step(s, st), init(s, o.shape[0]))
     return st.best, fallback, st.stats
@@ -703,7 +707,8 @@ def _touches_grid(grid, o, d, tmin, tmax, active):
     return jnp.any(reach, axis=-1)
 
 
-def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None):
+def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None,
+                      any_hit=False):
     """All packets ``(Np, R, ...)`` through ``cfg.batch`` slots of one while-loop: when a
     slot's walk finishes, its results are written out and the next walk is loaded, so the
     vmapped lanes stay busy (a plain vmapped loop idles until its slowest packet).
@@ -725,7 +730,8 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
     flight (at most ``cfg.drain``) are gathered into that many slots and finished by a loop
     of their own, so the longest walks (Ben: 354 iterations against 5 on average) do not
     keep every slot stepping; without that drain 256 slots ran Hand no faster than 32. With
-    one core per device neither pays (`slot_widths`). ``scale (Np, R)``: see `trace_cgt`."""
+    one core per device neither pays (`slot_widths`). ``scale (Np, R)``, ``any_hit``: see
+    `trace_cgt`."""
     Np, R = o.shape[0], o.shape[1]
     S = min(cfg.batch, Np)
     F = min(cfg.refill, S)
@@ -733,7 +739,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
     nstat = len(STAT_NAMES) if cfg.stats else 0
     two = cfg.two_pass
     frame = jax.vmap(functools.partial(_walk_frame, grid, two_pass=two, split=cfg.split))
-    finish = jax.vmap(functools.partial(_finish_setup, grid, two_pass=two))
+    finish = jax.vmap(functools.partial(_finish_setup, grid, two_pass=two, any_hit=any_hit))
 
     def setup(o, d, tmin, tmax, active, rank):
         """The set-ups of a load's walks (`_setup`), halves made only where one of them is
@@ -875,13 +881,14 @@ def slot_widths(cfg: CGTConfig, cores_per_device: int | None = None):
 FALLBACK_CHUNK = 16384
 
 
-def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best, scale=None):
+def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best, scale=None, any_hit=False):
     """``best`` with the rays flagged in ``fallback (Np, R)`` traced by the DDA's
     persistent lanes. The packets that have any are listed, and their rays compacted and
     traced ``FALLBACK_CHUNK // R`` packets at a time, so a frame with a few such rays pays
     for those rays and a scan of the packets' flags, not for a compaction of every ray:
     compacting all of a 1M-ray batch to trace its 30 fallback rays took 31-35 ms (Marbles'
-    shadow rays). Nothing is traced when there are none. ``scale``: see `trace_cgt`."""
+    shadow rays). Nothing is traced when there are none. ``scale``, ``any_hit``: see
+    `trace_cgt`."""
     Np, R = fallback.shape
     C = max(1, min(Np, FALLBACK_CHUNK // R))
     flagged = jnp.any(fallback, axis=1)
@@ -897,7 +904,7 @@ def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best, scale=None):
         count = jnp.sum(flag.astype(jnp.int32))
         ids = (pc[:, None] * R + lane).reshape(-1)[jnp.nonzero(flag, size=C * R,
                                                                fill_value=0)[0]]
-        h, _ = dda_search(grid, *(r[ids] for r in rays), any_hit=cfg.any_hit,
+        h, _ = dda_search(grid, *(r[ids] for r in rays), any_hit=any_hit,
                           batch=cfg.dda_batch, count=count,
                           scale=None if scale is None else scale[ids])
         tgt = jnp.where(jnp.arange(C * R) < count, ids, Np * R)
@@ -908,7 +915,7 @@ def _trace_fallback(grid, cfg: CGTConfig, fallback, rays, best, scale=None):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "record"))
 def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(),
-              record: bool = True, scale=None):
+              record: bool = True, scale=None, any_hit=None):
     """CGT over ``origins/directions (N, 3)`` taken as consecutive packets of ``P*P`` rays.
 
     Returns ``(Hits, stats)``; ``stats`` is ``(num_packets, len(STAT_NAMES)) int32`` when
@@ -916,9 +923,13 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     the hits carry no winner's record (`record.raw_hits`). With ``scale`` (int32 ``(N,)``)
     the rays are traced scaled by ``2 ** scale`` (`numerics.scale_rays`), applied where a
     packet's rays are loaded, and ``t`` (and the record) come back in those units.
+    ``any_hit`` (a bool, may be traced; default ``cfg.any_hit``): each ray stops at any hit
+    (shadow rays). Traced, one compiled traversal serves first hits and shadow rays: a full
+    frame's primary and shadow rays (`query.trace` passes it so) then compile one program.
     """
     R = cfg.packet_size ** 2
     n = origins.shape[0]
+    any_hit = cfg.any_hit if any_hit is None else any_hit
     batch, refill, drain = slot_widths(cfg)
     cfg = dataclasses.replace(cfg, batch=max(1, min(batch, -(-n // R))), refill=refill,
                               drain=drain)
@@ -932,19 +943,20 @@ def trace_cgt(grid, origins, directions, tmin, tmax, cfg: CGTConfig = CGTConfig(
     if cfg.persistent:
         pk = tuple(a.reshape((nb * cfg.batch, R) + a.shape[1:]) for a in args)
         best, fallback, stats = _trace_persistent(
-            grid, cfg, *pk, scale=None if k is None else k.reshape(nb * cfg.batch, R))
+            grid, cfg, *pk, scale=None if k is None else k.reshape(nb * cfg.batch, R),
+            any_hit=any_hit)
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
     else:
         args, k = (*scale_rays(*args[:4], k), args[4]), None    # scaled once, here
         args = tuple(a.reshape((nb, cfg.batch, R) + a.shape[1:]) for a in args)
-        packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, *a))
+        packet = jax.vmap(lambda *a: _trace_packet(grid, cfg, any_hit, *a))
         best, fallback, stats = lax.map(lambda a: packet(*a), args)
     best = jax.tree.map(lambda a: a.reshape(-1), best)
     fallback = fallback.reshape(-1)
 
     # rays the frustum cannot carry: traced by the DDA, a chunk of packets at a time
     rays = tuple(a.reshape((npad,) + a.shape[3:]) for a in args[:4])
-    best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best, k)
+    best = _trace_fallback(grid, cfg, fallback.reshape(npad // R, R), rays, best, k, any_hit)
     t, prim = best[0][:n], best[1][:n]
     best = finish_hits(grid, origins, directions, t, prim, scale) if record else raw_hits(t, prim)
     if not cfg.stats:

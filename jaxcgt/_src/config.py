@@ -66,9 +66,11 @@ def check_devices(devices):
 
 @dataclasses.dataclass(frozen=True)
 class CGTConfig:
-    """The packet traversal's knobs (a jit static argument). ``packet_size``, ``any_hit``
-    and ``stats`` are set by the query from its `TraceConfig` and call; the rest tune
-    speed and never change a hit."""
+    """The packet traversal's knobs (a jit static argument). ``packet_size`` and
+    ``stats`` are set by the query from its `TraceConfig` and call; ``any_hit`` is what
+    `cgt.trace_cgt` stops at unless its call passes the flag (a query passes it traced:
+    one program for first hits and shadow rays); the rest tune speed and never change a
+    hit."""
 
     packet_size: int = 8      # P: packets are P x P rays
     fetch: int = 48           # references fetched per iteration

@@ -64,7 +64,7 @@ def _chunk_test(grid, o, d, tmin, tmax, any_hit, chunk):
         idx = start + cursor + lane
         ok = idx < end
         ids = jnp.where(ok, grid.tri_ids[jnp.where(ok, idx, 0)], 0)
-        t_hi = tmax if any_hit else jnp.minimum(tmax, best[0])
+        t_hi = jnp.where(any_hit, tmax, jnp.minimum(tmax, best[0]))
         tri_p = frame_tris(grid.tris[ids], fr.perm)
         n_p = frame_normals(grid.normals[ids], fr.perm)
         t, _, _ = intersect_canonical(o_p, sh, tmin, t_hi, tri_p, d_p, n_p)
@@ -99,8 +99,7 @@ def _dda_ray(grid, o, d, tmin, tmax, any_hit, chunk):
         best, cell_done = test(grid.cell_start[c], grid.cell_start[c + 1], cursor, best)
         texit = jnp.min(tnext)
         finished = cell_done & ((best[0] <= texit) | (texit >= tout))
-        if any_hit:
-            finished = finished | (best[0] < jnp.inf)
+        finished = finished | (any_hit & (best[0] < jnp.inf))
         axis = jnp.argmin(tnext)
         onehot = jnp.arange(3) == axis
         ncell = cell + jnp.where(onehot, step, 0)
@@ -170,8 +169,7 @@ def _dda_ray2(grid, o, d, tmin, tmax, any_hit, chunk):
         t_top = jnp.min(tnext)
         texit = jnp.minimum(jnp.min(stn), t_top)
         finished = leaf_done & ((best[0] <= texit) | (texit >= tout))
-        if any_hit:
-            finished = finished | (best[0] < jnp.inf)
+        finished = finished | (any_hit & (best[0] < jnp.inf))
         # next leaf in this top cell, or the next top cell's entry leaf
         sa = jnp.arange(3) == jnp.argmin(stn)
         nsub = sub + jnp.where(sa, step, 0)
@@ -213,7 +211,8 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
     (over either structure of `jaxcgt.Grid`); only the first ``count`` rays (default all,
     may be traced) are traced, the rest come back as misses. ``scale (N,)``: the rays are
     traced scaled by ``2 ** scale`` (`numerics.scale_rays`, applied as a lane reads its
-    ray), and ``t`` comes back in those units.
+    ray), and ``t`` comes back in those units. ``any_hit`` (may be traced): each ray stops
+    at any hit (shadow rays).
 
     Persistent lanes: ``batch`` rays are in flight, one per lane of one vmapped
     `lax.while_loop`; when an eighth of them has finished, their lanes take the next rays.
@@ -291,12 +290,13 @@ def _lanes(mask, a):
     return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "chunk", "batch", "record"))
+@functools.partial(jax.jit, static_argnames=("chunk", "batch", "record"))
 def trace_dda(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, batch=512,
               record=True, scale=None):
     """3D-DDA over ``origins/directions (N, 3)``; returns ``(Hits, iterations (N,))``
     (without the winner's record unless ``record``: `record.raw_hits`). ``scale``: as in
-    `dda_search` (``t`` and the record in the scaled rays' units)."""
+    `dda_search` (``t`` and the record in the scaled rays' units). ``any_hit`` (each ray
+    stops at any hit: shadow rays) is traced: first hits and shadow rays share one program."""
     (t, prim), iters = dda_search(grid, origins, directions, tmin, tmax, any_hit, chunk, batch,
                                   scale=scale)
     if not record:

@@ -121,6 +121,8 @@ def shard_rays(fn, grid, rays, multiple: int, devices=None, tiles: str = "interl
     static = tuple(sorted(static.items()))
     if jax.process_count() == 1 or inner:
         grid, rays = on_mesh((grid, tuple(rays)), mesh)
+        if not inner:
+            rays = _one_placement(rays, mesh)
         return _sharded(fn, static, mesh, multiple, tiles, False, grid, *rays)
     # multi-process: every process holds the same grid and rays; make them global
     # (replicated) arrays, and bring the replicated result back as local arrays
@@ -146,6 +148,22 @@ def on_mesh(tree, mesh):
             return jax.device_put(a, replicated)
         return a
     return jax.tree.map(put, tree)
+
+
+def _one_placement(rays, mesh):
+    """``rays`` placed alike on ``mesh``: split over its devices where one of them is (a
+    frame's rays, made in the traversal's device order) and all divide evenly, else each
+    on every device. A program is compiled for its inputs' placements: as made, a frame's
+    primary rays (split, their intervals not) and its shadow rays (all split, or all on
+    every device) would compile the same traversal twice."""
+    split = NamedSharding(mesh, PartitionSpec("rays"))
+
+    def on(a, sharding):
+        return isinstance(a, jax.Array) and a.sharding.is_equivalent_to(sharding, a.ndim)
+    even = all(a.shape[0] % mesh.size == 0 for a in rays)
+    want = split if even and any(on(a, split) for a in rays) else NamedSharding(
+        mesh, PartitionSpec())
+    return tuple(a if on(a, want) else jax.device_put(a, want) for a in rays)
 
 
 def _index(a, idx):

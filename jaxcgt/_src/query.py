@@ -258,13 +258,13 @@ def trace(grid, o, d, t0, t1, config: TraceConfig, any_hit: bool = False,
         if config.method == "brute":
             (hits, bad), st = _brute_fn(grid, *rays, any_hit=any_hit, record=record), None
         elif config.method == "dda":
-            hits, bad, iters = shard_rays(_dda_fn, grid, rays, 1, config.devices,
-                                          config.tiles, any_hit=any_hit, record=record)
+            hits, bad, iters = shard_rays(_dda_fn, (grid, jnp.bool_(any_hit)), rays, 1,
+                                          config.devices, config.tiles, record=record)
             st = {"iterations": iters} if stats else None
         else:
-            hits, bad, st = shard_rays(_cgt_fn, grid, rays, config.packet_size ** 2,
-                                       config.devices, config.tiles,
-                                       cfg=config.traversal(any_hit, stats), record=record)
+            hits, bad, st = shard_rays(_cgt_fn, (grid, jnp.bool_(any_hit)), rays,
+                                       config.packet_size ** 2, config.devices, config.tiles,
+                                       cfg=config.traversal(False, stats), record=record)
             if stats:
                 st = {name: st[:, i] for i, name in enumerate(STAT_NAMES)}
     return hits, st, jnp.any(bad)
@@ -290,16 +290,22 @@ def _brute_fn(grid, o, d, t0, t1, any_hit, record):
     return _scaled(search, o, d, t0, t1)[:2]
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "record"))
-def _dda_fn(grid, o, d, t0, t1, any_hit, record):
+# the DDA's and CGT's programs take ``(grid, any_hit)``: the flag traced, so a full frame's
+# primary rays (first hits, no record) and its shadow rays (any hit) run one compiled
+# traversal, not two (a traversal compiles in 4-45 s)
+
+@functools.partial(jax.jit, static_argnames=("record",))
+def _dda_fn(searched, o, d, t0, t1, record):
+    grid, any_hit = searched
     return _scaled(lambda *r: trace_dda(grid, *r[:4], any_hit=any_hit, record=record,
                                         scale=r[4]), o, d, t0, t1)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "record"))
-def _cgt_fn(grid, o, d, t0, t1, cfg, record):
-    hits, bad_t, st = _scaled(lambda *r: trace_cgt(grid, *r[:4], cfg, record, scale=r[4]),
-                              o, d, t0, t1)
+def _cgt_fn(searched, o, d, t0, t1, cfg, record):
+    grid, any_hit = searched
+    hits, bad_t, st = _scaled(lambda *r: trace_cgt(grid, *r[:4], cfg, record, scale=r[4],
+                                                   any_hit=any_hit), o, d, t0, t1)
     R = cfg.packet_size ** 2
     per_packet = jnp.pad(bad_t, (0, -bad_t.shape[0] % R)).reshape(-1, R).any(axis=1)
     return hits, per_packet, st
