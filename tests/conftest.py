@@ -48,15 +48,8 @@ def count_compiles():
     Counts every new executable in the process (sharded programs included, which a jitted
     function's own ``_cache_size`` does not see)."""
     count = [0]
-
-    def listener(event, duration, **kw):
-        if event == LOWERING_EVENT:
-            count[0] += 1
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with _on_lowering(lambda name: count.__setitem__(0, count[0] + 1)):
         yield count
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 @contextlib.contextmanager
@@ -64,13 +57,19 @@ def compiled_programs():
     """``with compiled_programs() as names: ...``: the names of the programs lowered inside
     (as `count_compiles` counts them: ``jit(_sharded)`` for a traversal over the devices)."""
     names = []
+    with _on_lowering(lambda name: names.append(str(name))):
+        yield names
 
+
+@contextlib.contextmanager
+def _on_lowering(record):
+    """``record(program name)`` for each program lowered inside."""
     def listener(event, duration, fun_name=None, **kw):
         if event == LOWERING_EVENT:
-            names.append(str(fun_name))
+            record(fun_name)
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
-        yield names
+        yield
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
 

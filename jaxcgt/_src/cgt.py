@@ -43,7 +43,7 @@ from .config import CGTConfig
 from .dda import clip_axes, dda_search
 from .grid import CELL_EPS
 from .hits import closest, merge
-from .numerics import divmod_exact, scale_rays
+from .numerics import divmod_exact, scale_rays, zeros_of
 from .record import finish_hits, raw_hits
 from .runtime import usable_cores
 from .triangle import (dominant_axis, frame_normals, intersect_canonical, permute_xyz,
@@ -784,8 +784,7 @@ def _trace_persistent(grid, cfg: CGTConfig, o, d, tmin, tmax, active, scale=None
     # the loop starts with every slot free and fills them by its refills: a load before
     # the loop would be a second copy of the set-up's code (a fifth of the traversal's
     # compile time), for one trip
-    blank = jax.eval_shape(lambda *a: load(a[0], S, *a[1:])[0:3:2], jnp.int32(0), queue2, n2)
-    s0, st0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), blank)
+    s0, st0 = zeros_of(lambda *a: load(a[0], S, *a[1:])[0:3:2], jnp.int32(0), queue2, n2)
     out_t = jnp.full((Np, R), jnp.inf)
     out_p = jnp.full((Np, R), -1, jnp.int32)
     out_fb = jnp.zeros((Np, R), bool)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .hits import closest, merge
-from .numerics import scale_rays
+from .numerics import scale_rays, zeros_of
 from .record import finish_hits, frame_tris, raw_hits
 from .triangle import frame_normals, intersect_canonical, ray_dir, ray_frame, split_xyz
 
@@ -275,8 +275,7 @@ def dda_search(grid, origins, directions, tmin, tmax, any_hit=False, chunk=4, ba
     # every lane starts free (finished, no ray) and the first trip's refill fills them: a
     # start before the loop would be a second copy of the rays' set-up code
     idx0 = jnp.full((lanes,), n, jnp.int32)
-    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(start, idx0))
-    c = (_with_done(blank, jnp.ones((lanes,), bool)), idx0, jnp.int32(0), out0)
+    c = (_with_done(zeros_of(start, idx0), jnp.ones((lanes,), bool)), idx0, jnp.int32(0), out0)
     _, _, _, (t, p, iters) = lax.while_loop(cond, body, c)
     return (t, p), iters
 

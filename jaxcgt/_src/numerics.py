@@ -123,6 +123,12 @@ def fence(tree, key=None):
     return jax.lax.cond(always, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), tree)
 
 
+def zeros_of(fn, *args):
+    """Zeros shaped as ``fn(*args)``'s result, without ``fn``'s code in the program (a
+    loop's carry before its first trip fills it: one copy of that code, not two)."""
+    return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(fn, *args))
+
+
 def pow2(k):
     """``(a, b)``, normal floats with ``a * b == 2.0 ** k`` exactly, for int32 ``k`` in
     [-252, 254] (one float covers only [-126, 127]). ``k >> 1`` is ``floor(k / 2)`` in
